@@ -1,0 +1,652 @@
+"""The water and every modem, as a discrete-event model with no I/O.
+
+The emulator service hands every modem request of every node to :meth:`Medium.request` and calls
+:meth:`Medium.advance` at :meth:`Medium.next_time`; the :class:`Output` records it gets back are
+what it publishes on ``modem/<node>/rx/<kind>`` and ``modem/<node>/status`` at that time. Ground
+truth comes in through two callbacks, ``position(node)`` and ``velocity(node)``, which are only
+ever asked about the current time (:attr:`Medium.now`).
+
+Physics
+-------
+* A transmission from ``s`` starting at ``ts`` with airtime ``a`` occupies ``s`` over
+  ``[ts, ts + a]``: ``s`` cannot receive meanwhile (half duplex) and a new transmit request is
+  rejected with ``status {state: "error", reason: "busy: transmitting"}``. Accepted transmissions
+  report ``status busy`` at ``ts`` and ``status idle`` at ``ts + a``.
+* It reaches every other node ``j`` over ``[ts + d/c, ts + a + d/c]``, ``d`` the true distance at
+  ``ts``. Nodes farther than ``max_range_m`` hear nothing and are not disturbed by it.
+* At the end of a reception it is lost when the receiver transmitted at any time during it (half
+  duplex), when another reception overlapped it at that receiver (collision: both are lost), or
+  at random with ``p = min(1, loss_base + loss_per_km * d / 1000)``. Intervals overlap when they
+  share more than an instant, so a zero-airtime packet collides with nothing at its own instant.
+* Ping: ``s`` pings ``dst`` (``ping_airtime_s``); when ``dst`` receives it, ``dst`` reports
+  ``rx/ping`` and answers ``turnaround_s`` later with a ping answer (``ping_airtime_s``) carrying
+  its reply payload (set by the ``reply`` request). When ``s`` receives the answer it reports
+  ``rx/range`` with the two-way travel time ``(d_forward + d_back) / c``, each leg's distance taken
+  between the sender's position when it sent and the receiver's position when it received;
+  ``range_m = quantise(c * tt / 2 + noise)`` clipped at 0, and ``t`` is the instant ``dst``
+  answered. If a leg is lost, or the answer comes after ``ping_timeout_s``, ``s`` reports
+  ``rx/range {peer, timeout: true}`` at ``ts + ping_timeout_s`` and only then. A second ping
+  before the first resolved is rejected (``busy: ping pending``); data may be sent meanwhile.
+  During its turnaround a modem is committed to its answer and rejects transmit requests
+  (``busy: answering ping``); a ping received while it is committed is not answered.
+* Broadcasts are delivered to every node that receives them; unicasts only to ``dst`` (the others'
+  receivers are still occupied and can suffer collisions). With ``doppler`` every delivered data
+  packet carries ``doppler_mps``: the radial speed (positive when separating) from both nodes' true
+  velocities at reception, plus noise, quantised.
+* ``travel_time_s`` in ``rx/range`` is the *measured* two-way time, ``2 * range_m / c``, so that
+  a consumer that recomputes a range from it gets the same noise and quantisation as a modem
+  would give it, not the ground truth.
+
+Randomness comes only from the ``rng`` given to :class:`Medium`: one uniform draw per addressed
+reception (in event order), then one normal draw for range or Doppler noise where that noise is
+non-zero. Same seed and same calls give identical outputs.
+
+Profiles
+--------
+``paper`` -- the paper's simulator (Section 2.4, Table 3: "a delay and quantization of one second
+  are incorporated into the estimation of ranging information for each AUV"): ``data_airtime_s``
+  1.0 (one packet per agent per cycle, the Delphis V3 ~1 s packet time of Table 5),
+  ``ping_airtime_s`` 0 and ``turnaround_s`` 0 (the paper models no ranging overhead), no loss, no
+  quantum, no noise, no Doppler; ``max_range_m`` 2000 (Delphis V3 at sea, Table 5);
+  ``ping_timeout_s`` ``2 * 2000 / 1500 + 0.5``. A ping plus a broadcast takes ``1 s + 2r/c``.
+``pool`` -- the paper's pool tests: one agent is updated at about 0.625 Hz, a 1.6 s TDMA cycle
+  that we split as ping 0.15 s + turnaround 0.1 s + answer 0.15 s + broadcast 1.0 s + 0.2 s
+  scheduler guard (the split is our assumption; the total is the paper's). Range RMSE against the
+  tracking system 0.2 m (Section 3.2) -> ``range_noise_std_m`` 0.2; ranging increment 4.7 cm
+  (Table 5) -> ``range_quantum_m`` 0.047; no loss (ranging "generally continuous" in the pool);
+  ``max_range_m`` 300 (a pool is tens of metres; anything beyond is surely out of the pool);
+  Doppler on, noise 0.05 m/s, resolution 0.01 m/s (our assumption, no figure in the paper);
+  ``ping_timeout_s`` ``2 * 300 / 1500 + 2 * 0.15 + 0.1 + 0.5`` = 1.3 s.
+``field`` -- the paper's field tests: the update rate falls to 0.455 Hz with the same cycle
+  (Section 4, "due to data loss in acoustic communication"). A range update needs three packets
+  (ping, answer, broadcast), so ``(1 - l) ** 3 = 0.455 / 0.625`` gives ``loss_base`` 0.10, plus
+  ``loss_per_km`` 0.05 for range dependence (our assumption); ``range_noise_std_m`` 0.3 (the paper
+  reports more range fluctuation in the field), quantum 0.047, ``max_range_m`` 2000, Doppler noise
+  0.08 m/s, resolution 0.01 m/s; ``ping_timeout_s`` ``2 * 2000 / 1500 + 2 * 0.15 + 0.1 + 0.5``.
+  (The rate a scheduler really achieves also depends on how long it waits after a lost packet.)
+
+Every preset can be overridden field by field with :func:`get_profile`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import heapq
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from common.messages import (
+    BroadcastEvent,
+    Message,
+    ModemStatus,
+    PingEvent,
+    RangeEvent,
+    UnicastEvent,
+)
+
+MAX_PAYLOAD_BYTES = 64
+"""Largest payload a modem accepts in one packet (Delphis V3, EvoLogics instant message)."""
+
+REQUEST_KINDS = ("ping", "unicast", "broadcast", "reply")
+OUTPUT_KINDS = ("range", "ping", "unicast", "broadcast", "status")
+
+Vec = tuple[float, float]
+
+
+class ChannelConfigError(ValueError):
+    """A channel profile, profile name or override that is not allowed."""
+
+
+# -- profiles ----------------------------------------------------------------------------------
+
+
+def _positive(v: float) -> bool:
+    return v > 0
+
+
+def _non_negative(v: float) -> bool:
+    return v >= 0
+
+
+def _probability(v: float) -> bool:
+    return 0 <= v <= 1
+
+
+# field -> (predicate, what is allowed)
+_FLOAT_RULES: dict[str, tuple[Callable[[float], bool], str]] = {
+    "sound_speed_mps": (_positive, "a finite number > 0"),
+    "ping_airtime_s": (_non_negative, "a finite number >= 0"),
+    "data_airtime_s": (_non_negative, "a finite number >= 0"),
+    "data_airtime_per_byte_s": (_non_negative, "a finite number >= 0"),
+    "turnaround_s": (_non_negative, "a finite number >= 0"),
+    "loss_base": (_probability, "a probability in [0, 1]"),
+    "loss_per_km": (_non_negative, "a finite number >= 0 (probability per km)"),
+    "max_range_m": (_positive, "a finite number > 0"),
+    "range_quantum_m": (_non_negative, "a finite number >= 0 (0 = no quantisation)"),
+    "range_noise_std_m": (_non_negative, "a finite number >= 0"),
+    "doppler_noise_std_mps": (_non_negative, "a finite number >= 0"),
+    "doppler_resolution_mps": (_non_negative, "a finite number >= 0 (0 = no quantisation)"),
+    "ping_timeout_s": (_positive, "a finite number > 0"),
+}
+_BOOL_FIELDS = ("doppler",)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ChannelProfile:
+    """Everything the emulator needs to know about the modems and the water. See module docs."""
+
+    name: str
+    sound_speed_mps: float = 1500.0
+    ping_airtime_s: float
+    data_airtime_s: float
+    data_airtime_per_byte_s: float = 0.0
+    turnaround_s: float
+    loss_base: float
+    loss_per_km: float
+    max_range_m: float
+    range_quantum_m: float
+    range_noise_std_m: float
+    doppler: bool
+    doppler_noise_std_mps: float
+    doppler_resolution_mps: float
+    ping_timeout_s: float
+
+    def __post_init__(self) -> None:
+        for name in _FLOAT_RULES:  # accept ints for float fields, as TOML and CLIs give them
+            v = getattr(self, name)
+            if isinstance(v, int) and not isinstance(v, bool):
+                object.__setattr__(self, name, float(v))
+        self.validate()
+
+    def _fail(self, name: str, value: Any, allowed: str) -> ChannelConfigError:
+        return ChannelConfigError(
+            f"channel profile {self.name!r}: {name} = {value!r} is not allowed: {allowed}"
+        )
+
+    def validate(self) -> None:
+        """Raise :class:`ChannelConfigError` naming the first field that is not allowed."""
+        if not isinstance(self.name, str) or not self.name:
+            raise ChannelConfigError(
+                f"channel profile name = {self.name!r} is not allowed: a non-empty string"
+            )
+        for name, (ok, allowed) in _FLOAT_RULES.items():
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float):
+                raise self._fail(name, v, allowed)
+            if not math.isfinite(v) or not ok(float(v)):
+                raise self._fail(name, v, allowed)
+        for name in _BOOL_FIELDS:
+            v = getattr(self, name)
+            if not isinstance(v, bool):
+                raise self._fail(name, v, "true or false")
+        shortest = 2 * self.ping_airtime_s + self.turnaround_s
+        if self.ping_timeout_s <= shortest:
+            raise self._fail(
+                "ping_timeout_s",
+                self.ping_timeout_s,
+                f"more than 2 * ping_airtime_s + turnaround_s = {shortest:g} s "
+                "(else no answer can ever arrive in time)",
+            )
+
+    def data_airtime(self, n_bytes: int) -> float:
+        """Airtime of a data packet (unicast or broadcast) with ``n_bytes`` of payload."""
+        return self.data_airtime_s + self.data_airtime_per_byte_s * n_bytes
+
+    def loss_probability(self, distance_m: float) -> float:
+        return min(1.0, self.loss_base + self.loss_per_km * distance_m / 1000.0)
+
+
+PROFILE_FIELDS = tuple(f.name for f in dataclasses.fields(ChannelProfile))
+
+PROFILES: dict[str, ChannelProfile] = {
+    "paper": ChannelProfile(
+        name="paper",
+        ping_airtime_s=0.0,
+        data_airtime_s=1.0,
+        turnaround_s=0.0,
+        loss_base=0.0,
+        loss_per_km=0.0,
+        max_range_m=2000.0,
+        range_quantum_m=0.0,
+        range_noise_std_m=0.0,
+        doppler=False,
+        doppler_noise_std_mps=0.0,
+        doppler_resolution_mps=0.0,
+        ping_timeout_s=2 * 2000.0 / 1500.0 + 0.5,
+    ),
+    "pool": ChannelProfile(
+        name="pool",
+        ping_airtime_s=0.15,
+        data_airtime_s=1.0,
+        turnaround_s=0.1,
+        loss_base=0.0,
+        loss_per_km=0.0,
+        max_range_m=300.0,
+        range_quantum_m=0.047,
+        range_noise_std_m=0.2,
+        doppler=True,
+        doppler_noise_std_mps=0.05,
+        doppler_resolution_mps=0.01,
+        ping_timeout_s=2 * 300.0 / 1500.0 + 2 * 0.15 + 0.1 + 0.5,
+    ),
+    "field": ChannelProfile(
+        name="field",
+        ping_airtime_s=0.15,
+        data_airtime_s=1.0,
+        turnaround_s=0.1,
+        loss_base=0.10,
+        loss_per_km=0.05,
+        max_range_m=2000.0,
+        range_quantum_m=0.047,
+        range_noise_std_m=0.3,
+        doppler=True,
+        doppler_noise_std_mps=0.08,
+        doppler_resolution_mps=0.01,
+        ping_timeout_s=2 * 2000.0 / 1500.0 + 2 * 0.15 + 0.1 + 0.5,
+    ),
+}
+
+
+def get_profile(name: str, **overrides: Any) -> ChannelProfile:
+    """The preset ``name`` with ``overrides`` applied, validated."""
+    base = PROFILES.get(name)
+    if base is None:
+        raise ChannelConfigError(
+            f"channel profile {name!r} unknown: allowed {', '.join(sorted(PROFILES))}"
+        )
+    unknown = sorted(set(overrides) - set(PROFILE_FIELDS))
+    if unknown:
+        raise ChannelConfigError(
+            f"channel profile {name!r}: unknown field(s) {', '.join(unknown)}; "
+            f"allowed {', '.join(PROFILE_FIELDS)}"
+        )
+    return dataclasses.replace(base, **overrides)
+
+
+# -- medium ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Output:
+    """``message`` to publish on ``modem/<node>/rx/<kind>`` (or ``modem/<node>/status``) now."""
+
+    node: str
+    kind: str
+    message: Message
+
+
+@dataclass(slots=True, eq=False)
+class _Exchange:
+    """One ranging ping from ``src`` to ``dst``."""
+
+    src: str
+    dst: str
+    start: float
+    resolved: bool = False
+    d_forward: float = 0.0
+
+
+@dataclass(slots=True, eq=False)
+class _Tx:
+    src: str
+    kind: str  # "ping" | "answer" | "unicast" | "broadcast"
+    dst: str | None
+    payload: bytes
+    start: float
+    end: float
+    src_pos: Vec
+    exchange: _Exchange | None = None
+
+
+@dataclass(slots=True, eq=False)
+class _Rx:
+    tx: _Tx
+    node: str
+    start: float
+    end: float
+    distance_m: float  # at the start of the transmission
+    addressed: bool
+
+
+@dataclass(slots=True, eq=False)
+class _Modem:
+    tx_until: float = -math.inf
+    answer_until: float = -math.inf  # committed to a ping answer (turnaround + its airtime)
+    reply: bytes = b""
+    exchange: _Exchange | None = None  # own ping awaiting its answer
+    txs: list[tuple[float, float]] = field(default_factory=list)
+    rxs: list[_Rx] = field(default_factory=list)
+
+
+def _overlap(a0: float, a1: float, b0: float, b1: float) -> bool:
+    return a0 < b1 and b0 < a1
+
+
+def _quantise(x: float, q: float) -> float:
+    return x if q <= 0 else math.floor(x / q + 0.5) * q
+
+
+_COUNTERS = (
+    "transmissions",
+    "delivered",
+    "lost_random",
+    "lost_range",
+    "collisions",
+    "half_duplex",
+    "busy_rejects",
+    "bad_requests",
+    "timeouts",
+    "late_answers",
+    "answers_skipped",
+)
+
+_PRUNE_AT = 64
+
+
+class Medium:
+    """Discrete-event model of the water and every modem.
+
+    The caller (the emulator service) calls :meth:`request` when a node's host asks its modem
+    something, and :meth:`advance` at ``now == next_time()``. ``position(node)`` and
+    ``velocity(node)`` must give the true (x, y) position and ground velocity at the current time,
+    :attr:`now`; they are only called during ``request`` and ``advance``. Times never go back.
+    """
+
+    def __init__(
+        self,
+        profile: ChannelProfile,
+        nodes: list[str],
+        rng: np.random.Generator,
+        position: Callable[[str], tuple[float, float]],
+        velocity: Callable[[str], tuple[float, float]],
+    ) -> None:
+        profile.validate()
+        if not nodes:
+            raise ValueError("Medium needs at least one node")
+        if len(set(nodes)) != len(nodes):
+            raise ValueError(f"duplicate node names in {nodes!r}")
+        self.profile = profile
+        self.nodes = list(nodes)
+        self._rng = rng
+        self._position = position
+        self._velocity = velocity
+        self._modems = {n: _Modem() for n in self.nodes}
+        self._events: list[tuple[float, int, str, Any]] = []
+        self._seq = 0
+        self._now = -math.inf
+        self._max_airtime = max(profile.ping_airtime_s, profile.data_airtime(MAX_PAYLOAD_BYTES))
+        self.counters: dict[str, int] = dict.fromkeys(_COUNTERS, 0)
+
+    # -- public API ----------------------------------------------------------------------------
+
+    @property
+    def now(self) -> float:
+        """The time being processed (the last ``advance``/``request`` time, or an event's)."""
+        return self._now
+
+    def next_time(self) -> float | None:
+        """Time of the next internal event, or None when nothing is in flight."""
+        ev = self._events
+        while ev and ev[0][2] == "timeout" and ev[0][3].resolved:
+            heapq.heappop(ev)  # a ping that was answered: its timeout is cancelled
+        return ev[0][0] if ev else None
+
+    def advance(self, t: float) -> list[Output]:
+        """Process every internal event with time <= ``t`` in time order (ties: insertion)."""
+        self._set_time(t)
+        out: list[Output] = []
+        while (nt := self.next_time()) is not None and nt <= t:
+            et, _, kind, obj = heapq.heappop(self._events)
+            self._now = et
+            if kind == "arrival":
+                self._on_arrival(obj, out)
+            elif kind == "tx_end":
+                out.append(Output(obj, "status", ModemStatus(state="idle", t=et)))
+            elif kind == "answer":
+                self._on_answer(obj, out)
+            elif kind == "timeout":
+                self._on_timeout(obj, out)
+        self._now = t
+        return out
+
+    def request(
+        self,
+        t: float,
+        node: str,
+        kind: str,
+        dst: str | None = None,
+        payload: bytes = b"",
+    ) -> list[Output]:
+        """A host's request to ``node``'s modem at time ``t``.
+
+        ``kind``: ``ping`` (to ``dst``), ``unicast`` (``payload`` to ``dst``), ``broadcast``
+        (``payload``) or ``reply`` (the payload this modem attaches to its ping answers; no
+        airtime). Events due at or before ``t`` are processed first and their outputs lead the
+        returned list. Bad requests (oversized payload, missing ``dst``, ``dst`` the node itself)
+        and busy modems give a ``status error`` output; an unknown ``node`` or ``kind`` is a
+        programming error (:class:`ValueError`).
+        """
+        if node not in self._modems:
+            raise ValueError(f"node {node!r} unknown: the medium has {self.nodes}")
+        if kind not in REQUEST_KINDS:
+            raise ValueError(f"request kind {kind!r} unknown: allowed {REQUEST_KINDS}")
+        out = self.advance(t)
+        out.extend(self._request(t, node, kind, dst, bytes(payload)))
+        return out
+
+    # -- requests ------------------------------------------------------------------------------
+
+    def _error(self, t: float, node: str, reason: str, counter: str) -> list[Output]:
+        self.counters[counter] += 1
+        return [Output(node, "status", ModemStatus(state="error", t=t, reason=reason))]
+
+    def _request(
+        self, t: float, node: str, kind: str, dst: str | None, payload: bytes
+    ) -> list[Output]:
+        m = self._modems[node]
+        if len(payload) > MAX_PAYLOAD_BYTES:
+            return self._error(
+                t,
+                node,
+                f"bad request: {kind} payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}",
+                "bad_requests",
+            )
+        if kind == "reply":
+            m.reply = payload
+            return []
+        if kind in ("ping", "unicast"):
+            if not dst:
+                return self._error(t, node, f"bad request: {kind} needs dst", "bad_requests")
+            if dst == node:
+                return self._error(
+                    t, node, f"bad request: {kind} to itself ({node})", "bad_requests"
+                )
+        if t < m.tx_until:
+            return self._error(t, node, "busy: transmitting", "busy_rejects")
+        if t < m.answer_until:
+            return self._error(t, node, "busy: answering ping", "busy_rejects")
+        exchange: _Exchange | None = None
+        if kind == "ping":
+            if m.exchange is not None:
+                return self._error(t, node, "busy: ping pending", "busy_rejects")
+            assert dst is not None
+            exchange = _Exchange(src=node, dst=dst, start=t)
+            m.exchange = exchange
+            self._schedule(t + self.profile.ping_timeout_s, "timeout", exchange)
+            airtime = self.profile.ping_airtime_s
+            payload = b""
+        else:
+            airtime = self.profile.data_airtime(len(payload))
+            if kind == "broadcast":
+                dst = None
+        out = [Output(node, "status", ModemStatus(state="busy", t=t, reason=f"tx {kind}"))]
+        self._transmit(t, node, kind, dst, payload, airtime, exchange)
+        return out
+
+    # -- internals -----------------------------------------------------------------------------
+
+    def _set_time(self, t: float) -> None:
+        if not math.isfinite(t):
+            raise ValueError(f"time {t!r} is not finite")
+        if t < self._now:
+            raise ValueError(f"time went backwards: {t!r} < {self._now!r}")
+        self._now = t
+
+    def _schedule(self, t: float, kind: str, obj: Any) -> None:
+        heapq.heappush(self._events, (t, self._seq, kind, obj))
+        self._seq += 1
+
+    def _pos(self, node: str) -> Vec:
+        x, y = self._position(node)
+        return (float(x), float(y))
+
+    def _prune(self, m: _Modem) -> None:
+        horizon = self._now - self._max_airtime - 1.0
+        if len(m.txs) > _PRUNE_AT:
+            m.txs = [iv for iv in m.txs if iv[1] >= horizon]
+        if len(m.rxs) > _PRUNE_AT:
+            m.rxs = [rx for rx in m.rxs if rx.end >= horizon]
+
+    def _transmit(
+        self,
+        t: float,
+        src: str,
+        kind: str,
+        dst: str | None,
+        payload: bytes,
+        airtime: float,
+        exchange: _Exchange | None,
+    ) -> None:
+        p = self.profile
+        m = self._modems[src]
+        end = t + airtime
+        m.tx_until = end
+        m.txs.append((t, end))
+        self._prune(m)
+        self._max_airtime = max(self._max_airtime, airtime)
+        self.counters["transmissions"] += 1
+        src_pos = self._pos(src)
+        tx = _Tx(src, kind, dst, payload, t, end, src_pos, exchange)
+        self._schedule(end, "tx_end", src)
+        for j in self.nodes:
+            if j == src:
+                continue
+            pj = self._pos(j)
+            d = math.hypot(pj[0] - src_pos[0], pj[1] - src_pos[1])
+            addressed = dst is None or j == dst
+            if d > p.max_range_m:
+                if addressed:
+                    self.counters["lost_range"] += 1
+                continue
+            delay = d / p.sound_speed_mps
+            rx = _Rx(tx, j, t + delay, end + delay, d, addressed)
+            self._modems[j].rxs.append(rx)
+            self._schedule(rx.end, "arrival", rx)
+
+    def _fate(self, rx: _Rx) -> str | None:
+        """Why ``rx`` is lost (a counter name), or None when it is received."""
+        m = self._modems[rx.node]
+        draw = float(self._rng.random())  # one draw per addressed reception, always
+        if any(_overlap(rx.start, rx.end, a, b) for a, b in m.txs):
+            return "half_duplex"
+        for other in m.rxs:
+            if other.tx is not rx.tx and _overlap(rx.start, rx.end, other.start, other.end):
+                return "collisions"
+        if draw < self.profile.loss_probability(rx.distance_m):
+            return "lost_random"
+        return None
+
+    def _on_arrival(self, rx: _Rx, out: list[Output]) -> None:
+        m = self._modems[rx.node]
+        if rx.addressed:
+            lost = self._fate(rx)
+            if lost is None:
+                self.counters["delivered"] += 1
+                self._deliver(rx, out)
+            else:
+                self.counters[lost] += 1
+        self._prune(m)
+
+    def _deliver(self, rx: _Rx, out: list[Output]) -> None:
+        tx, node, now, p = rx.tx, rx.node, self._now, self.profile
+        m = self._modems[node]
+        if tx.kind == "ping":
+            if now < m.answer_until or now < m.tx_until:
+                self.counters["answers_skipped"] += 1
+                return
+            assert tx.exchange is not None
+            pr = self._pos(node)
+            tx.exchange.d_forward = math.hypot(pr[0] - tx.src_pos[0], pr[1] - tx.src_pos[1])
+            m.answer_until = now + p.turnaround_s + p.ping_airtime_s
+            out.append(Output(node, "ping", PingEvent(src=tx.src, t=now)))
+            self._schedule(now + p.turnaround_s, "answer", (node, tx.exchange))
+        elif tx.kind == "answer":
+            ex = tx.exchange
+            assert ex is not None
+            if ex.resolved or m.exchange is not ex:
+                self.counters["late_answers"] += 1
+                return
+            pr = self._pos(node)
+            d_back = math.hypot(pr[0] - tx.src_pos[0], pr[1] - tx.src_pos[1])
+            c = p.sound_speed_mps
+            travel = (ex.d_forward + d_back) / c
+            r = c * travel / 2
+            if p.range_noise_std_m > 0:
+                r += float(self._rng.normal(0.0, p.range_noise_std_m))
+            r = max(0.0, _quantise(r, p.range_quantum_m))
+            ex.resolved = True
+            m.exchange = None
+            msg = RangeEvent(
+                peer=ex.dst,
+                t=tx.start,
+                range_m=r,
+                travel_time_s=2 * r / c,
+                payload=tx.payload or None,
+            )
+            out.append(Output(node, "range", msg))
+        else:
+            doppler = self._doppler(rx) if p.doppler else None
+            if tx.kind == "unicast":
+                ev: Message = UnicastEvent(
+                    src=tx.src, payload=tx.payload, t=now, doppler_mps=doppler
+                )
+            else:
+                ev = BroadcastEvent(src=tx.src, payload=tx.payload, t=now, doppler_mps=doppler)
+            out.append(Output(node, tx.kind, ev))
+
+    def _doppler(self, rx: _Rx) -> float:
+        p = self.profile
+        pr = self._pos(rx.node)
+        dx, dy = pr[0] - rx.tx.src_pos[0], pr[1] - rx.tx.src_pos[1]
+        dist = math.hypot(dx, dy)
+        radial = 0.0
+        if dist > 0:
+            vr = self._velocity(rx.node)
+            vs = self._velocity(rx.tx.src)
+            radial = ((vr[0] - vs[0]) * dx + (vr[1] - vs[1]) * dy) / dist
+        if p.doppler_noise_std_mps > 0:
+            radial += float(self._rng.normal(0.0, p.doppler_noise_std_mps))
+        return _quantise(radial, p.doppler_resolution_mps)
+
+    def _on_answer(self, obj: tuple[str, _Exchange], out: list[Output]) -> None:
+        node, ex = obj
+        m = self._modems[node]
+        now = self._now
+        out.append(
+            Output(node, "status", ModemStatus(state="busy", t=now, reason="answering ping"))
+        )
+        self._transmit(now, node, "answer", ex.src, m.reply, self.profile.ping_airtime_s, ex)
+
+    def _on_timeout(self, ex: _Exchange, out: list[Output]) -> None:
+        if ex.resolved:
+            return
+        ex.resolved = True
+        m = self._modems[ex.src]
+        if m.exchange is ex:
+            m.exchange = None
+        self.counters["timeouts"] += 1
+        out.append(Output(ex.src, "range", RangeEvent(peer=ex.dst, t=self._now, timeout=True)))

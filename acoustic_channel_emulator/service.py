@@ -1,0 +1,192 @@
+"""Services of the simulated world: the acoustic channel emulator and the simulated vehicles.
+
+* :class:`EmulatorService` stands in for the water and every modem: it takes every node's modem
+  requests (``modem/*/tx/*``) and publishes the modem events (``modem/<node>/rx/*``, ``status``)
+  at the times the channel model (:class:`~acoustic_channel_emulator.channel.Medium`) gives, from
+  the world's true positions at those times.
+* :class:`VehicleSimService` is every agent's simulated vehicle link: it applies
+  ``vehicle/<node>/cmd`` to the world's plants, publishes ``vehicle/<node>/state`` (heading and
+  depth, what the real ESP32 reports) and the ground truth ``sim/truth/<node>``.
+
+Both share one :class:`~acoustic_channel_emulator.world.World`, in one process.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from acoustic_channel_emulator.channel import ChannelProfile, Medium
+from acoustic_channel_emulator.world import World
+from common import messages as m
+from common.bus import Bus, BusClosed
+from common.clock import Clock
+from common.keys import FLOATER, Keys, KeyError_, parse_modem_key, parse_node_key
+from common.service import ErrorLog, Stopper, next_sample
+
+log = logging.getLogger("hsurf.emulator")
+
+_REQUESTS: dict[str, type[m.Message]] = {
+    "ping": m.PingRequest,
+    "unicast": m.UnicastRequest,
+    "broadcast": m.BroadcastRequest,
+    "reply": m.ReplyPayload,
+}
+_EPS = 1e-9
+
+
+class EmulatorService:
+    def __init__(
+        self,
+        bus: Bus,
+        clock: Clock,
+        keys: Keys,
+        world: World,
+        profile: ChannelProfile,
+        rng: np.random.Generator,
+    ) -> None:
+        self.bus, self.clock, self.keys, self.world = bus, clock, keys, world
+        self.medium = Medium(profile, world.nodes, rng, world.position, world.velocity)
+        self.errors = ErrorLog("emulator")
+        self.stopper = Stopper()
+        self.requests = 0
+
+    def _publish(self, outputs: list) -> None:
+        for o in outputs:
+            if o.kind == "status":
+                key = self.keys.modem_status(o.node)
+            else:
+                key = self.keys.modem_rx(o.node, o.kind)
+            self.bus.put(key, o.message.encode())
+
+    def _handle(self, key: str, payload: bytes) -> None:
+        try:
+            _fleet, node, _direction, kind = parse_modem_key(key)
+            if node not in self.medium_nodes:
+                raise KeyError_(f"node {node!r} is not in this simulation")
+            msg = m.decode(_REQUESTS[kind], payload, key)
+        except (KeyError_, m.MessageError) as e:
+            self.errors.record("bad_request", key, e)
+            return
+        now = self.clock.now()
+        self.world.advance_to(now)
+        dst = getattr(msg, "dst", None)
+        if dst is not None and dst not in self.medium_nodes:
+            self.errors.record("unknown_dst", key, f"dst {dst!r} unknown")
+            return
+        self.requests += 1
+        self._publish(self.medium.request(now, node, kind, dst=dst,
+                                          payload=getattr(msg, "payload", b"")))
+
+    @property
+    def medium_nodes(self) -> list[str]:
+        return self.world.nodes
+
+    async def run(self) -> None:
+        sub = self.stopper.track(self.bus.subscribe(self.keys.modem_tx_all()))
+        try:
+            while True:
+                nt = self.medium.next_time()
+                try:
+                    sample = await next_sample(sub, self.clock, nt)
+                except BusClosed:
+                    return
+                if sample is not None:
+                    self._handle(sample.key, sample.payload)
+                nt = self.medium.next_time()
+                now = self.clock.now()
+                if nt is not None and now >= nt - _EPS:
+                    t = max(now, nt)
+                    self.world.advance_to(t)
+                    self._publish(self.medium.advance(t))
+        finally:
+            sub.close()
+
+    def stop(self) -> None:
+        self.stopper.stop()
+
+
+class VehicleSimService:
+    """Simulated vehicle links of every agent, over the shared world."""
+
+    def __init__(
+        self,
+        bus: Bus,
+        clock: Clock,
+        keys: Keys,
+        world: World,
+        *,
+        state_rate_hz: float = 5.0,
+        truth_dt_s: float = 0.5,
+        depth_m: float = 1.0,
+        cmd_timeout_s: float = 3.0,
+    ) -> None:
+        self.bus, self.clock, self.keys, self.world = bus, clock, keys, world
+        self.state_dt = 1.0 / state_rate_hz
+        self.truth_dt = truth_dt_s
+        self.depth_m = depth_m
+        self.cmd_timeout_s = cmd_timeout_s
+        self.errors = ErrorLog("vehicle-sim")
+        self.stopper = Stopper()
+        self._state_keys = {n: keys.vehicle_state(n) for n in world.agents}
+        self._truth_keys = {n: keys.sim_truth(n) for n in world.nodes}
+
+    def _apply(self, key: str, payload: bytes) -> None:
+        try:
+            node = parse_node_key(key, "vehicle")
+            if node not in self.world.index:
+                raise KeyError_(f"no simulated vehicle {node!r}")
+            cmd = m.decode(m.VehicleCommand, payload, key)
+        except (KeyError_, m.MessageError) as e:
+            self.errors.record("bad_command", key, e)
+            return
+        self.world.advance_to(self.clock.now())
+        self.world.set_command(node, cmd.surge_n, cmd.heading_rad)
+
+    def _publish_state(self, t: float) -> None:
+        for n, key in self._state_keys.items():
+            i = self.world.index[n]
+            st = m.VehicleState(t=t, heading_rad=self.world.heading(n), depth_m=self.depth_m,
+                                thrust_n=float(self.world.plant.surge_n[i]))
+            self.bus.put(key, st.encode())
+
+    def _publish_truth(self, t: float) -> None:
+        for n, key in self._truth_keys.items():
+            x, y, psi, u, v = self.world.truth(n)
+            self.bus.put(key, m.Truth(t=t, x=x, y=y, psi=psi, u=u, v=v).encode())
+
+    async def run(self) -> None:
+        sub = self.stopper.track(self.bus.subscribe(self.keys.vehicle_cmd_all()))
+        t0 = self.clock.now()
+        k_state = k_truth = 0
+        try:
+            while True:
+                # Integer counters: the truth grid stays exact over any run length.
+                t_state = t0 + k_state * self.state_dt
+                t_truth = t0 + k_truth * self.truth_dt
+                deadline = min(t_state, t_truth)
+                try:
+                    sample = await next_sample(sub, self.clock, deadline)
+                except BusClosed:
+                    return
+                if sample is not None:
+                    self._apply(sample.key, sample.payload)
+                    continue
+                now = max(self.clock.now(), deadline)
+                self.world.advance_to(now)
+                self.world.cut_stale_thrust(self.cmd_timeout_s)
+                if t_truth <= deadline + _EPS:
+                    self._publish_truth(t_truth)
+                    k_truth += 1
+                if t_state <= deadline + _EPS:
+                    self._publish_state(t_state)
+                    k_state += 1
+        finally:
+            sub.close()
+
+    def stop(self) -> None:
+        self.stopper.stop()
+
+
+__all__ = ["FLOATER", "EmulatorService", "VehicleSimService"]

@@ -1,0 +1,101 @@
+"""The simulated world: every agent's vehicle plant and the Floater, as one pure object.
+
+Why one world beside the emulator rather than a plant inside each agent's sim driver: the channel
+must evaluate true positions at the exact instants signals leave and arrive (ping legs, broadcast
+receptions, Doppler), for every pair of nodes. Keeping all plants in one object in the emulator's
+process makes those evaluations exact and free, vectorises the integration over the swarm, and
+keeps ground truth physically out of the agents' processes: an agent's controller only ever sees
+its own modem messages and its own heading and depth from the vehicle link.
+
+The world integrates lazily: ``advance_to(t)`` runs the plant (Eqs. 12-15) from its last time to
+``t`` in sub-steps of at most ``dt``; positions between steps are exactly the explicit-Euler path.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from agent.plant import Plant, PlantParams
+from common.keys import FLOATER
+
+
+class World:
+    def __init__(
+        self,
+        params: PlantParams,
+        agents: list[str],
+        x: np.ndarray,
+        y: np.ndarray,
+        psi: np.ndarray,
+        *,
+        floater_xy: tuple[float, float] = (0.0, 0.0),
+        floater_velocity: tuple[float, float] = (0.0, 0.0),
+        t0: float = 0.0,
+    ) -> None:
+        self.agents = list(agents)
+        self.index = {n: i for i, n in enumerate(self.agents)}
+        self.plant = Plant(params, x, y, psi)
+        self.t = t0
+        self._t0 = t0
+        self._floater0 = floater_xy
+        self.floater_velocity = floater_velocity
+        self.last_cmd_t = np.full(len(self.agents), -math.inf)
+
+    @property
+    def nodes(self) -> list[str]:
+        return [FLOATER, *self.agents]
+
+    def advance_to(self, t: float) -> None:
+        dt = t - self.t
+        if dt > 0:
+            self.plant.advance(dt)
+            self.t = t
+
+    def floater_position(self) -> tuple[float, float]:
+        dt = self.t - self._t0
+        return (
+            self._floater0[0] + self.floater_velocity[0] * dt,
+            self._floater0[1] + self.floater_velocity[1] * dt,
+        )
+
+    def position(self, node: str) -> tuple[float, float]:
+        if node == FLOATER:
+            return self.floater_position()
+        i = self.index[node]
+        return float(self.plant.x[i]), float(self.plant.y[i])
+
+    def velocity(self, node: str) -> tuple[float, float]:
+        if node == FLOATER:
+            return self.floater_velocity
+        vx, vy = self.plant.ground_velocity()
+        i = self.index[node]
+        return float(vx[i]), float(vy[i])
+
+    def heading(self, node: str) -> float:
+        return float(self.plant.psi[self.index[node]])
+
+    def set_command(self, node: str, surge_n: float, heading_rad: float) -> None:
+        i = self.index[node]
+        self.plant.set_command(i, surge_n, heading_rad)
+        self.last_cmd_t[i] = self.t
+
+    def cut_stale_thrust(self, timeout_s: float) -> list[str]:
+        """The low-level controller stops the thrusters when commands stop (ESP32 failsafe)."""
+        cut = []
+        for i, n in enumerate(self.agents):
+            if self.t - self.last_cmd_t[i] > timeout_s and self.plant.surge_n[i] != 0.0:
+                self.plant.set_command(i, 0.0, float(self.plant.heading_cmd[i]))
+                cut.append(n)
+        return cut
+
+    def truth(self, node: str) -> tuple[float, float, float, float, float]:
+        """(x, y, psi, u, v) of a node now."""
+        if node == FLOATER:
+            fx, fy = self.floater_position()
+            vx, vy = self.floater_velocity
+            return fx, fy, math.atan2(vy, vx) % (2 * math.pi), math.hypot(vx, vy), 0.0
+        i = self.index[node]
+        p = self.plant
+        return float(p.x[i]), float(p.y[i]), float(p.psi[i]), float(p.u[i]), float(p.v[i])

@@ -1,0 +1,556 @@
+"""The four boundary behaviours of the paper, as pure event-driven state machines.
+
+* :class:`RvbFencing` - Alg. 1 (range-only fencing, circle around the Floater).
+* :class:`RvbMilling` - Alg. 2, Eqs. 1-4 (range-only milling on a circle).
+* :class:`HebFencing` - Alg. 3 (bearing estimate, Eqs. 5-9, any star-shaped boundary).
+* :class:`HebMilling` - Alg. 4, Eq. 11 (bearing estimate, any path with R_d and psi_d).
+
+No I/O and no clock: the agent service calls ``on_range`` for every new range it gets (from the
+Floater's broadcast), ``on_tick`` periodically (1 s), and sends a returned heading command to the
+vehicle. Time is explicit in every call.
+
+Conventions: x north, y east, radians, compass headings (clockwise from north) in [0, 2pi);
+``theta`` is the agent's bearing as seen from the Floater, so the range rate (positive moving
+away) is ``u cos(theta - psi)`` (Eq. 5). ``D = +1`` mills clockwise (increasing theta), ``-1``
+counter-clockwise. Gains are given in degrees (as in the paper) and converted once.
+
+Common rules for all controllers:
+
+* An update whose ``t`` is not later than the last one processed (a repeated broadcast of the
+  same measurement) or whose range is not finite is ignored: the output repeats the last
+  ``outside``/``theta`` with ``heading_cmd_rad=None``. Each range is used once.
+* ``ControlOutput.heading_cmd_rad = None`` means "keep the current command".
+* The controller remembers the last command it issued; that is the ``current_cmd`` handed to the
+  in-boundary behaviour and the base of the Eq. 4 increment.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from agent.estimator import BearingEstimator, Estimate
+
+__all__ = [
+    "BEHAVIOURS",
+    "ControlOutput",
+    "Controller",
+    "HebFencing",
+    "HebMilling",
+    "InsideBehaviour",
+    "KeepHeading",
+    "PathShape",
+    "RandomTurns",
+    "RangeUpdate",
+    "RvbFencing",
+    "RvbMilling",
+    "make_controller",
+]
+
+_TAU = 2.0 * math.pi
+
+
+def _wrap_2pi(a: float) -> float:
+    r = a % _TAU
+    return 0.0 if r >= _TAU else r
+
+
+def _same_angle(a: float | None, b: float | None) -> bool:
+    if a is None or b is None:
+        return a is b
+    return abs((a - b + math.pi) % _TAU - math.pi) < 1e-12
+
+
+# ----------------------------------------------------------------------------- interfaces
+
+
+@runtime_checkable
+class PathShape(Protocol):
+    """Boundary or path in polar form around the Floater (Table 1)."""
+
+    def r_d(self, theta: float) -> float: ...
+
+    def psi_d(self, theta: float, direction: int = 1) -> float: ...
+
+
+@dataclass(frozen=True)
+class RangeUpdate:
+    """One new range for this agent, as the controller sees it.
+
+    ``t``: when the range was *measured* (not when the broadcast arrived). ``range_rate_mps``:
+    u_r (positive moving away), None if unknown (first range, or across a gap). ``heading_rad``:
+    the mean heading the agent had while that range change happened (from its own heading
+    history), None if unknown. ``current_heading_rad``: the IMU heading now (psi_IMU).
+    """
+
+    t: float
+    range_m: float
+    range_rate_mps: float | None
+    heading_rad: float | None
+    current_heading_rad: float
+
+
+@dataclass(frozen=True)
+class ControlOutput:
+    """``heading_cmd_rad``: new absolute heading command, None = keep the current command.
+    ``outside``: beyond the boundary / path (None = not known yet). ``theta_rad``: HEB bearing
+    estimate (None for RVB or before the first estimate)."""
+
+    heading_cmd_rad: float | None
+    outside: bool | None
+    theta_rad: float | None
+
+
+class InsideBehaviour(Protocol):
+    """What to do inside the fence (Alg. 1/3 "execute any desired in-boundary commands")."""
+
+    def command(
+        self, t: float, current_cmd: float | None, current_heading: float
+    ) -> float | None: ...
+
+
+class Controller(Protocol):
+    name: str
+
+    def on_range(self, ev: RangeUpdate) -> ControlOutput: ...
+
+    def on_tick(self, t: float, current_heading: float) -> float | None: ...
+
+    def reset(self) -> None: ...
+
+
+# ----------------------------------------------------------------------------- in-boundary
+
+
+class KeepHeading:
+    """Keep the last heading command (the paper's pool tests): returns ``current_cmd``."""
+
+    def command(self, t: float, current_cmd: float | None, current_heading: float) -> float | None:
+        return current_cmd
+
+    def reset(self) -> None:
+        pass
+
+
+class RandomTurns:
+    """Every ``period_s`` pick a new heading uniformly in [0, 2pi) (seeded, reproducible).
+
+    For simulations, where the paper does not say what the agents did inside the fence. The
+    first call picks a heading; later calls keep ``current_cmd`` until ``period_s`` has passed.
+    Randomness: the given ``rng`` (numpy Generator, shared with the caller) or, without one, a
+    ``numpy.random.default_rng(seed)`` that ``reset()`` re-creates (same sequence again).
+    """
+
+    def __init__(
+        self,
+        period_s: float = 30.0,
+        seed: int | None = 0,
+        rng: np.random.Generator | None = None,
+    ) -> None:
+        _check_positive("period_s", period_s)
+        self.period_s = float(period_s)
+        self.seed = seed
+        self._own_rng = rng is None
+        self._rng = rng if rng is not None else np.random.default_rng(seed)
+        self._next_t: float | None = None
+
+    def reset(self) -> None:
+        if self._own_rng:
+            self._rng = np.random.default_rng(self.seed)
+        self._next_t = None
+
+    def command(self, t: float, current_cmd: float | None, current_heading: float) -> float | None:
+        if self._next_t is None or t >= self._next_t:
+            self._next_t = t + self.period_s
+            return float(self._rng.uniform(0.0, _TAU))
+        return current_cmd
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def _check_positive(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ValueError(f"{name} = {value!r} invalid: must be a finite number > 0")
+    if value <= 0:
+        raise ValueError(f"{name} = {value!r} invalid: must be > 0")
+    return float(value)
+
+
+def _check_nonneg(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ValueError(f"{name} = {value!r} invalid: must be a finite number >= 0")
+    if value < 0:
+        raise ValueError(f"{name} = {value!r} invalid: must be >= 0")
+    return float(value)
+
+
+def _check_direction(name: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | float) or value not in (1, -1):
+        raise ValueError(
+            f"{name} = {value!r} invalid: must be 1 (clockwise) or -1 (counter-clockwise)"
+        )
+    return int(value)
+
+
+def _check_window(name: str, value: Any) -> int:
+    ok = isinstance(value, int) or (isinstance(value, float) and value.is_integer())
+    if isinstance(value, bool) or not ok or value < 1:
+        raise ValueError(f"{name} = {value!r} invalid: must be an integer >= 1 (paper: 5)")
+    return int(value)
+
+
+def _check_shape(name: str, value: Any) -> PathShape:
+    if not (callable(getattr(value, "r_d", None)) and callable(getattr(value, "psi_d", None))):
+        raise ValueError(
+            f"{name} = {value!r} invalid: must be a shape with r_d(theta) and "
+            "psi_d(theta, direction) methods"
+        )
+    return value
+
+
+def _check_inside(name: str, value: Any) -> InsideBehaviour:
+    if value is None:
+        return KeepHeading()
+    if not callable(getattr(value, "command", None)):
+        raise ValueError(
+            f"{name} = {value!r} invalid: must have command(t, current_cmd, current_heading) "
+            "(e.g. KeepHeading() or RandomTurns())"
+        )
+    return value
+
+
+def _clip(value: float, limit: float) -> float:
+    return max(-limit, min(limit, value))
+
+
+# ----------------------------------------------------------------------------- base
+
+
+class _Base:
+    name: str = ""
+
+    def __init__(self) -> None:
+        self._last_t: float | None = None
+        self._cmd: float | None = None
+        self._outside: bool | None = None
+        self._theta: float | None = None
+
+    @property
+    def current_cmd(self) -> float | None:
+        """The last heading command this controller issued (None before the first)."""
+        return self._cmd
+
+    def reset(self) -> None:
+        _Base.__init__(self)
+
+    def _accept(self, ev: RangeUpdate) -> bool:
+        if not (math.isfinite(ev.t) and math.isfinite(ev.range_m)):
+            return False
+        if self._last_t is not None and ev.t <= self._last_t:
+            return False  # the same measurement again (or an older one)
+        self._last_t = ev.t
+        return True
+
+    def _ignored(self) -> ControlOutput:
+        return ControlOutput(None, self._outside, self._theta)
+
+    def _emit(self, cmd: float | None, outside: bool | None, theta: float | None) -> ControlOutput:
+        if cmd is not None:
+            cmd = _wrap_2pi(cmd)
+            self._cmd = cmd
+        self._outside = outside
+        self._theta = theta
+        return ControlOutput(cmd, outside, theta)
+
+
+class _FencingBase(_Base):
+    """Shared in-boundary handling of the fencing behaviours."""
+
+    def __init__(self, inside: InsideBehaviour) -> None:
+        super().__init__()
+        self.inside = inside
+
+    def reset(self) -> None:
+        super().reset()
+        reset = getattr(self.inside, "reset", None)
+        if callable(reset):
+            reset()
+
+    def _inside_cmd(self, t: float, current_heading: float) -> float | None:
+        return self.inside.command(t, self._cmd, current_heading)
+
+    def on_tick(self, t: float, current_heading: float) -> float | None:
+        """Inside the fence, give a timed in-boundary behaviour its chance; else nothing."""
+        if self._outside is not False:
+            return None
+        cmd = self._inside_cmd(t, current_heading)
+        if cmd is None or _same_angle(cmd, self._cmd):
+            return None
+        self._cmd = _wrap_2pi(cmd)
+        return self._cmd
+
+
+# ----------------------------------------------------------------------------- RVB
+
+
+class RvbFencing(_FencingBase):
+    """Alg. 1, RVB Fencing on a circle of ``shape_radius_m`` around the Floater.
+
+    On each new range ``r(t_i)`` with ``r(t_i) > R``: if the last three ranges are known and
+    ``dr_i > dr_{i-1}`` (``dr_i = r(t_i) - r(t_{i-1})``) flip ``D``; then command
+    ``current heading + dpsi * D``. Before three ranges exist the flip test is skipped (the
+    rotation is still applied). Inside: the in-boundary behaviour. The increments are raw range
+    differences, as in the paper (updates are assumed roughly regular).
+    """
+
+    name: str = "rvb-fencing"
+
+    def __init__(
+        self,
+        shape_radius_m: float,
+        dpsi_deg: float = 20.0,
+        inside: InsideBehaviour | None = None,
+        initial_direction: int = 1,
+    ) -> None:
+        super().__init__(_check_inside("inside", inside))
+        self.shape_radius_m = _check_positive("shape_radius_m", shape_radius_m)
+        self.dpsi_deg = _check_positive("dpsi_deg", dpsi_deg)
+        self.initial_direction = _check_direction("initial_direction", initial_direction)
+        self._dpsi = math.radians(self.dpsi_deg)
+        self._ranges: deque[float] = deque(maxlen=3)
+        self.direction = self.initial_direction
+
+    def reset(self) -> None:
+        super().reset()
+        self._ranges.clear()
+        self.direction = self.initial_direction
+
+    def on_range(self, ev: RangeUpdate) -> ControlOutput:
+        if not self._accept(ev):
+            return self._ignored()
+        self._ranges.append(ev.range_m)
+        r = ev.range_m
+        if r > self.shape_radius_m:
+            if len(self._ranges) == 3:
+                r_im2, r_im1, r_i = self._ranges
+                dr_prev = r_im1 - r_im2  # dr_{i-1}
+                dr = r_i - r_im1  # dr_i
+                if dr > dr_prev:
+                    self.direction = -self.direction  # rotating away from the boundary
+            return self._emit(ev.current_heading_rad + self._dpsi * self.direction, True, None)
+        return self._emit(self._inside_cmd(ev.t, ev.current_heading_rad), False, None)
+
+
+class RvbMilling(_Base):
+    """Alg. 2, RVB Milling on a circle of ``radius_m`` (R0), direction ``D``.
+
+    Range update: with ``dr_i = r(t_i) - r(t_{i-1})``, only in conditions (b) ``r < R0, dr < 0``
+    and (d) ``r > R0, dr > 0``: ``psi_cmd = psi_IMU + D k (r - R0)`` (Eqs. 1, 3). In (a) and (c)
+    the command is kept. The correction is clipped to ``+-max_correction_deg``: unclipped, the
+    paper's 20 deg/m at 30 m off the path would ask for 600 deg, i.e. wrap past a full turn.
+
+    Tick (Eqs. 2, 4), only if ``k_rate_deg_s > 0`` and the last range ``r > R0``:
+    ``psi_cmd += D k_rate R0 / r * dt``, with ``dt`` the time since the previous tick (the first
+    tick only starts the timer). The base is the last command, or the IMU heading if none yet.
+    """
+
+    name: str = "rvb-milling"
+
+    def __init__(
+        self,
+        radius_m: float,
+        direction: int = 1,
+        k_deg_per_m: float = 20.0,
+        k_rate_deg_s: float = 0.0,
+        max_correction_deg: float = 90.0,
+    ) -> None:
+        super().__init__()
+        self.radius_m = _check_positive("radius_m", radius_m)
+        self.direction = _check_direction("direction", direction)
+        self.k_deg_per_m = _check_nonneg("k_deg_per_m", k_deg_per_m)
+        self.k_rate_deg_s = _check_nonneg("k_rate_deg_s", k_rate_deg_s)
+        self.max_correction_deg = _check_positive("max_correction_deg", max_correction_deg)
+        self._k = math.radians(self.k_deg_per_m)
+        self._k_rate = math.radians(self.k_rate_deg_s)
+        self._max_corr = math.radians(self.max_correction_deg)
+        self._last_r: float | None = None
+        self._last_tick: float | None = None
+
+    def reset(self) -> None:
+        super().reset()
+        self._last_r = None
+        self._last_tick = None
+
+    def on_range(self, ev: RangeUpdate) -> ControlOutput:
+        if not self._accept(ev):
+            return self._ignored()
+        r, r_prev = ev.range_m, self._last_r
+        self._last_r = r
+        outside = r > self.radius_m
+        if r_prev is None:
+            return self._emit(None, outside, None)
+        dr = r - r_prev
+        closing_inside = r < self.radius_m and dr < 0.0  # condition (b)
+        leaving_outside = r > self.radius_m and dr > 0.0  # condition (d)
+        if closing_inside or leaving_outside:
+            corr = _clip(self.direction * self._k * (r - self.radius_m), self._max_corr)  # Eq. 1
+            return self._emit(ev.current_heading_rad + corr, outside, None)  # Eq. 3
+        return self._emit(None, outside, None)  # (a), (c): keep heading
+
+    def on_tick(self, t: float, current_heading: float) -> float | None:
+        last, self._last_tick = self._last_tick, t
+        if self._k_rate <= 0.0 or last is None or self._last_r is None:
+            return None
+        dt = t - last
+        r = self._last_r
+        if dt <= 0.0 or not r > self.radius_m:
+            return None
+        psi_dot = self.direction * self._k_rate * self.radius_m / r  # Eq. 2
+        base = self._cmd if self._cmd is not None else current_heading
+        self._cmd = _wrap_2pi(base + psi_dot * dt)  # Eq. 4
+        return self._cmd
+
+
+# ----------------------------------------------------------------------------- HEB
+
+
+class _HebBase:
+    """Shared HEB front end: Alg. 3/4's add / drop oldest / estimate."""
+
+    estimator: BearingEstimator
+
+    def _update_estimate(self, ev: RangeUpdate) -> Estimate | None:
+        if ev.range_rate_mps is not None and ev.heading_rad is not None:
+            self.estimator.add(ev.range_rate_mps, ev.heading_rad)
+        return self.estimator.estimate()
+
+
+class HebFencing(_HebBase, _FencingBase):
+    """Alg. 3, HEB Fencing on any boundary ``R_d(theta)``.
+
+    On each new range: add ``(u_r, psi)`` when both are known, estimate ``theta`` (Eqs. 7-9); if
+    ``r > R_d(theta)`` command ``theta + pi`` (straight at the Floater), else the in-boundary
+    behaviour. Before the first estimate (no samples yet) nothing is commanded and ``outside``
+    is None. A rank-deficient estimate (see :mod:`agent.estimator`) is used as it is.
+    """
+
+    name: str = "heb-fencing"
+
+    def __init__(
+        self, shape: PathShape, window: int = 5, inside: InsideBehaviour | None = None
+    ) -> None:
+        _FencingBase.__init__(self, _check_inside("inside", inside))
+        self.shape = _check_shape("shape", shape)
+        self.window = _check_window("window", window)
+        self.estimator = BearingEstimator(self.window)
+
+    def reset(self) -> None:
+        _FencingBase.reset(self)
+        self.estimator.clear()
+
+    def on_range(self, ev: RangeUpdate) -> ControlOutput:
+        if not self._accept(ev):
+            return self._ignored()
+        est = self._update_estimate(ev)
+        if est is None:
+            return self._emit(None, None, None)
+        theta = est.theta
+        if ev.range_m > self.shape.r_d(theta):
+            return self._emit(theta + math.pi, True, theta)
+        return self._emit(self._inside_cmd(ev.t, ev.current_heading_rad), False, theta)
+
+
+class HebMilling(_HebBase, _Base):
+    """Alg. 4, HEB Milling on any path ``(R_d(theta), psi_d(theta, D))``.
+
+    ``psi_cmd = psi_d(theta, D) + D k (r - R_d(theta))`` (Eq. 11). Sign check: for a circle and
+    ``D = +1``, ``psi_d = theta + 90 deg`` (Eq. 10) and outside (``r > R``) the correction is
+    positive, turning the heading towards ``theta + 180 deg`` (inwards); for ``D = -1``,
+    ``psi_d = theta - 90 deg`` and the correction is negative, towards ``theta - 180 deg``, also
+    inwards. So Eq. 11 is used as printed, with ``psi_d`` taking the direction. The correction
+    is clipped to ``+-max_correction_deg`` (90 deg: at most straight in or straight out).
+    Before the first estimate nothing is commanded.
+    """
+
+    name: str = "heb-milling"
+
+    def __init__(
+        self,
+        shape: PathShape,
+        direction: int = 1,
+        k_deg_per_m: float = 20.0,
+        window: int = 5,
+        max_correction_deg: float = 90.0,
+    ) -> None:
+        _Base.__init__(self)
+        self.shape = _check_shape("shape", shape)
+        self.direction = _check_direction("direction", direction)
+        self.k_deg_per_m = _check_nonneg("k_deg_per_m", k_deg_per_m)
+        self.window = _check_window("window", window)
+        self.max_correction_deg = _check_positive("max_correction_deg", max_correction_deg)
+        self._k = math.radians(self.k_deg_per_m)
+        self._max_corr = math.radians(self.max_correction_deg)
+        self.estimator = BearingEstimator(self.window)
+
+    def reset(self) -> None:
+        _Base.reset(self)
+        self.estimator.clear()
+
+    def on_range(self, ev: RangeUpdate) -> ControlOutput:
+        if not self._accept(ev):
+            return self._ignored()
+        est = self._update_estimate(ev)
+        if est is None:
+            return self._emit(None, None, None)
+        theta = est.theta
+        r_d = self.shape.r_d(theta)
+        corr = _clip(self.direction * self._k * (ev.range_m - r_d), self._max_corr)
+        cmd = self.shape.psi_d(theta, self.direction) + corr  # Eq. 11
+        return self._emit(cmd, ev.range_m > r_d, theta)
+
+    def on_tick(self, t: float, current_heading: float) -> float | None:
+        return None
+
+
+# ----------------------------------------------------------------------------- factory
+
+BEHAVIOURS: dict[str, type[Any]] = {
+    HebFencing.name: HebFencing,
+    HebMilling.name: HebMilling,
+    RvbFencing.name: RvbFencing,
+    RvbMilling.name: RvbMilling,
+}
+
+
+def make_controller(behaviour: str, **params: Any) -> Controller:
+    """Build a controller by name: ``heb-fencing``, ``heb-milling``, ``rvb-fencing``,
+    ``rvb-milling`` (case and ``_``/``-`` insensitive). An unknown name, an unknown or missing
+    parameter, or a bad value is a ValueError naming the parameter, the value and what is
+    allowed."""
+    key = str(behaviour).strip().lower().replace("_", "-")
+    cls = BEHAVIOURS.get(key)
+    if cls is None:
+        raise ValueError(
+            f"behaviour = {behaviour!r} unknown: must be one of {', '.join(sorted(BEHAVIOURS))}"
+        )
+    sig = inspect.signature(cls.__init__)
+    allowed = [p for p in sig.parameters if p != "self"]
+    for pname, value in params.items():
+        if pname not in allowed:
+            raise ValueError(
+                f"parameter {pname} = {value!r} unknown for {key}: allowed are {', '.join(allowed)}"
+            )
+    required = [p for p in allowed if sig.parameters[p].default is inspect.Parameter.empty]
+    for pname in required:
+        if pname not in params:
+            raise ValueError(
+                f"parameter {pname} missing for {key}: required are {', '.join(required)}"
+            )
+    controller: Controller = cls(**params)
+    return controller

@@ -1,0 +1,186 @@
+"""Simulated vehicle plant: the paper's planar AUV model (Eqs. 12-15, Table 2), vectorised.
+
+State per vehicle ``j``: position ``x`` (north, m), ``y`` (east, m), heading ``psi`` (compass,
+rad, clockwise from north, kept in [0, 2pi)), surge ``u`` and sway ``v`` (m/s, body axes).
+Commands: surge force ``f_x`` (N) and an absolute heading command (rad).
+
+One step of length ``dt`` (explicit Euler, in the paper's order):
+
+1. Eq. 12: the heading slews towards the command at the constant rate ``heading_rate_rad_s``
+   along the shorter way round and lands exactly on it once within ``rate * dt``.
+2. Eq. 13: forces from the *previous* velocities,
+   ``F_u = f_x - X_uu u|u| - X_u u``, ``F_v = - Y_vv v|v| - Y_v v``.
+3. Eq. 14: ``u += F_u / m dt``, ``v += F_v / m dt``.
+4. Eq. 15 (as printed, with the updated velocities and heading, which makes sway positive to
+   port): ``x += (u cos psi + v sin psi) dt``, ``y += (u sin psi - v cos psi) dt``, plus the
+   uniform current ``(current_x_mps, current_y_mps)`` (a ground-frame drift, it does not enter
+   the hydrodynamic drag).
+
+This is simulation ground truth: it goes to the acoustic channel emulator only, never to an
+agent's controller.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = ["Plant", "PlantParams", "terminal_surge_speed"]
+
+_TAU = 2.0 * math.pi
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """Plant parameters. Hydrodynamic coefficients from Table 2.
+
+    ``mass_kg`` (dry plus added mass, Eq. 14) is not given in the paper: we chose 8 kg, i.e. a
+    4 kg dry vehicle plus roughly as much added mass in surge. It only sets the acceleration time
+    constant (about 2.8 s at the 0.34 m/s cruise of f_x = 0.5 N), not the terminal speed.
+    ``heading_rate_rad_s`` (Eq. 12's constant slew rate) is not given either: 30 deg/s chosen.
+    """
+
+    mass_kg: float = 8.0
+    x_u: float = 0.1
+    x_uu: float = 4.04
+    y_v: float = 0.1
+    y_vv: float = 20.0
+    heading_rate_rad_s: float = math.radians(30.0)
+    current_x_mps: float = 0.0
+    current_y_mps: float = 0.0
+    dt_s: float = 0.05
+
+    def __post_init__(self) -> None:
+        for name in ("mass_kg", "heading_rate_rad_s", "dt_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"PlantParams.{name} = {value!r} invalid: must be finite and > 0")
+        for name in ("x_u", "x_uu", "y_v", "y_vv"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"PlantParams.{name} = {value!r} invalid: must be finite and >= 0")
+        for name in ("current_x_mps", "current_y_mps"):
+            value = getattr(self, name)
+            if not math.isfinite(value):
+                raise ValueError(f"PlantParams.{name} = {value!r} invalid: must be finite")
+
+
+def terminal_surge_speed(params: PlantParams, surge_n: float) -> float:
+    """Steady surge speed for a constant force: solves ``X_uu u|u| + X_u u = f_x`` (Eq. 13 = 0)."""
+    f = abs(surge_n)
+    if params.x_uu == 0.0:
+        u = f / params.x_u if params.x_u > 0.0 else math.inf
+    else:
+        u = (-params.x_u + math.sqrt(params.x_u**2 + 4.0 * params.x_uu * f)) / (2.0 * params.x_uu)
+    return math.copysign(u, surge_n)
+
+
+def _wrap_2pi(a: FloatArray) -> FloatArray:
+    out = np.mod(a, _TAU)
+    return np.where(out >= _TAU, 0.0, out)  # np.mod(-tiny, 2pi) rounds up to 2pi
+
+
+def _wrap_pi(a: FloatArray) -> FloatArray:
+    return np.mod(a + math.pi, _TAU) - math.pi
+
+
+def _array(name: str, value: ArrayLike, n: int | None) -> FloatArray:
+    arr = np.array(value, dtype=np.float64, ndmin=1)
+    if arr.ndim != 1:
+        raise ValueError(f"{name} must be one-dimensional, got shape {arr.shape}")
+    if n is not None and arr.shape[0] != n:
+        raise ValueError(f"{name} has length {arr.shape[0]}, expected {n} (same as x)")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite")
+    return arr
+
+
+class Plant:
+    """N vehicles integrated together. Arrays are public and may be read (and, with care, set)."""
+
+    def __init__(
+        self,
+        params: PlantParams,
+        x: ArrayLike,
+        y: ArrayLike,
+        psi: ArrayLike,
+        u: ArrayLike | None = None,
+        v: ArrayLike | None = None,
+    ) -> None:
+        self.params = params
+        self.x = _array("x", x, None)
+        n = self.x.shape[0]
+        self.y = _array("y", y, n)
+        self.psi = _wrap_2pi(_array("psi", psi, n))
+        self.u = np.zeros(n) if u is None else _array("u", u, n)
+        self.v = np.zeros(n) if v is None else _array("v", v, n)
+        self.surge_n = np.zeros(n)  # f_x, Eq. 13
+        self.heading_cmd = self.psi.copy()  # hold the initial heading until commanded
+        self.t = 0.0  # time integrated so far (s)
+
+    @property
+    def n(self) -> int:
+        return int(self.x.shape[0])
+
+    def set_command(self, i: int, surge_n: float, heading_cmd_rad: float) -> None:
+        """Command vehicle ``i``: surge force (N) and absolute compass heading (rad)."""
+        if not (math.isfinite(surge_n) and math.isfinite(heading_cmd_rad)):
+            raise ValueError(
+                f"command for vehicle {i} must be finite: surge_n={surge_n!r}, "
+                f"heading_cmd_rad={heading_cmd_rad!r}"
+            )
+        self.surge_n[i] = surge_n
+        self.heading_cmd[i] = heading_cmd_rad % _TAU
+
+    def step(self, dt: float) -> None:
+        """One explicit Euler step of Eqs. 12-15 (see the module docstring for the order)."""
+        if not (math.isfinite(dt) and dt >= 0.0):
+            raise ValueError(f"dt = {dt!r} invalid: must be finite and >= 0")
+        if dt == 0.0:
+            return
+        p = self.params
+        # Eq. 12: constant-rate slew the shorter way, landing exactly on the command.
+        max_turn = p.heading_rate_rad_s * dt
+        err = _wrap_pi(self.heading_cmd - self.psi)
+        arrived = np.abs(err) <= max_turn
+        slewed = self.psi + np.clip(err, -max_turn, max_turn)
+        self.psi = _wrap_2pi(np.where(arrived, self.heading_cmd, slewed))
+        # Eq. 13: forces from the previous velocities.
+        f_u = self.surge_n - p.x_uu * self.u * np.abs(self.u) - p.x_u * self.u
+        f_v = -p.y_vv * self.v * np.abs(self.v) - p.y_v * self.v
+        # Eq. 14
+        self.u = self.u + f_u / p.mass_kg * dt
+        self.v = self.v + f_v / p.mass_kg * dt
+        # Eq. 15 (+ uniform current)
+        vx, vy = self.ground_velocity()
+        self.x = self.x + vx * dt
+        self.y = self.y + vy * dt
+        self.t += dt
+
+    def advance(self, dt_total: float) -> None:
+        """Integrate ``dt_total`` seconds in sub-steps of at most ``params.dt_s``.
+
+        All sub-steps are ``dt_s`` except the last, which takes the remainder, so any time can be
+        reached exactly (``advance(1.0)`` with ``dt_s = 0.05`` is 20 steps of 0.05 s).
+        """
+        if not (math.isfinite(dt_total) and dt_total >= 0.0):
+            raise ValueError(f"dt_total = {dt_total!r} invalid: must be finite and >= 0")
+        if dt_total == 0.0:
+            return
+        h = self.params.dt_s
+        n_steps = max(1, math.ceil(dt_total / h - 1e-9))
+        for _ in range(n_steps - 1):
+            self.step(h)
+        self.step(dt_total - (n_steps - 1) * h)
+
+    def ground_velocity(self) -> tuple[FloatArray, FloatArray]:
+        """(vx north, vy east) in m/s over ground: Eq. 15's body-to-world map plus the current."""
+        c, s = np.cos(self.psi), np.sin(self.psi)
+        vx = self.u * c + self.v * s + self.params.current_x_mps
+        vy = self.u * s - self.v * c + self.params.current_y_mps
+        return vx, vy

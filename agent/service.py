@@ -1,0 +1,284 @@
+"""An agent's controller service: the paper's behaviours over the agent's own modem and vehicle link.
+
+The controller sees only what a real agent sees: its own modem events (``modem/agent<N>/rx/*``)
+and its own heading and depth (``vehicle/agent<N>/state``). It never subscribes to simulation
+truth. From each broadcast it takes its own entry (range, range rate, age) and time-stamps the
+range with when it was *measured*: the broadcast's reception time minus its airtime, minus the
+propagation time r/c, minus the entry's age. The range rate is paired with the heading the agent
+actually had between its previous and this measurement (its own heading history), which is what
+Eq. 5 assumes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from agent.controllers import (
+    Controller,
+    HebFencing,
+    HebMilling,
+    InsideBehaviour,
+    KeepHeading,
+    RandomTurns,
+    RangeUpdate,
+    RvbFencing,
+    RvbMilling,
+)
+from agent.heading_history import HeadingHistory
+from common import acoustic
+from common import messages as m
+from common.bus import Bus, BusClosed
+from common.clock import Clock
+from common.keys import Keys, agent_node
+from common.service import ErrorLog, Stopper, next_sample
+from common.shapes import Circle, Shape, ShapeError, parse_shape
+
+log = logging.getLogger("hsurf.agent")
+
+STATES = ("idle", "running", "stopped", "aborted")
+
+
+@dataclass(frozen=True)
+class BehaviourParams:
+    behaviour: str = "heb-fencing"
+    shape: str = "circle:30"
+    direction: int = 1
+    k_deg_per_m: float = 20.0
+    k_rate_deg_s: float = 0.0
+    dpsi_deg: float = 20.0
+    window: int = 5
+    max_correction_deg: float = 90.0
+    inside: str = "random-turns"
+    inside_period_s: float = 20.0
+
+
+@dataclass(frozen=True)
+class ModemTiming:
+    """What the agent knows of its modem, to date a broadcast's content."""
+
+    data_airtime_s: float = 1.0
+    data_airtime_per_byte_s: float = 0.0
+    sound_speed_mps: float = 1500.0
+
+    def airtime(self, nbytes: int) -> float:
+        return self.data_airtime_s + self.data_airtime_per_byte_s * nbytes
+
+
+def build_controller(p: BehaviourParams, rng: np.random.Generator) -> Controller:
+    shape: Shape = parse_shape(p.shape)
+    inside: InsideBehaviour
+    if p.inside == "keep-heading":
+        inside = KeepHeading()
+    else:
+        inside = RandomTurns(period_s=p.inside_period_s, rng=rng)
+    if p.behaviour == "heb-fencing":
+        return HebFencing(shape, window=p.window, inside=inside)
+    if p.behaviour == "heb-milling":
+        return HebMilling(shape, direction=p.direction, k_deg_per_m=p.k_deg_per_m,
+                          window=p.window, max_correction_deg=p.max_correction_deg)
+    if not isinstance(shape, Circle):
+        raise ShapeError(f"{p.behaviour} needs a circle (RVB is range-only), got {p.shape!r}")
+    if p.behaviour == "rvb-fencing":
+        return RvbFencing(shape.radius, dpsi_deg=p.dpsi_deg, inside=inside)
+    if p.behaviour == "rvb-milling":
+        return RvbMilling(shape.radius, direction=p.direction, k_deg_per_m=p.k_deg_per_m,
+                          k_rate_deg_s=p.k_rate_deg_s, max_correction_deg=p.max_correction_deg)
+    raise ValueError(f"behaviour {p.behaviour!r} unknown: allowed {acoustic.BEHAVIOURS}")
+
+
+class AgentService:
+    def __init__(
+        self,
+        bus: Bus,
+        clock: Clock,
+        keys: Keys,
+        agent_id: int,
+        params: BehaviourParams,
+        *,
+        surge_n: float = 0.5,
+        depth_m: float = 1.0,
+        timing: ModemTiming | None = None,
+        tick_s: float = 1.0,
+        autostart: bool = True,
+        seed: int = 0,
+    ) -> None:
+        self.bus, self.clock, self.keys = bus, clock, keys
+        self.agent_id = agent_id
+        self.node = agent_node(agent_id)
+        self.params = params
+        self.surge_n = surge_n
+        self.depth_m = depth_m
+        self.timing = timing or ModemTiming()
+        self.tick_s = tick_s
+        self.rng = np.random.default_rng([seed, agent_id])
+        self.controller = build_controller(params, self.rng)
+        self.state = "running" if autostart else "idle"
+        self.history = HeadingHistory()
+        self.heading: float | None = None
+        self.heading_cmd: float | None = None
+        self.cmd_seq = 0
+        self.errors = ErrorLog(self.node)
+        self.stopper = Stopper()
+        self.updates = 0
+        self._last_seq: int | None = None
+        self._last_tm: float | None = None
+        self._last_out: bool | None = None
+        self._last_theta: float | None = None
+        self._k_bcast = keys.modem_rx(self.node, "broadcast")
+        self._k_state = keys.vehicle_state(self.node)
+        self._k_cmd = keys.vehicle_cmd(self.node)
+        self._k_reply = keys.modem_tx(self.node, "reply")
+        self._k_tel = keys.agent_telemetry(self.node)
+
+    # -- outputs ------------------------------------------------------------------------------
+    def _thrust(self) -> float:
+        return self.surge_n if self.state == "running" else 0.0
+
+    def _send_vehicle(self) -> None:
+        heading = self.heading_cmd if self.heading_cmd is not None else (self.heading or 0.0)
+        depth = 0.0 if self.state == "aborted" else self.depth_m
+        cmd = m.VehicleCommand(t=self.clock.now(), surge_n=self._thrust(),
+                               heading_rad=heading % (2 * math.pi), depth_m=depth)
+        self.bus.put(self._k_cmd, cmd.encode())
+
+    def _send_status(self) -> None:
+        flags = (1 if self._last_theta is not None else 0) | (2 if self._last_out else 0)
+        st = acoustic.StatusReply(
+            behaviour=self.params.behaviour, state=self.state, cmd_seq=self.cmd_seq,
+            heading_rad=(self.heading or 0.0) % (2 * math.pi), depth_m=self.depth_m, flags=flags,
+        )
+        self.bus.put(self._k_reply, m.ReplyPayload(payload=acoustic.encode_status(st),
+                                                   t=self.clock.now()).encode())
+
+    # -- inputs -------------------------------------------------------------------------------
+    def _on_state(self, payload: bytes) -> None:
+        try:
+            st = m.decode(m.VehicleState, payload, self._k_state)
+        except m.MessageError as e:
+            self.errors.record("bad_vehicle_state", self._k_state, e)
+            return
+        self.heading = st.heading_rad
+        self.history.add(st.t, st.heading_rad)
+        if self.heading_cmd is None:
+            self.heading_cmd = st.heading_rad  # hold the heading we start with
+
+    def apply_command(self, cmd: acoustic.Command) -> None:
+        if cmd.seq == self.cmd_seq:
+            return  # repeated in later broadcasts
+        if cmd.op == "start":
+            self.state = "running"
+        elif cmd.op == "stop":
+            self.state = "stopped"
+        elif cmd.op == "abort":
+            self.state = "aborted"
+        elif cmd.op in ("set_behaviour", "set_shape"):
+            p = self.params
+            if cmd.op == "set_behaviour" and cmd.behaviour is not None:
+                p = dataclasses.replace(p, behaviour=cmd.behaviour, direction=cmd.direction,
+                                        k_deg_per_m=cmd.k_deg_per_m, k_rate_deg_s=cmd.k_rate_deg_s,
+                                        dpsi_deg=cmd.dpsi_deg)
+            elif cmd.op == "set_shape" and cmd.shape is not None:
+                spec = f"{cmd.shape}:{cmd.a_m:g}" if cmd.shape in ("circle", "square") else (
+                    f"{cmd.shape}:{cmd.a_m:g},{cmd.b_m:g}")
+                p = dataclasses.replace(p, shape=spec)
+            try:
+                self.controller = build_controller(p, self.rng)
+                self.params = p
+            except (ShapeError, ValueError) as e:
+                self.errors.record("refused_command", self._k_bcast, e)
+                return
+        self.cmd_seq = cmd.seq
+        self._send_vehicle()
+        self._send_status()
+
+    def _on_broadcast(self, payload: bytes) -> None:
+        try:
+            ev = m.decode(m.BroadcastEvent, payload, self._k_bcast)
+            pkt = acoustic.decode(ev.payload)
+        except (m.MessageError, acoustic.AcousticCodecError) as e:
+            self.errors.record("bad_broadcast", self._k_bcast, e)
+            return
+        if not isinstance(pkt, acoustic.Broadcast):
+            self.errors.record("unexpected_packet", self._k_bcast, type(pkt).__name__)
+            return
+        if pkt.command is not None and pkt.command.target in (0, self.agent_id):
+            self.apply_command(pkt.command)
+        mine = next((e for e in pkt.entries if e.agent_id == self.agent_id), None)
+        if mine is None:
+            return
+        tm = (ev.t - self.timing.airtime(len(ev.payload))
+              - mine.range_m / self.timing.sound_speed_mps - mine.age_s)
+        if self._last_tm is not None:
+            if mine.seq == self._last_seq and abs(tm - self._last_tm) < 1.0:
+                return  # the same measurement, broadcast again
+            if tm <= self._last_tm:
+                return
+        consecutive = (
+            self._last_seq is not None and self._last_tm is not None
+            and (mine.seq - self._last_seq) % 4 == 1
+        )
+        paired = None
+        if consecutive and mine.range_rate_mps is not None:
+            assert self._last_tm is not None
+            paired = self.history.mean_between(self._last_tm, tm)
+        self._last_seq, self._last_tm = mine.seq, tm
+        self.updates += 1
+        now = self.clock.now()
+        current = self.heading if self.heading is not None else 0.0
+        if self.state != "running":
+            return
+        out = self.controller.on_range(RangeUpdate(
+            t=tm, range_m=mine.range_m, range_rate_mps=mine.range_rate_mps,
+            heading_rad=paired, current_heading_rad=current,
+        ))
+        self._last_out = out.outside
+        self._last_theta = out.theta_rad
+        if out.heading_cmd_rad is not None:
+            self.heading_cmd = out.heading_cmd_rad % (2 * math.pi)
+            self._send_vehicle()
+        tel = m.AgentTelemetry(
+            t=now, behaviour=self.params.behaviour, state=self.state, range_m=mine.range_m,
+            range_rate_mps=mine.range_rate_mps, range_age_s=now - tm, theta_rad=out.theta_rad,
+            heading_cmd_rad=self.heading_cmd, heading_rad=self.heading, outside=out.outside,
+            cmd_seq=self.cmd_seq, errors=self.errors.total,
+        )
+        self.bus.put(self._k_tel, tel.encode())
+        self._send_status()
+
+    def _on_tick(self) -> None:
+        if self.state == "running" and self.heading is not None:
+            new = self.controller.on_tick(self.clock.now(), self.heading)
+            if new is not None:
+                self.heading_cmd = new % (2 * math.pi)
+        self._send_vehicle()  # also the heartbeat the low-level controller expects
+
+    async def run(self) -> None:
+        sub = self.stopper.track(self.bus.subscribe([self._k_bcast, self._k_state]))
+        self._send_status()
+        next_tick = self.clock.now()
+        try:
+            while True:
+                try:
+                    sample = await next_sample(sub, self.clock, next_tick)
+                except BusClosed:
+                    return
+                if sample is None:
+                    self._on_tick()
+                    next_tick += self.tick_s
+                elif sample.key == self._k_state:
+                    self._on_state(sample.payload)
+                else:
+                    self._on_broadcast(sample.payload)
+        finally:
+            # Thrust to zero first, whatever stopped us.
+            self.state = "stopped" if self.state == "running" else self.state
+            self._send_vehicle()
+            sub.close()
+
+    def stop(self) -> None:
+        self.stopper.stop()

@@ -1,0 +1,142 @@
+"""Three clocks, one code path.
+
+* :class:`WallClock`: real hardware; simulated time is Unix time.
+* :class:`ScaledClock`: distributed simulation faster than real time. Every process is handed the
+  same ``epoch`` (a Unix time) and ``scale``; simulated time is ``(time.time() - epoch) * scale``,
+  so all processes agree on it without talking.
+* :class:`VirtualClock`: everything in one process on a :class:`VirtualTimeLoop`, an asyncio event
+  loop whose time jumps straight to the next timer instead of sleeping. ``asyncio.sleep``,
+  ``wait_for`` and every timeout then run in simulated seconds, deterministically and as fast as
+  the CPU allows.
+
+Services only ever call ``clock.now()``, ``await clock.sleep(dt)``, ``await clock.sleep_until(t)``
+and ``clock.loop_seconds(dt)`` (the loop's seconds for ``dt`` simulated seconds, for timeouts).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import selectors
+import time
+from collections.abc import Coroutine
+from typing import Any, Protocol, TypeVar
+
+T = TypeVar("T")
+
+
+class Clock(Protocol):
+    def now(self) -> float: ...
+
+    async def sleep(self, dt: float) -> None: ...
+
+    async def sleep_until(self, t: float) -> None: ...
+
+    def loop_seconds(self, dt: float) -> float: ...
+
+
+class ScaledClock:
+    """Simulated time ``(wall - epoch) * scale``; ``scale`` 1 and ``epoch`` 0 is the wall clock."""
+
+    def __init__(self, *, epoch: float = 0.0, scale: float = 1.0) -> None:
+        if not scale > 0:
+            raise ValueError(f"time scale {scale!r} invalid: must be > 0")
+        self.epoch = float(epoch)
+        self.scale = float(scale)
+
+    def now(self) -> float:
+        return (time.time() - self.epoch) * self.scale
+
+    def loop_seconds(self, dt: float) -> float:
+        return max(0.0, dt) / self.scale
+
+    async def sleep(self, dt: float) -> None:
+        await asyncio.sleep(self.loop_seconds(dt))
+
+    async def sleep_until(self, t: float) -> None:
+        # Re-check after waking: the wall clock may have been stepped while we slept.
+        while True:
+            dt = t - self.now()
+            if dt <= 0:
+                return
+            await asyncio.sleep(dt / self.scale)
+
+
+class WallClock(ScaledClock):
+    def __init__(self) -> None:
+        super().__init__(epoch=0.0, scale=1.0)
+
+
+class _VirtualSelector(selectors.DefaultSelector):
+    """Never blocks: a wait of ``timeout`` seconds advances the loop's virtual time instead."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.loop: VirtualTimeLoop | None = None
+
+    def select(self, timeout: float | None = None) -> list[tuple[selectors.SelectorKey, int]]:
+        ready = super().select(0)
+        if ready or self.loop is None:
+            return ready
+        if timeout is None:
+            if self.loop.allow_real_wait:
+                return super().select(None)
+            raise RuntimeError(
+                "virtual time deadlock: no timer is scheduled and nothing is ready to run"
+            )
+        if timeout > 0:
+            self.loop.advance(timeout)
+        return ready
+
+
+class VirtualTimeLoop(asyncio.SelectorEventLoop):
+    """An event loop on virtual time, starting at ``start``."""
+
+    def __init__(self, start: float = 0.0) -> None:
+        sel = _VirtualSelector()
+        super().__init__(sel)
+        sel.loop = self
+        self._vt = float(start)
+        self.allow_real_wait = False
+        # Timers due within this much are run together; keep it tiny so ordering stays exact.
+        self._clock_resolution = 1e-9
+
+    def time(self) -> float:
+        return self._vt
+
+    def advance(self, dt: float) -> None:
+        self._vt += dt
+
+
+class VirtualClock:
+    """Simulated time is the running :class:`VirtualTimeLoop`'s time."""
+
+    def __init__(self, loop: VirtualTimeLoop) -> None:
+        self._loop = loop
+
+    def now(self) -> float:
+        return self._loop.time()
+
+    def loop_seconds(self, dt: float) -> float:
+        return max(0.0, dt)
+
+    async def sleep(self, dt: float) -> None:
+        await asyncio.sleep(max(0.0, dt))
+
+    async def sleep_until(self, t: float) -> None:
+        dt = t - self._loop.time()
+        if dt > 0:
+            await asyncio.sleep(dt)
+
+
+def run_virtual(main: Coroutine[Any, Any, T], *, start: float = 0.0) -> T:
+    """Run ``main(clock)`` on a fresh virtual-time loop and close it."""
+    loop = VirtualTimeLoop(start)
+    try:
+        asyncio.set_event_loop(loop)
+        return loop.run_until_complete(main)
+    finally:
+        try:
+            loop.run_until_complete(loop.shutdown_asyncgens())
+        finally:
+            asyncio.set_event_loop(None)
+            loop.close()

@@ -1,0 +1,269 @@
+"""Scenario configuration: one TOML file, validated field by field.
+
+Every section maps to a frozen dataclass; every field has a default (the paper's simulation set-up
+of Tables 3 and 6-7), so an empty file, or no file, is the paper's HEB Fencing scenario. Command-line
+options override the file. Any wrong value raises :class:`ConfigError`, whose message names the
+field (``section.name``), the value and what is allowed; the CLI prints it and exits with code 2.
+
+See ``docs/scenarios.md`` for every field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+BEHAVIOURS = ("heb-fencing", "heb-milling", "rvb-fencing", "rvb-milling")
+INSIDE_BEHAVIOURS = ("keep-heading", "random-turns")
+LAYOUTS = ("random", "explicit")
+RANGE_RATE_SOURCES = ("differenced",)
+
+
+class ConfigError(ValueError):
+    """A configuration value that is wrong: names the field, the value and what is allowed."""
+
+    def __init__(self, field_name: str, value: Any, allowed: str) -> None:
+        self.field = field_name
+        self.value = value
+        self.allowed = allowed
+        super().__init__(f"{field_name} = {value!r} is invalid: {allowed}")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    surge_n: float = 0.5  # Table 3: f_x
+    direction: int = 1  # D: +1 clockwise, -1 counter-clockwise
+    k_deg_per_m: float = 20.0  # milling gain k (section 2.4.2)
+    k_rate_deg_s: float = 0.0  # RVB milling periodic rate (Eq. 2); 0 in the paper's simulations
+    dpsi_deg: float = 20.0  # RVB fencing rotation step (section 2.4.1)
+    window: int = 5  # HEB FIFO length (Table 3)
+    max_correction_deg: float = 90.0  # clip of D k (r - R_d) in Eqs. 1 and 11
+    inside: str = "random-turns"  # in-boundary behaviour of fencing
+    inside_period_s: float = 20.0  # random-turns: mean time between new headings
+    tick_s: float = 1.0  # RVB milling heading loop period (Alg. 2)
+    depth_m: float = 1.0
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    mass_kg: float = 8.0  # dry 4 kg (Table 4) + added mass; see docs/paper-reproduction.md
+    heading_rate_deg_s: float = 30.0  # constant slew rate of Eq. 12
+    dt_s: float = 0.05  # plant integration step
+    current_x_mps: float = 0.0
+    current_y_mps: float = 0.0
+    state_rate_hz: float = 5.0  # vehicle-link telemetry rate (heading, depth)
+
+
+@dataclass(frozen=True)
+class InitialConfig:
+    layout: str = "random"  # random: uniform in a disc around the Floater, random headings
+    radius_m: float = 10.0
+    positions: tuple[tuple[float, float, float], ...] = ()  # explicit: (x, y, heading_deg) each
+
+
+@dataclass(frozen=True)
+class SchedulerSection:
+    guard_s: float = 0.0
+    miss_limit: int = 3
+    probe_every: int = 5
+    speed_bound_mps: float = 1.0
+    rate_across_gaps: bool = False
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    trajectory_dt_s: float = 0.5
+    figure: bool = True
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    name: str = "paper-heb-fencing"
+    fleet: str = "sim"
+    agents: int = 3
+    behaviour: str = "heb-fencing"
+    shape: str = "circle:30"
+    duration_s: float = 1000.0
+    seed: int = 1
+    profile: str = "paper"
+    range_rate: str = "differenced"
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    initial: InitialConfig = field(default_factory=InitialConfig)
+    scheduler: SchedulerSection = field(default_factory=SchedulerSection)
+    channel: dict[str, Any] = field(default_factory=dict)  # overrides of the profile's fields
+    output: OutputConfig = field(default_factory=OutputConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+_SECTIONS: dict[str, type] = {
+    "controller": ControllerConfig,
+    "vehicle": VehicleConfig,
+    "initial": InitialConfig,
+    "scheduler": SchedulerSection,
+    "output": OutputConfig,
+}
+
+
+def _num(name: str, v: Any, *, lo: float | None = None, hi: float | None = None,
+         lo_open: bool = False) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(float(v)):
+        raise ConfigError(name, v, "a finite number is required")
+    fv = float(v)
+    if lo is not None and (fv < lo or (lo_open and fv == lo)):
+        raise ConfigError(name, v, f"must be {'>' if lo_open else '>='} {lo:g}")
+    if hi is not None and fv > hi:
+        raise ConfigError(name, v, f"must be <= {hi:g}")
+    return fv
+
+
+def _int(name: str, v: Any, *, lo: int | None = None, hi: int | None = None) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise ConfigError(name, v, "an integer is required")
+    if (lo is not None and v < lo) or (hi is not None and v > hi):
+        raise ConfigError(name, v, f"allowed range {lo}..{hi}")
+    return v
+
+
+def _choice(name: str, v: Any, allowed: tuple[str, ...]) -> str:
+    if v not in allowed:
+        raise ConfigError(name, v, f"allowed: {', '.join(allowed)}")
+    return str(v)
+
+
+def _build(cls: type, section: str, data: Any) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(section, data, "must be a table")
+    names = {f.name for f in dataclasses.fields(cls)}
+    for k in data:
+        if k not in names:
+            raise ConfigError(f"{section}.{k}", data[k], f"unknown field; allowed: {sorted(names)}")
+    return cls(**data)
+
+
+def validate(cfg: ScenarioConfig) -> ScenarioConfig:
+    """Check every value; returns a normalised config or raises :class:`ConfigError`."""
+    from acoustic_channel_emulator.channel import ChannelConfigError, get_profile
+    from common.shapes import ShapeError, parse_shape
+
+    _int("agents", cfg.agents, lo=1, hi=127)
+    _choice("behaviour", cfg.behaviour, BEHAVIOURS)
+    _num("duration_s", cfg.duration_s, lo=0.0, lo_open=True)
+    _int("seed", cfg.seed, lo=0, hi=2**63 - 1)
+    _choice("range_rate", cfg.range_rate, RANGE_RATE_SOURCES)
+    from common.keys import KeyError_, check_fleet
+
+    try:
+        check_fleet(cfg.fleet)
+    except KeyError_ as e:
+        raise ConfigError("fleet", cfg.fleet, str(e)) from e
+    try:
+        shape = parse_shape(cfg.shape)
+    except ShapeError as e:
+        raise ConfigError("shape", cfg.shape, str(e)) from e
+    if cfg.behaviour.startswith("rvb") and shape.name != "circle":
+        raise ConfigError("shape", cfg.shape, f"{cfg.behaviour} supports only circle:R (RVB is "
+                          "range-only, section 2.2)")
+    try:
+        get_profile(cfg.profile, **cfg.channel)
+    except ChannelConfigError as e:
+        raise ConfigError("profile/channel", {"profile": cfg.profile, **cfg.channel}, str(e)) from e
+    c = cfg.controller
+    _num("controller.surge_n", c.surge_n, lo=0.0, hi=20.0)
+    if c.direction not in (1, -1):
+        raise ConfigError("controller.direction", c.direction, "allowed: 1 (clockwise), -1")
+    _num("controller.k_deg_per_m", c.k_deg_per_m, lo=0.0, hi=1000.0)
+    _num("controller.k_rate_deg_s", c.k_rate_deg_s, lo=0.0, hi=90.0)
+    _num("controller.dpsi_deg", c.dpsi_deg, lo=0.0, hi=180.0, lo_open=True)
+    _int("controller.window", c.window, lo=1, hi=100)
+    _num("controller.max_correction_deg", c.max_correction_deg, lo=0.0, hi=180.0, lo_open=True)
+    _choice("controller.inside", c.inside, INSIDE_BEHAVIOURS)
+    _num("controller.inside_period_s", c.inside_period_s, lo=0.0, lo_open=True)
+    _num("controller.tick_s", c.tick_s, lo=0.0, lo_open=True)
+    _num("controller.depth_m", c.depth_m, lo=0.0, hi=100.0)
+    v = cfg.vehicle
+    _num("vehicle.mass_kg", v.mass_kg, lo=0.0, lo_open=True)
+    _num("vehicle.heading_rate_deg_s", v.heading_rate_deg_s, lo=0.0, lo_open=True, hi=360.0)
+    _num("vehicle.dt_s", v.dt_s, lo=0.0, lo_open=True, hi=1.0)
+    _num("vehicle.current_x_mps", v.current_x_mps, lo=-5.0, hi=5.0)
+    _num("vehicle.current_y_mps", v.current_y_mps, lo=-5.0, hi=5.0)
+    _num("vehicle.state_rate_hz", v.state_rate_hz, lo=0.0, lo_open=True, hi=100.0)
+    i = cfg.initial
+    _choice("initial.layout", i.layout, LAYOUTS)
+    _num("initial.radius_m", i.radius_m, lo=0.0)
+    positions: list[tuple[float, float, float]] = []
+    for n, p in enumerate(i.positions):
+        if not isinstance(p, list | tuple) or len(p) != 3:
+            raise ConfigError(f"initial.positions[{n}]", p, "each entry is [x_m, y_m, heading_deg]")
+        positions.append(tuple(_num(f"initial.positions[{n}]", q) for q in p))  # type: ignore[arg-type]
+    if i.layout == "explicit" and len(positions) < cfg.agents:
+        raise ConfigError("initial.positions", list(i.positions),
+                          f"layout 'explicit' needs one [x, y, heading_deg] per agent ({cfg.agents})")
+    s = cfg.scheduler
+    _num("scheduler.guard_s", s.guard_s, lo=0.0, hi=10.0)
+    _int("scheduler.miss_limit", s.miss_limit, lo=1, hi=100)
+    _int("scheduler.probe_every", s.probe_every, lo=1, hi=1000)
+    _num("scheduler.speed_bound_mps", s.speed_bound_mps, lo=0.0, hi=20.0)
+    if not isinstance(s.rate_across_gaps, bool):
+        raise ConfigError("scheduler.rate_across_gaps", s.rate_across_gaps, "true or false")
+    _num("output.trajectory_dt_s", cfg.output.trajectory_dt_s, lo=0.0, lo_open=True, hi=0.5)
+    return dataclasses.replace(
+        cfg, shape=shape.spec(), initial=dataclasses.replace(i, positions=tuple(positions))
+    )
+
+
+_TOP = {f.name for f in dataclasses.fields(ScenarioConfig)}
+
+
+def from_dict(data: dict[str, Any]) -> ScenarioConfig:
+    """Build and validate a config from a mapping shaped like the TOML file."""
+    data = dict(data)
+    kwargs: dict[str, Any] = {}
+    scen = data.pop("scenario", {})
+    if not isinstance(scen, dict):
+        raise ConfigError("scenario", scen, "must be a table")
+    for k, v in list(scen.items()) + list(data.items()):
+        if k not in _TOP:
+            raise ConfigError(k, v, f"unknown field; allowed: {sorted(_TOP)}")
+        if k in _SECTIONS:
+            kwargs[k] = _build(_SECTIONS[k], k, v)
+        elif k == "channel":
+            if not isinstance(v, dict):
+                raise ConfigError("channel", v, "must be a table of profile overrides")
+            kwargs[k] = dict(v)
+        else:
+            kwargs[k] = v
+    try:
+        cfg = ScenarioConfig(**kwargs)
+    except TypeError as e:
+        raise ConfigError("scenario", kwargs, str(e)) from e
+    return validate(cfg)
+
+
+def load(path: str | Path | None, overrides: dict[str, Any] | None = None) -> ScenarioConfig:
+    """Read a scenario TOML (None: the defaults) and apply ``overrides`` (dotted names allowed)."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            data = tomllib.loads(p.read_text())
+        except FileNotFoundError as e:
+            raise ConfigError("SCENARIO", str(p), "file not found") from e
+        except tomllib.TOMLDecodeError as e:
+            raise ConfigError("SCENARIO", str(p), f"not valid TOML ({e})") from e
+    flat = dict(data.pop("scenario", {}) or {})
+    merged: dict[str, Any] = {**data, **flat}
+    for k, v in (overrides or {}).items():
+        if "." in k:
+            sec, name = k.split(".", 1)
+            merged.setdefault(sec, {})
+            merged[sec] = {**merged[sec], name: v}
+        else:
+            merged[k] = v
+    return from_dict(merged)

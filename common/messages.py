@@ -1,0 +1,303 @@
+"""Every bus message, defined once: MessagePack maps with SI units.
+
+Metres, seconds, radians, newtons; headings are compass headings (clockwise from north); x is
+north, y east. Every sample carries its time ``t`` (simulated seconds, or Unix time on hardware).
+Node fields (``dst``, ``src``, ``peer``) are node names (``floater``, ``agent3``); the serial
+drivers map them to modem addresses.
+
+``decode(cls, data, where)`` validates field presence and types and raises :class:`MessageError`
+naming the message, the field and where it came from; services count and drop such samples.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, TypeVar
+
+import msgpack
+
+M = TypeVar("M", bound="Message")
+
+
+class MessageError(ValueError):
+    """A bus payload that is not the message it should be."""
+
+
+@dataclass(frozen=True, slots=True)
+class Message:
+    kind: ClassVar[str] = "message"
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if v is None:
+                continue  # optional fields are absent rather than nil
+            out[f.name] = v
+        return out
+
+    def encode(self) -> bytes:
+        return msgpack.packb(self.to_dict(), use_bin_type=True)
+
+
+_HINTS: dict[type, dict[str, Any]] = {}
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    h = _HINTS.get(cls)
+    if h is None:
+        h = typing.get_type_hints(cls)
+        _HINTS[cls] = h
+    return h
+
+
+def _check(cls: type, name: str, hint: Any, v: Any, where: str) -> Any:
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if v is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return _check(cls, name, inner[0], v, where)
+    if hint is float:
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise MessageError(f"{where}: {cls.kind}.{name} = {v!r} is not a number")
+        fv = float(v)
+        if not math.isfinite(fv):
+            raise MessageError(f"{where}: {cls.kind}.{name} = {v!r} is not finite")
+        return fv
+    if hint is int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise MessageError(f"{where}: {cls.kind}.{name} = {v!r} is not an integer")
+        return v
+    if hint is bool:
+        if not isinstance(v, bool):
+            raise MessageError(f"{where}: {cls.kind}.{name} = {v!r} is not a boolean")
+        return v
+    if hint is str:
+        if not isinstance(v, str):
+            raise MessageError(f"{where}: {cls.kind}.{name} = {v!r} is not a string")
+        return v
+    if hint is bytes:
+        if not isinstance(v, bytes | bytearray):
+            raise MessageError(f"{where}: {cls.kind}.{name} = {v!r} is not bytes")
+        return bytes(v)
+    if origin is dict or hint is dict:
+        if not isinstance(v, dict):
+            raise MessageError(f"{where}: {cls.kind}.{name} = {v!r} is not a map")
+        return v
+    if origin is list or hint is list:
+        if not isinstance(v, list | tuple):
+            raise MessageError(f"{where}: {cls.kind}.{name} = {v!r} is not a list")
+        return list(v)
+    return v
+
+
+def from_dict(cls: type[M], d: Any, where: str = "?") -> M:
+    if not isinstance(d, dict):
+        raise MessageError(f"{where}: {cls.kind} payload is {type(d).__name__}, expected a map")
+    hints = _hints(cls)
+    kwargs: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        if f.name in d:
+            kwargs[f.name] = _check(cls, f.name, hints[f.name], d[f.name], where)
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise MessageError(f"{where}: {cls.kind} lacks required field {f.name!r}")
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as e:
+        raise MessageError(f"{where}: {cls.kind}: {e}") from e
+
+
+def decode(cls: type[M], data: bytes, where: str = "?") -> M:
+    try:
+        d = msgpack.unpackb(data, raw=False)
+    except Exception as e:  # msgpack raises several unrelated types
+        raise MessageError(f"{where}: {cls.kind} is not valid MessagePack ({e})") from e
+    return from_dict(cls, d, where)
+
+
+# -- modem requests (host -> modem) -----------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class PingRequest(Message):
+    """``modem/<node>/tx/ping``: start a two-way ranging ping to ``dst``."""
+
+    kind: ClassVar[str] = "tx/ping"
+    dst: str
+    t: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class UnicastRequest(Message):
+    kind: ClassVar[str] = "tx/unicast"
+    dst: str
+    payload: bytes
+    t: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class BroadcastRequest(Message):
+    kind: ClassVar[str] = "tx/broadcast"
+    payload: bytes
+    t: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class ReplyPayload(Message):
+    """``modem/<node>/tx/reply``: the short payload this modem attaches to its ping answers."""
+
+    kind: ClassVar[str] = "tx/reply"
+    payload: bytes
+    t: float | None = None
+
+
+# -- modem events (modem -> host) -------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class RangeEvent(Message):
+    """``modem/<node>/rx/range``: result of a ping to ``peer``.
+
+    ``t`` is the instant the range refers to (when the peer answered), not when it was reported.
+    ``payload`` is the peer's ping-reply payload, where the modem carries one.
+    """
+
+    kind: ClassVar[str] = "rx/range"
+    peer: str
+    t: float
+    range_m: float | None = None
+    travel_time_s: float | None = None
+    timeout: bool | None = None
+    payload: bytes | None = None
+
+    def __post_init__(self) -> None:
+        if not self.timeout and self.range_m is None:
+            raise ValueError("a range event needs range_m or timeout: true")
+
+
+@dataclass(frozen=True, slots=True)
+class PingEvent(Message):
+    kind: ClassVar[str] = "rx/ping"
+    src: str
+    t: float
+
+
+@dataclass(frozen=True, slots=True)
+class UnicastEvent(Message):
+    kind: ClassVar[str] = "rx/unicast"
+    src: str
+    payload: bytes
+    t: float
+    doppler_mps: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class BroadcastEvent(Message):
+    kind: ClassVar[str] = "rx/broadcast"
+    src: str
+    payload: bytes
+    t: float
+    doppler_mps: float | None = None
+
+
+MODEM_STATES = ("busy", "idle", "error")
+
+
+@dataclass(frozen=True, slots=True)
+class ModemStatus(Message):
+    kind: ClassVar[str] = "status"
+    state: str
+    t: float
+    reason: str = ""
+
+    def __post_init__(self) -> None:
+        if self.state not in MODEM_STATES:
+            raise ValueError(f"state {self.state!r} not in {MODEM_STATES}")
+
+
+# -- vehicle link (host <-> low-level controller) ---------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleCommand(Message):
+    """Surge force, absolute compass heading and absolute depth (the ESP32's inputs)."""
+
+    kind: ClassVar[str] = "vehicle/cmd"
+    t: float
+    surge_n: float
+    heading_rad: float
+    depth_m: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleState(Message):
+    kind: ClassVar[str] = "vehicle/state"
+    t: float
+    heading_rad: float
+    depth_m: float
+    thrust_n: float = 0.0
+    battery_v: float | None = None
+    faults: int = 0
+
+
+# -- simulation truth -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Truth(Message):
+    kind: ClassVar[str] = "sim/truth"
+    t: float
+    x: float
+    y: float
+    psi: float
+    u: float = 0.0
+    v: float = 0.0
+
+
+# -- telemetry ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class AgentTelemetry(Message):
+    """What an agent's controller knows and decided, at each range update."""
+
+    kind: ClassVar[str] = "telemetry/controller"
+    t: float
+    behaviour: str
+    state: str
+    range_m: float | None = None
+    range_rate_mps: float | None = None
+    range_age_s: float | None = None
+    theta_rad: float | None = None
+    heading_cmd_rad: float | None = None
+    heading_rad: float | None = None
+    outside: bool | None = None
+    cmd_seq: int | None = None
+    errors: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class ScheduleTelemetry(Message):
+    kind: ClassVar[str] = "telemetry/schedule"
+    t: float
+    cycle_s: float
+    agents: dict[str, Any] = field(default_factory=dict)
+    errors: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class OperatorCommand(Message):
+    """An operator's request to the Floater; see ``common.acoustic.Command`` for what rides."""
+
+    kind: ClassVar[str] = "operator/command"
+    t: float
+    op: str
+    target: int = 0
+    args: dict[str, Any] = field(default_factory=dict)
+    request_id: str = ""

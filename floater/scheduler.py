@@ -1,0 +1,296 @@
+"""The Floater's polled TDMA scheduler, a pure state machine (paper Fig. 9).
+
+For each active agent in turn: unicast ping -> the agent's modem answers -> the Floater's modem
+reports the two-way travel time -> range -> range rate from this and the previous range of that
+agent -> one broadcast with what every active agent needs -> next agent.
+
+The scheduler does no I/O and reads no clock: the service calls ``start``, ``on_range``,
+``on_ping_timeout`` and ``on_broadcast_done`` with the current time and executes the single
+:class:`Action` each returns (a :class:`SendPing` or a :class:`SendBroadcast`, each with the
+deadline by which its answer is due).
+
+* A lost ping or answer is a timeout, not a crash. A range rate is only computed between two
+  consecutive successful pings of that agent: across a gap the broadcast says "no rate"
+  (``rate_across_gaps`` allows it, flagged in the telemetry).
+* ``miss_limit`` consecutive timeouts mark an agent inactive; inactive agents are probed once every
+  ``probe_every`` cycles; an inactive agent that answers is admitted again at once.
+* Slots follow the measured ranges: a ping's deadline is its airtimes and turnaround plus
+  ``2 r / c`` for the range expected now (the last range grown by ``speed_bound_mps`` times its
+  age) plus a guard, so a cycle is close to its physical minimum.
+* After a timeout the broadcast is skipped unless an operator command is pending (there is no new
+  range to send), which keeps dead agents from costing a full packet airtime each.
+* A broadcast holds at most ``capacity(command)`` entries (12 without a command): the agent just
+  ranged always, then the other agents whose current measurement has been broadcast the fewest
+  times and then waited longest, so a swarm larger than one packet is carried
+  over several broadcasts, fairly.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from common.acoustic import Broadcast, BroadcastEntry, Command, broadcast_capacity
+
+
+@dataclass(frozen=True, slots=True)
+class SchedulerConfig:
+    agents: tuple[int, ...]
+    sound_speed_mps: float = 1500.0
+    ping_airtime_s: float = 0.0
+    turnaround_s: float = 0.0
+    data_airtime_s: float = 1.0
+    data_airtime_per_byte_s: float = 0.0
+    guard_s: float = 0.0
+    max_range_m: float = 2000.0
+    speed_bound_mps: float = 1.0
+    miss_limit: int = 3
+    probe_every: int = 5
+    rate_across_gaps: bool = False
+    command_repeats: int = 3
+
+    def __post_init__(self) -> None:
+        if not self.agents:
+            raise ValueError("scheduler needs at least one agent id")
+        if len(set(self.agents)) != len(self.agents):
+            raise ValueError(f"agent ids {self.agents} repeat")
+        if self.miss_limit < 1 or self.probe_every < 1:
+            raise ValueError("miss_limit and probe_every must be >= 1")
+
+
+@dataclass(frozen=True, slots=True)
+class SendPing:
+    agent_id: int
+    at: float  # when to send it (after the guard)
+    deadline: float
+
+
+@dataclass(frozen=True, slots=True)
+class SendBroadcast:
+    packet: Broadcast
+    deadline: float
+
+
+Action = SendPing | SendBroadcast
+
+
+@dataclass(slots=True)
+class AgentSlot:
+    """What the Floater knows of one agent."""
+
+    agent_id: int
+    active: bool = True
+    t_meas: float | None = None
+    range_m: float | None = None
+    range_rate_mps: float | None = None
+    rate_across_gap: bool = False
+    seq: int = -1
+    consecutive_misses: int = 0
+    last_attempt_ok: bool = False
+    attempts: int = 0
+    successes: int = 0
+    last_broadcast_t: float = -1e18
+    times_sent: int = 0  # broadcasts that carried the current measurement
+    status: object | None = None  # last StatusReply from its ping answer
+    t_status: float | None = None
+
+
+@dataclass
+class TdmaScheduler:
+    config: SchedulerConfig
+    capacity: Callable[[Command | None], int] = broadcast_capacity
+    slots: dict[int, AgentSlot] = field(init=False)
+    cycle: int = field(init=False, default=0)
+    cycle_start: float = field(init=False, default=0.0)
+    last_cycle_s: float | None = field(init=False, default=None)
+    broadcast_seq: int = field(init=False, default=0)
+    timeouts: int = field(init=False, default=0)
+    _queue: list[int] = field(init=False, default_factory=list)
+    _current: int | None = field(init=False, default=None)
+    _commands: list[tuple[Command, int]] = field(init=False, default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.slots = {a: AgentSlot(a) for a in self.config.agents}
+
+    # -- commands -------------------------------------------------------------------------------
+    def queue_command(self, command: Command) -> None:
+        """Ride ``command`` in the next broadcasts until every target confirms or repeats run out."""
+        self._commands.append((command, self.config.command_repeats))
+
+    def pending_commands(self) -> list[Command]:
+        return [c for c, _ in self._commands]
+
+    def _confirmed(self, command: Command) -> bool:
+        targets = [
+            s for s in self.slots.values()
+            if s.active and (command.target == 0 or s.agent_id == command.target)
+        ]
+        if not targets:
+            return False
+        return all(
+            s.status is not None and getattr(s.status, "cmd_seq", -1) == command.seq
+            for s in targets
+        )
+
+    # -- the cycle ------------------------------------------------------------------------------
+    def _build_cycle(self, now: float) -> None:
+        if self._queue:
+            return
+        if self.cycle > 0:
+            self.last_cycle_s = now - self.cycle_start
+        self.cycle += 1
+        self.cycle_start = now
+        probe = self.cycle % self.config.probe_every == 1 or self.config.probe_every == 1
+        active = [a for a, s in self.slots.items() if s.active]
+        if not active:
+            probe = True  # nobody answers: keep looking for everyone
+        self._queue = [a for a, s in self.slots.items() if s.active or probe]
+
+    def _expected_range(self, slot: AgentSlot, now: float) -> float:
+        if slot.range_m is None or slot.t_meas is None:
+            return self.config.max_range_m
+        grown = slot.range_m + self.config.speed_bound_mps * max(0.0, now - slot.t_meas)
+        return min(self.config.max_range_m, grown)
+
+    def ping_deadline(self, agent_id: int, now: float) -> float:
+        c = self.config
+        r = self._expected_range(self.slots[agent_id], now)
+        return now + 2 * c.ping_airtime_s + c.turnaround_s + 2 * r / c.sound_speed_mps + c.guard_s
+
+    def _next_ping(self, now: float) -> SendPing:
+        self._build_cycle(now)
+        agent_id = self._queue.pop(0)
+        self._current = agent_id
+        self.slots[agent_id].attempts += 1
+        return SendPing(agent_id, now, self.ping_deadline(agent_id, now))
+
+    def start(self, now: float) -> Action:
+        return self._next_ping(now)
+
+    @property
+    def current(self) -> int | None:
+        """The agent whose ping answer is awaited, if any."""
+        return self._current
+
+    def on_range(
+        self, now: float, agent_id: int, range_m: float, t_meas: float, status: object = None
+    ) -> Action | None:
+        """The modem reported a range to ``agent_id`` measured at ``t_meas``.
+
+        Returns None when it is a late answer to an earlier ping: its range is kept (it is real)
+        and the scheduler goes on waiting for the agent it is pinging now.
+        """
+        if agent_id != self._current:
+            self._record(agent_id, range_m, t_meas, status)
+            return None
+        self._current = None
+        self._record(agent_id, range_m, t_meas, status)
+        return self._broadcast(now, agent_id)
+
+    def _record(self, agent_id: int, range_m: float, t_meas: float, status: object) -> None:
+        s = self.slots.get(agent_id)
+        if s is None:
+            return
+        if s.t_meas is not None and t_meas <= s.t_meas:
+            return  # stale or duplicate
+        if s.range_m is not None and s.t_meas is not None and (
+            s.last_attempt_ok or self.config.rate_across_gaps
+        ):
+            s.range_rate_mps = (range_m - s.range_m) / (t_meas - s.t_meas)
+            s.rate_across_gap = not s.last_attempt_ok
+        else:
+            s.range_rate_mps = None
+            s.rate_across_gap = False
+        s.range_m = range_m
+        s.t_meas = t_meas
+        s.seq = (s.seq + 1) % 4
+        s.times_sent = 0
+        s.successes += 1
+        s.consecutive_misses = 0
+        s.last_attempt_ok = True
+        s.active = True
+        if status is not None:
+            s.status = status
+            s.t_status = t_meas
+
+    def on_ping_timeout(self, now: float, agent_id: int | None = None) -> Action | None:
+        """No answer by the deadline (or the modem reported a timeout); None if not current."""
+        aid = self._current if agent_id is None else agent_id
+        if aid is None or aid != self._current:
+            return None
+        self._current = None
+        s = self.slots[aid]
+        self.timeouts += 1
+        s.consecutive_misses += 1
+        s.last_attempt_ok = False
+        if s.consecutive_misses >= self.config.miss_limit:
+            s.active = False
+        if self._commands:
+            return self._broadcast(now, None)
+        return self._next_ping(now)
+
+    def _broadcast(self, now: float, ranged: int | None) -> SendBroadcast:
+        command = None
+        # Drop commands that every target confirmed or whose repeats ran out.
+        kept: list[tuple[Command, int]] = []
+        for cmd, left in self._commands:
+            if not self._confirmed(cmd) and left > 0:
+                kept.append((cmd, left))
+        self._commands = kept
+        if self._commands:
+            cmd, left = self._commands[0]
+            command = cmd
+            self._commands[0] = (cmd, left - 1)
+        cap = self.capacity(command)
+        chosen: list[AgentSlot] = []
+        if ranged is not None and self.slots[ranged].range_m is not None:
+            chosen.append(self.slots[ranged])
+        others = sorted(
+            (
+                s for s in self.slots.values()
+                if s.agent_id != ranged and s.active and s.range_m is not None
+            ),
+            # Fewest repeats of its current measurement first, then longest unsent.
+            key=lambda s: (s.times_sent, s.last_broadcast_t, s.agent_id),
+        )
+        chosen.extend(others[: max(0, cap - len(chosen))])
+        entries = []
+        for s in chosen:
+            assert s.range_m is not None and s.t_meas is not None
+            s.last_broadcast_t = now
+            s.times_sent += 1
+            entries.append(
+                BroadcastEntry(
+                    agent_id=s.agent_id,
+                    seq=s.seq,
+                    range_m=s.range_m,
+                    range_rate_mps=s.range_rate_mps,
+                    age_s=max(0.0, now - s.t_meas),
+                )
+            )
+        packet = Broadcast(seq=self.broadcast_seq, entries=tuple(entries), command=command)
+        self.broadcast_seq = (self.broadcast_seq + 1) % 256
+        c = self.config
+        airtime = c.data_airtime_s + c.data_airtime_per_byte_s * 64
+        return SendBroadcast(packet, now + airtime + c.guard_s + 0.5)
+
+    def on_broadcast_done(self, now: float) -> SendPing:
+        """The broadcast left the modem (status idle): ping the next agent after the guard."""
+        at = now + self.config.guard_s
+        ping = self._next_ping(at)
+        return ping
+
+    # -- what operators see ---------------------------------------------------------------------
+    def snapshot(self, now: float) -> dict[str, dict[str, object]]:
+        out: dict[str, dict[str, object]] = {}
+        for a, s in self.slots.items():
+            out[str(a)] = {
+                "active": s.active,
+                "range_m": s.range_m,
+                "range_rate_mps": s.range_rate_mps,
+                "age_s": None if s.t_meas is None else now - s.t_meas,
+                "success_rate": s.successes / s.attempts if s.attempts else None,
+                "attempts": s.attempts,
+                "misses": s.consecutive_misses,
+            }
+        return out

@@ -1,0 +1,1 @@
+"""hsurf package."""

@@ -1,0 +1,65 @@
+"""Figures like the paper's: the agents' paths with the boundary (north up), ranges over time."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from common.keys import FLOATER  # noqa: E402
+from common.shapes import parse_shape  # noqa: E402
+
+# Fixed metadata keeps the PNG byte-identical from run to run.
+_META = {"Software": "hsurf"}
+
+
+def run_figure(cfg: Any, rec: Any, metrics: dict[str, Any], path: Path) -> None:
+    shape = parse_shape(cfg.shape)
+    fig, (ax_map, ax_r) = plt.subplots(1, 2, figsize=(12, 5.2),
+                                       gridspec_kw={"width_ratios": [1, 1.4]})
+    fl = rec.arrays(FLOATER)
+    fx0 = float(fl["x"][0]) if len(fl["x"]) else 0.0
+    fy0 = float(fl["y"][0]) if len(fl["y"]) else 0.0
+    ox, oy = shape.outline(720)
+    # North up: east (y) on the horizontal axis, north (x) on the vertical one.
+    ax_map.plot(oy + fy0, ox + fx0, color="purple", lw=1.5, label=f"boundary {cfg.shape}")
+    if len(fl["x"]):
+        ax_map.plot(fl["y"], fl["x"], color="k", lw=1)
+        ax_map.plot([fl["y"][-1]], [fl["x"][-1]], "k^", ms=8, label="Floater")
+    names = sorted((n for n in rec.rows if n != FLOATER), key=lambda n: (len(n), n))
+    for n in names:
+        a = rec.arrays(n)
+        (line,) = ax_map.plot(a["y"], a["x"], lw=0.7, label=n)
+        ax_map.plot([a["y"][0]], [a["x"][0]], "o", color=line.get_color(), ms=4)
+        k = min(len(a["t"]), len(fl["t"]))
+        r = np.hypot(a["x"][:k] - fl["x"][:k], a["y"][:k] - fl["y"][:k])
+        ax_r.plot(a["t"][:k], r, lw=0.7, color=line.get_color(), label=n)
+        th = np.arctan2(a["y"][:k] - fl["y"][:k], a["x"][:k] - fl["x"][:k]) % (2 * math.pi)
+        if shape.name != "circle" and n == names[0]:
+            ax_r.plot(a["t"][:k], shape.r_d_array(th), lw=0.6, ls=":", color="purple",
+                      label=f"R_d(theta) of {n}")
+    if shape.name == "circle":
+        ax_r.axhline(shape.r_d(0.0), color="purple", lw=1.2, ls="--", label="R_d")
+    ax_map.set_aspect("equal")
+    ax_map.set_xlabel("east y (m)")
+    ax_map.set_ylabel("north x (m)")
+    ax_map.grid(alpha=0.3)
+    ax_map.legend(fontsize=7, loc="upper right")
+    ax_r.set_xlabel("time (s)")
+    ax_r.set_ylabel("true range to Floater (m)")
+    ax_r.grid(alpha=0.3)
+    ax_r.legend(fontsize=7, loc="lower right")
+    run = metrics["run"]
+    summary = ", ".join(f"{k}={v:.3g}" for k, v in run.items()
+                        if isinstance(v, float | int) and not isinstance(v, bool))
+    fig.suptitle(f"{cfg.behaviour}, {cfg.agents} agent(s), {cfg.shape}, profile {cfg.profile}, "
+                 f"seed {cfg.seed}\n{summary}", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110, metadata=_META)
+    plt.close(fig)

@@ -1,0 +1,287 @@
+"""One scenario, every service in one process on the in-process bus, under virtual time.
+
+This is ``hsurf run``: the same floater, agent, emulator and vehicle services as the distributed
+simulation, with only the bus (in-process) and the clock (virtual) changed. Deterministic for a
+seed: the same scenario writes the same files, byte for byte.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import csv
+import io
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from acoustic_channel_emulator.channel import ChannelProfile, get_profile
+from acoustic_channel_emulator.service import EmulatorService, VehicleSimService
+from acoustic_channel_emulator.world import World
+from agent.plant import PlantParams
+from agent.service import AgentService, BehaviourParams, ModemTiming
+from common import messages as m
+from common.bus import Bus, BusClosed, InProcessBus
+from common.clock import Clock, VirtualClock, VirtualTimeLoop
+from common.config import ScenarioConfig
+from common.keys import FLOATER, Keys, agent_node
+from common.metrics import fencing_metrics, milling_metrics
+from common.shapes import parse_shape
+from floater.scheduler import SchedulerConfig, TdmaScheduler
+from floater.service import FloaterService
+
+
+@dataclass
+class TruthRecorder:
+    """Collects ``sim/truth/*`` samples: the trajectory and the source of every metric."""
+
+    bus: Bus
+    keys: Keys
+    rows: dict[str, list[tuple[float, float, float, float, float, float]]] = field(
+        default_factory=dict)
+    errors: int = 0
+
+    def __post_init__(self) -> None:
+        self.sub = self.bus.subscribe(self.keys.sim_truth_all())
+
+    async def run(self) -> None:
+        try:
+            async for s in self.sub:
+                self._take(s.key, s.payload)
+        except BusClosed:
+            pass
+
+    def _take(self, key: str, payload: bytes) -> None:
+        try:
+            tr = m.decode(m.Truth, payload, key)
+        except m.MessageError:
+            self.errors += 1
+            return
+        node = key.rsplit("/", 1)[-1]
+        self.rows.setdefault(node, []).append((tr.t, tr.x, tr.y, tr.psi, tr.u, tr.v))
+
+    def drain(self) -> None:
+        while (s := self.sub.get_nowait()) is not None:
+            self._take(s.key, s.payload)
+
+    def arrays(self, node: str) -> dict[str, np.ndarray]:
+        a = np.array(self.rows.get(node, []), dtype=float).reshape(-1, 6)
+        return {k: a[:, i] for i, k in enumerate(("t", "x", "y", "psi", "u", "v"))}
+
+
+def initial_states(cfg: ScenarioConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    n = cfg.agents
+    if cfg.initial.layout == "explicit":
+        p = np.array(cfg.initial.positions[:n], dtype=float)
+        return p[:, 0], p[:, 1], np.radians(p[:, 2]) % (2 * math.pi)
+    rng = np.random.default_rng([cfg.seed, 7])
+    r = cfg.initial.radius_m * np.sqrt(rng.uniform(0, 1, n))
+    th = rng.uniform(0, 2 * math.pi, n)
+    psi = rng.uniform(0, 2 * math.pi, n)
+    return r * np.cos(th), r * np.sin(th), psi
+
+
+def scheduler_config(cfg: ScenarioConfig, profile: ChannelProfile) -> SchedulerConfig:
+    s = cfg.scheduler
+    return SchedulerConfig(
+        agents=tuple(range(1, cfg.agents + 1)),
+        sound_speed_mps=profile.sound_speed_mps,
+        ping_airtime_s=profile.ping_airtime_s,
+        turnaround_s=profile.turnaround_s,
+        data_airtime_s=profile.data_airtime_s,
+        data_airtime_per_byte_s=profile.data_airtime_per_byte_s,
+        guard_s=s.guard_s,
+        max_range_m=profile.max_range_m,
+        speed_bound_mps=s.speed_bound_mps,
+        miss_limit=s.miss_limit,
+        probe_every=s.probe_every,
+        rate_across_gaps=s.rate_across_gaps,
+    )
+
+
+def behaviour_params(cfg: ScenarioConfig) -> BehaviourParams:
+    c = cfg.controller
+    return BehaviourParams(
+        behaviour=cfg.behaviour, shape=cfg.shape, direction=c.direction,
+        k_deg_per_m=c.k_deg_per_m, k_rate_deg_s=c.k_rate_deg_s, dpsi_deg=c.dpsi_deg,
+        window=c.window, max_correction_deg=c.max_correction_deg, inside=c.inside,
+        inside_period_s=c.inside_period_s,
+    )
+
+
+def plant_params(cfg: ScenarioConfig) -> PlantParams:
+    v = cfg.vehicle
+    return PlantParams(mass_kg=v.mass_kg, heading_rate_rad_s=math.radians(v.heading_rate_deg_s),
+                       current_x_mps=v.current_x_mps, current_y_mps=v.current_y_mps, dt_s=v.dt_s)
+
+
+@dataclass
+class Swarm:
+    """Every service of one simulated scenario, wired to one bus and one clock."""
+
+    cfg: ScenarioConfig
+    bus: Bus
+    clock: Clock
+    world: World
+    emulator: EmulatorService
+    vehicles: VehicleSimService
+    floater: FloaterService
+    agents: list[AgentService]
+    recorder: TruthRecorder
+
+    @classmethod
+    def build(cls, cfg: ScenarioConfig, bus: Bus, clock: Clock) -> Swarm:
+        keys = Keys(cfg.fleet)
+        profile = get_profile(cfg.profile, **cfg.channel)
+        x, y, psi = initial_states(cfg)
+        names = [agent_node(i) for i in range(1, cfg.agents + 1)]
+        world = World(plant_params(cfg), names, x, y, psi, t0=clock.now())
+        rng = np.random.default_rng([cfg.seed, 1])
+        emulator = EmulatorService(bus, clock, keys, world, profile, rng)
+        vehicles = VehicleSimService(bus, clock, keys, world,
+                                     state_rate_hz=cfg.vehicle.state_rate_hz,
+                                     truth_dt_s=cfg.output.trajectory_dt_s,
+                                     depth_m=cfg.controller.depth_m)
+        recorder = TruthRecorder(bus, keys)
+        floater = FloaterService(bus, clock, keys, TdmaScheduler(scheduler_config(cfg, profile)))
+        timing = ModemTiming(profile.data_airtime_s, profile.data_airtime_per_byte_s,
+                             profile.sound_speed_mps)
+        agents = [
+            AgentService(bus, clock, keys, i, behaviour_params(cfg), surge_n=cfg.controller.surge_n,
+                         depth_m=cfg.controller.depth_m, timing=timing,
+                         tick_s=cfg.controller.tick_s, seed=cfg.seed)
+            for i in range(1, cfg.agents + 1)
+        ]
+        return cls(cfg, bus, clock, world, emulator, vehicles, floater, agents, recorder)
+
+    def services(self) -> list[Any]:
+        return [self.emulator, self.vehicles, *self.agents, self.floater]
+
+    async def run(self, duration_s: float, progress: Any = None) -> None:
+        tasks = [asyncio.create_task(self.recorder.run(), name="recorder")]
+        for s in self.services():
+            tasks.append(asyncio.create_task(s.run(), name=type(s).__name__))
+        t_end = self.clock.now() + duration_s
+        try:
+            if progress is None:
+                await self.clock.sleep_until(t_end)
+            else:
+                step = max(1.0, duration_s / 100)
+                while (now := self.clock.now()) < t_end:
+                    await self.clock.sleep_until(min(t_end, now + step))
+                    progress(self.clock.now() - (t_end - duration_s))
+            for t in tasks[1:]:
+                if t.done() and t.exception() is not None:
+                    raise t.exception()  # type: ignore[misc]
+        finally:
+            # Agents first: their ``finally`` puts thrust to zero.
+            for s in reversed(self.services()):
+                s.stop()
+            await asyncio.gather(*tasks[1:], return_exceptions=True)
+            self.recorder.drain()
+            self.recorder.sub.close()
+            await asyncio.gather(tasks[0], return_exceptions=True)
+
+    def error_counts(self) -> dict[str, dict[str, int]]:
+        out = {"emulator": dict(self.emulator.errors.counts),
+               "vehicles": dict(self.vehicles.errors.counts),
+               "floater": dict(self.floater.errors.counts)}
+        for a in self.agents:
+            out[a.node] = dict(a.errors.counts)
+        return out
+
+
+def compute_metrics(cfg: ScenarioConfig, rec: TruthRecorder) -> dict[str, Any]:
+    """Per agent and for the run, from the true trajectory (Eqs. 16-22)."""
+    from common.metrics import aggregate_fencing, aggregate_milling, dips, range_error
+
+    shape = parse_shape(cfg.shape)
+    fl = rec.arrays(FLOATER)
+    per: dict[str, Any] = {}
+    fencing = cfg.behaviour.endswith("fencing")
+    all_dips = []
+    series = []
+    for i in range(1, cfg.agents + 1):
+        node = agent_node(i)
+        a = rec.arrays(node)
+        n = min(len(a["t"]), len(fl["t"]))
+        t, x, y = a["t"][:n], a["x"][:n], a["y"][:n]
+        fx, fy = fl["x"][:n], fl["y"][:n]
+        if fencing:
+            per[node] = fencing_metrics(t, x, y, shape, fx, fy)
+            all_dips.append(dips(t, range_error(x, y, shape, fx, fy)))
+        else:
+            mm = milling_metrics(t, x, y, shape, fx, fy)
+            per[node] = mm
+            e = range_error(x, y, shape, fx, fy)
+            if mm.get("t_reach_s") is not None:
+                sel = t >= mm["t_reach_s"]
+                es = e[sel]
+                series.append((es, es - es.mean()) if es.size else (es, es))
+    run = aggregate_fencing(list(per.values()), all_dips) if fencing else aggregate_milling(series)
+    return {"behaviour": cfg.behaviour, "shape": cfg.shape, "agents": cfg.agents,
+            "profile": cfg.profile, "seed": cfg.seed, "duration_s": cfg.duration_s,
+            "run": run, "per_agent": per}
+
+
+def trajectory_csv(rec: TruthRecorder) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["t", "node", "x", "y", "psi", "u", "v"])
+    merged: list[tuple[float, int, str, tuple[float, ...]]] = []
+    order = sorted(rec.rows, key=lambda n: (n != FLOATER, len(n), n))
+    for rank, node in enumerate(order):
+        for row in rec.rows[node]:
+            merged.append((row[0], rank, node, row))
+    merged.sort(key=lambda r: (r[0], r[1]))
+    for t, _rank, node, row in merged:
+        w.writerow([f"{t:.3f}", node, f"{row[1]:.4f}", f"{row[2]:.4f}", f"{row[3]:.5f}",
+                    f"{row[4]:.4f}", f"{row[5]:.4f}"])
+    return buf.getvalue()
+
+
+@dataclass
+class RunResult:
+    metrics: dict[str, Any]
+    out_dir: Path | None
+    swarm: Swarm
+
+
+def run_scenario(cfg: ScenarioConfig, out_dir: str | Path | None = None,
+                 progress: Any = None, figure: bool | None = None) -> RunResult:
+    """Run ``cfg`` under virtual time; write metrics.json, trajectory.csv and figure.png."""
+    loop = VirtualTimeLoop(0.0)
+    clock = VirtualClock(loop)
+    bus = InProcessBus()
+    swarm = Swarm.build(cfg, bus, clock)
+    try:
+        asyncio.set_event_loop(loop)
+        loop.run_until_complete(swarm.run(cfg.duration_s, progress))
+    finally:
+        asyncio.set_event_loop(None)
+        loop.close()
+    metrics = compute_metrics(cfg, swarm.recorder)
+    metrics["counters"] = {
+        "broadcasts": swarm.floater.broadcasts,
+        "ranges": swarm.floater.ranges,
+        "ping_timeouts": swarm.floater.scheduler.timeouts,
+        "channel": dict(sorted(swarm.emulator.medium.counters.items())),
+        "range_updates_per_agent": {a.node: a.updates for a in swarm.agents},
+        "errors": swarm.error_counts(),
+    }
+    out = None
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+        (out / "trajectory.csv").write_text(trajectory_csv(swarm.recorder))
+        (out / "scenario.json").write_text(json.dumps(cfg.to_dict(), indent=2, sort_keys=True)
+                                           + "\n")
+        if cfg.output.figure if figure is None else figure:
+            from hsurf.figures import run_figure
+
+            run_figure(cfg, swarm.recorder, metrics, out / "figure.png")
+    return RunResult(metrics, out, swarm)
