@@ -131,6 +131,7 @@ _FLOAT_RULES: dict[str, tuple[Callable[[float], bool], str]] = {
     "doppler_noise_std_mps": (_non_negative, "a finite number >= 0"),
     "doppler_resolution_mps": (_non_negative, "a finite number >= 0 (0 = no quantisation)"),
     "ping_timeout_s": (_positive, "a finite number > 0"),
+    "guard_s": (_non_negative, "a finite number >= 0"),
 }
 _BOOL_FIELDS = ("doppler",)
 
@@ -154,6 +155,9 @@ class ChannelProfile:
     doppler_noise_std_mps: float
     doppler_resolution_mps: float
     ping_timeout_s: float
+    # The pause the Floater's scheduler leaves after each of its packets (TDMA guard). Not a
+    # property of the water, but of how the paper's set-ups ran; the scenario can override it.
+    guard_s: float = 0.05
 
     def __post_init__(self) -> None:
         for name in _FLOAT_RULES:  # accept ints for float fields, as TOML and CLIs give them
@@ -232,6 +236,7 @@ PROFILES: dict[str, ChannelProfile] = {
         doppler_noise_std_mps=0.05,
         doppler_resolution_mps=0.01,
         ping_timeout_s=2 * 300.0 / 1500.0 + 2 * 0.15 + 0.1 + 0.5,
+        guard_s=0.2,
     ),
     "field": ChannelProfile(
         name="field",
@@ -247,6 +252,7 @@ PROFILES: dict[str, ChannelProfile] = {
         doppler_noise_std_mps=0.08,
         doppler_resolution_mps=0.01,
         ping_timeout_s=2 * 2000.0 / 1500.0 + 2 * 0.15 + 0.1 + 0.5,
+        guard_s=0.2,
     ),
 }
 
@@ -420,9 +426,12 @@ class Medium:
         kind: str,
         dst: str | None = None,
         payload: bytes = b"",
+        timeout_s: float | None = None,
     ) -> list[Output]:
         """A host's request to ``node``'s modem at time ``t``.
 
+        ``timeout_s`` sets this ping's listen window (as a host configures a real modem's ping
+        timeout); None uses the profile's ``ping_timeout_s``.
         ``kind``: ``ping`` (to ``dst``), ``unicast`` (``payload`` to ``dst``), ``broadcast``
         (``payload``) or ``reply`` (the payload this modem attaches to its ping answers; no
         airtime). Events due at or before ``t`` are processed first and their outputs lead the
@@ -435,7 +444,7 @@ class Medium:
         if kind not in REQUEST_KINDS:
             raise ValueError(f"request kind {kind!r} unknown: allowed {REQUEST_KINDS}")
         out = self.advance(t)
-        out.extend(self._request(t, node, kind, dst, bytes(payload)))
+        out.extend(self._request(t, node, kind, dst, bytes(payload), timeout_s))
         return out
 
     # -- requests ------------------------------------------------------------------------------
@@ -445,7 +454,8 @@ class Medium:
         return [Output(node, "status", ModemStatus(state="error", t=t, reason=reason))]
 
     def _request(
-        self, t: float, node: str, kind: str, dst: str | None, payload: bytes
+        self, t: float, node: str, kind: str, dst: str | None, payload: bytes,
+        timeout_s: float | None = None,
     ) -> list[Output]:
         m = self._modems[node]
         if len(payload) > MAX_PAYLOAD_BYTES:
@@ -476,7 +486,8 @@ class Medium:
             assert dst is not None
             exchange = _Exchange(src=node, dst=dst, start=t)
             m.exchange = exchange
-            self._schedule(t + self.profile.ping_timeout_s, "timeout", exchange)
+            wait = self.profile.ping_timeout_s if timeout_s is None else max(0.0, timeout_s)
+            self._schedule(t + wait, "timeout", exchange)
             airtime = self.profile.ping_airtime_s
             payload = b""
         else:

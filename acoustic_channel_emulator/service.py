@@ -69,7 +69,7 @@ class EmulatorService:
         except (KeyError_, m.MessageError) as e:
             self.errors.record("bad_request", key, e)
             return
-        now = self.clock.now()
+        now = max(self.clock.now(), self.medium.now)
         self.world.advance_to(now)
         dst = getattr(msg, "dst", None)
         if dst is not None and dst not in self.medium_nodes:
@@ -77,7 +77,8 @@ class EmulatorService:
             return
         self.requests += 1
         self._publish(self.medium.request(now, node, kind, dst=dst,
-                                          payload=getattr(msg, "payload", b"")))
+                                          payload=getattr(msg, "payload", b""),
+                                          timeout_s=getattr(msg, "timeout_s", None)))
 
     @property
     def medium_nodes(self) -> list[str]:
@@ -97,7 +98,7 @@ class EmulatorService:
                 nt = self.medium.next_time()
                 now = self.clock.now()
                 if nt is not None and now >= nt - _EPS:
-                    t = max(now, nt)
+                    t = max(now, nt, self.medium.now)
                     self.world.advance_to(t)
                     self._publish(self.medium.advance(t))
         finally:

@@ -35,6 +35,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from agent.estimator import BearingEstimator, Estimate
+from common.angles import wrap_2pi, wrap_pi
 
 __all__ = [
     "BEHAVIOURS",
@@ -55,15 +56,10 @@ __all__ = [
 _TAU = 2.0 * math.pi
 
 
-def _wrap_2pi(a: float) -> float:
-    r = a % _TAU
-    return 0.0 if r >= _TAU else r
-
-
 def _same_angle(a: float | None, b: float | None) -> bool:
     if a is None or b is None:
         return a is b
-    return abs((a - b + math.pi) % _TAU - math.pi) < 1e-12
+    return abs(wrap_pi(a - b)) < 1e-12
 
 
 # ----------------------------------------------------------------------------- interfaces
@@ -262,7 +258,7 @@ class _Base:
 
     def _emit(self, cmd: float | None, outside: bool | None, theta: float | None) -> ControlOutput:
         if cmd is not None:
-            cmd = _wrap_2pi(cmd)
+            cmd = wrap_2pi(cmd)
             self._cmd = cmd
         self._outside = outside
         self._theta = theta
@@ -292,7 +288,7 @@ class _FencingBase(_Base):
         cmd = self._inside_cmd(t, current_heading)
         if cmd is None or _same_angle(cmd, self._cmd):
             return None
-        self._cmd = _wrap_2pi(cmd)
+        self._cmd = wrap_2pi(cmd)
         return self._cmd
 
 
@@ -413,7 +409,7 @@ class RvbMilling(_Base):
             return None
         psi_dot = self.direction * self._k_rate * self.radius_m / r  # Eq. 2
         base = self._cmd if self._cmd is not None else current_heading
-        self._cmd = _wrap_2pi(base + psi_dot * dt)  # Eq. 4
+        self._cmd = wrap_2pi(base + psi_dot * dt)  # Eq. 4
         return self._cmd
 
 

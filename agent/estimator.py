@@ -31,14 +31,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.angles import wrap_2pi
+
 __all__ = ["BearingEstimator", "Estimate"]
-
-_TAU = 2.0 * math.pi
-
-
-def _wrap_2pi(a: float) -> float:
-    r = a % _TAU
-    return 0.0 if r >= _TAU else r
 
 
 @dataclass(frozen=True)
@@ -85,7 +80,7 @@ class BearingEstimator:
         k, _res, rank, _sv = np.linalg.lstsq(a, u_r, rcond=self.rcond)  # Eq. 7, min-norm
         k1, k2 = float(k[0]), float(k[1])
         return Estimate(
-            theta=_wrap_2pi(math.atan2(k2, k1)),  # Eq. 9
+            theta=wrap_2pi(math.atan2(k2, k1)),  # Eq. 9
             speed=math.hypot(k1, k2),
             well_conditioned=bool(rank == 2),
             n=n,

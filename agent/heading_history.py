@@ -21,18 +21,9 @@ import bisect
 import itertools
 import math
 
+from common.angles import wrap_2pi, wrap_pi
+
 __all__ = ["HeadingHistory"]
-
-_TAU = 2.0 * math.pi
-
-
-def _wrap_2pi(a: float) -> float:
-    r = a % _TAU
-    return 0.0 if r >= _TAU else r
-
-
-def _wrap_pi(a: float) -> float:
-    return (a + math.pi) % _TAU - math.pi
 
 
 class HeadingHistory:
@@ -75,7 +66,7 @@ class HeadingHistory:
             self.rejected += 1
             return
         # store unwrapped so linear interpolation goes the shorter way (across 0/2pi too)
-        h = self._h[-1] + _wrap_pi(heading_rad - self._h[-1]) if self._h else _wrap_2pi(heading_rad)
+        h = self._h[-1] + wrap_pi(heading_rad - self._h[-1]) if self._h else wrap_2pi(heading_rad)
         self._t.append(float(t))
         self._h.append(h)
         self._trim()
@@ -110,14 +101,14 @@ class HeadingHistory:
         """Heading at time ``t`` in [0, 2pi), or None if no sample covers ``t``."""
         if not self._covered(t):
             return None
-        return _wrap_2pi(self._value(t))
+        return wrap_2pi(self._value(t))
 
     def mean_between(self, t0: float, t1: float) -> float | None:
         """Time-weighted circular mean heading over ``[t0, t1]`` in [0, 2pi), or None.
 
-        None unless the whole interval is covered. ``t0 == t1`` gives ``at(t0)``; ``t1 < t0`` is
-        a ValueError. If the headings cancel out (e.g. exactly one full turn) the result is the
-        direction of a near-zero resultant and carries no information.
+        None unless the whole interval is covered, and None if the headings cancel out (e.g.
+        exactly one full turn: no mean direction). ``t0 == t1`` gives ``at(t0)``; ``t1 < t0`` is a
+        ValueError.
         """
         if t1 < t0:
             raise ValueError(f"mean_between: t1 = {t1!r} is before t0 = {t0!r}")
@@ -147,7 +138,9 @@ class HeadingHistory:
                 # exact integral of (cos, sin) of a linear angle
                 sx += (math.sin(hb) - math.sin(ha)) / dh * dt
                 sy += (math.cos(ha) - math.cos(hb)) / dh * dt
-        return _wrap_2pi(math.atan2(sy, sx))
+        if math.hypot(sx, sy) <= 1e-9 * (t1 - t0):
+            return None  # the headings cancel out (e.g. one full turn): no mean direction
+        return wrap_2pi(math.atan2(sy, sx))
 
     def _value_right(self, t: float) -> float:
         """Heading just after ``t`` (the later sample wins at a step)."""

@@ -28,9 +28,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["Plant", "PlantParams", "terminal_surge_speed"]
+from common.angles import wrap_2pi, wrap_pi
 
-_TAU = 2.0 * math.pi
+__all__ = ["Plant", "PlantParams", "terminal_surge_speed"]
 
 FloatArray = NDArray[np.float64]
 
@@ -80,15 +80,6 @@ def terminal_surge_speed(params: PlantParams, surge_n: float) -> float:
     return math.copysign(u, surge_n)
 
 
-def _wrap_2pi(a: FloatArray) -> FloatArray:
-    out = np.mod(a, _TAU)
-    return np.where(out >= _TAU, 0.0, out)  # np.mod(-tiny, 2pi) rounds up to 2pi
-
-
-def _wrap_pi(a: FloatArray) -> FloatArray:
-    return np.mod(a + math.pi, _TAU) - math.pi
-
-
 def _array(name: str, value: ArrayLike, n: int | None) -> FloatArray:
     arr = np.array(value, dtype=np.float64, ndmin=1)
     if arr.ndim != 1:
@@ -116,7 +107,7 @@ class Plant:
         self.x = _array("x", x, None)
         n = self.x.shape[0]
         self.y = _array("y", y, n)
-        self.psi = _wrap_2pi(_array("psi", psi, n))
+        self.psi = wrap_2pi(_array("psi", psi, n))
         self.u = np.zeros(n) if u is None else _array("u", u, n)
         self.v = np.zeros(n) if v is None else _array("v", v, n)
         self.surge_n = np.zeros(n)  # f_x, Eq. 13
@@ -135,7 +126,7 @@ class Plant:
                 f"heading_cmd_rad={heading_cmd_rad!r}"
             )
         self.surge_n[i] = surge_n
-        self.heading_cmd[i] = heading_cmd_rad % _TAU
+        self.heading_cmd[i] = wrap_2pi(float(heading_cmd_rad))
 
     def step(self, dt: float) -> None:
         """One explicit Euler step of Eqs. 12-15 (see the module docstring for the order)."""
@@ -146,10 +137,10 @@ class Plant:
         p = self.params
         # Eq. 12: constant-rate slew the shorter way, landing exactly on the command.
         max_turn = p.heading_rate_rad_s * dt
-        err = _wrap_pi(self.heading_cmd - self.psi)
+        err = wrap_pi(self.heading_cmd - self.psi)
         arrived = np.abs(err) <= max_turn
         slewed = self.psi + np.clip(err, -max_turn, max_turn)
-        self.psi = _wrap_2pi(np.where(arrived, self.heading_cmd, slewed))
+        self.psi = wrap_2pi(np.where(arrived, self.heading_cmd, slewed))
         # Eq. 13: forces from the previous velocities.
         f_u = self.surge_n - p.x_uu * self.u * np.abs(self.u) - p.x_u * self.u
         f_v = -p.y_vv * self.v * np.abs(self.v) - p.y_v * self.v

@@ -48,8 +48,8 @@ def wrap_pi(a: float | np.ndarray) -> float | np.ndarray:
     if isinstance(a, np.ndarray):
         r = wrap_2pi(a)
         return np.where(r > math.pi, r - TWO_PI, r)
-    r = wrap_2pi(float(a))
-    return r - TWO_PI if r > math.pi else r
+    w = wrap_2pi(float(a))
+    return w - TWO_PI if w > math.pi else w
 
 
 def circular_mean(

@@ -42,7 +42,7 @@ class ControllerConfig:
     dpsi_deg: float = 20.0  # RVB fencing rotation step (section 2.4.1)
     window: int = 5  # HEB FIFO length (Table 3)
     max_correction_deg: float = 90.0  # clip of D k (r - R_d) in Eqs. 1 and 11
-    inside: str = "random-turns"  # in-boundary behaviour of fencing
+    inside: str = "keep-heading"  # in-boundary behaviour of fencing (pool tests: keep heading)
     inside_period_s: float = 20.0  # random-turns: mean time between new headings
     tick_s: float = 1.0  # RVB milling heading loop period (Alg. 2)
     depth_m: float = 1.0
@@ -67,7 +67,7 @@ class InitialConfig:
 
 @dataclass(frozen=True)
 class SchedulerSection:
-    guard_s: float = 0.0
+    guard_s: float | None = None  # None: the channel profile's guard
     miss_limit: int = 3
     probe_every: int = 5
     speed_bound_mps: float = 1.0
@@ -206,7 +206,8 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
         raise ConfigError("initial.positions", list(i.positions),
                           f"layout 'explicit' needs one [x, y, heading_deg] per agent ({cfg.agents})")
     s = cfg.scheduler
-    _num("scheduler.guard_s", s.guard_s, lo=0.0, hi=10.0)
+    if s.guard_s is not None:
+        _num("scheduler.guard_s", s.guard_s, lo=0.0, hi=10.0)
     _int("scheduler.miss_limit", s.miss_limit, lo=1, hi=100)
     _int("scheduler.probe_every", s.probe_every, lo=1, hi=1000)
     _num("scheduler.speed_bound_mps", s.speed_bound_mps, lo=0.0, hi=20.0)

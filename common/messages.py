@@ -131,6 +131,7 @@ class PingRequest(Message):
     kind: ClassVar[str] = "tx/ping"
     dst: str
     t: float | None = None
+    timeout_s: float | None = None  # listen window for the answer; None: the modem's default
 
 
 @dataclass(frozen=True, slots=True)

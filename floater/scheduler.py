@@ -48,6 +48,7 @@ class SchedulerConfig:
     probe_every: int = 5
     rate_across_gaps: bool = False
     command_repeats: int = 3
+    answer_margin_s: float = 0.2  # host-side slack after the modem's listen window
 
     def __post_init__(self) -> None:
         if not self.agents:
@@ -62,7 +63,8 @@ class SchedulerConfig:
 class SendPing:
     agent_id: int
     at: float  # when to send it (after the guard)
-    deadline: float
+    deadline: float  # the scheduler gives up then, if the modem said nothing
+    window_s: float = 0.0  # how long the modem should listen for the answer
 
 
 @dataclass(frozen=True, slots=True)
@@ -152,17 +154,22 @@ class TdmaScheduler:
         grown = slot.range_m + self.config.speed_bound_mps * max(0.0, now - slot.t_meas)
         return min(self.config.max_range_m, grown)
 
-    def ping_deadline(self, agent_id: int, now: float) -> float:
+    def ping_window(self, agent_id: int, now: float) -> float:
+        """Airtimes + turnaround + 2 r / c for the range expected now + guard (+1 ms for ties)."""
         c = self.config
         r = self._expected_range(self.slots[agent_id], now)
-        return now + 2 * c.ping_airtime_s + c.turnaround_s + 2 * r / c.sound_speed_mps + c.guard_s
+        return 2 * c.ping_airtime_s + c.turnaround_s + 2 * r / c.sound_speed_mps + c.guard_s + 1e-3
+
+    def ping_deadline(self, agent_id: int, now: float) -> float:
+        return now + self.ping_window(agent_id, now) + self.config.answer_margin_s
 
     def _next_ping(self, now: float) -> SendPing:
         self._build_cycle(now)
         agent_id = self._queue.pop(0)
         self._current = agent_id
         self.slots[agent_id].attempts += 1
-        return SendPing(agent_id, now, self.ping_deadline(agent_id, now))
+        return SendPing(agent_id, now, self.ping_deadline(agent_id, now),
+                        self.ping_window(agent_id, now))
 
     def start(self, now: float) -> Action:
         return self._next_ping(now)

@@ -68,7 +68,8 @@ class FloaterService:
     def _send(self, action: SendPing | SendBroadcast) -> None:
         now = self.clock.now()
         if isinstance(action, SendPing):
-            self.bus.put(self._k_ping, m.PingRequest(dst=agent_node(action.agent_id), t=now).encode())
+            req = m.PingRequest(dst=agent_node(action.agent_id), t=now, timeout_s=action.window_s)
+            self.bus.put(self._k_ping, req.encode())
         else:
             payload = acoustic.encode_broadcast(action.packet)
             self.bus.put(self._k_bcast, m.BroadcastRequest(payload=payload, t=now).encode())

@@ -93,7 +93,7 @@ def scheduler_config(cfg: ScenarioConfig, profile: ChannelProfile) -> SchedulerC
         turnaround_s=profile.turnaround_s,
         data_airtime_s=profile.data_airtime_s,
         data_airtime_per_byte_s=profile.data_airtime_per_byte_s,
-        guard_s=s.guard_s,
+        guard_s=profile.guard_s if s.guard_s is None else s.guard_s,
         max_range_m=profile.max_range_m,
         speed_bound_mps=s.speed_bound_mps,
         miss_limit=s.miss_limit,
@@ -196,7 +196,13 @@ class Swarm:
 
 def compute_metrics(cfg: ScenarioConfig, rec: TruthRecorder) -> dict[str, Any]:
     """Per agent and for the run, from the true trajectory (Eqs. 16-22)."""
-    from common.metrics import aggregate_fencing, aggregate_milling, dips, range_error
+    from common.metrics import (
+        aggregate_fencing,
+        aggregate_milling,
+        dips,
+        milling_series,
+        range_error,
+    )
 
     shape = parse_shape(cfg.shape)
     fl = rec.arrays(FLOATER)
@@ -214,13 +220,8 @@ def compute_metrics(cfg: ScenarioConfig, rec: TruthRecorder) -> dict[str, Any]:
             per[node] = fencing_metrics(t, x, y, shape, fx, fy)
             all_dips.append(dips(t, range_error(x, y, shape, fx, fy)))
         else:
-            mm = milling_metrics(t, x, y, shape, fx, fy)
-            per[node] = mm
-            e = range_error(x, y, shape, fx, fy)
-            if mm.get("t_reach_s") is not None:
-                sel = t >= mm["t_reach_s"]
-                es = e[sel]
-                series.append((es, es - es.mean()) if es.size else (es, es))
+            per[node] = milling_metrics(t, x, y, shape, fx, fy)
+            series.append(milling_series(t, x, y, shape, fx, fy))
     run = aggregate_fencing(list(per.values()), all_dips) if fencing else aggregate_milling(series)
     return {"behaviour": cfg.behaviour, "shape": cfg.shape, "agents": cfg.agents,
             "profile": cfg.profile, "seed": cfg.seed, "duration_s": cfg.duration_s,

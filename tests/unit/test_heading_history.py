@@ -11,7 +11,8 @@ from agent.heading_history import HeadingHistory
 R = math.radians
 
 
-def _ang_err(a: float, b: float) -> float:
+def _ang_err(a: float | None, b: float) -> float:
+    assert a is not None
     return abs((a - b + math.pi) % (2 * math.pi) - math.pi)
 
 
@@ -101,3 +102,11 @@ def test_reversed_interval() -> None:
     with pytest.raises(ValueError, match="before"):
         h.mean_between(1.5, 1.0)
     assert h.mean_between(1.0, 1.0) == pytest.approx(0.0)
+
+
+def test_full_turn_has_no_mean() -> None:
+    h = HeadingHistory()
+    for k in range(5):
+        h.add(float(k), R(90.0 * k))  # one full turn at a constant rate over 4 s
+    assert h.mean_between(0.0, 4.0) is None
+    assert h.mean_between(0.0, 2.0) == pytest.approx(R(90.0))

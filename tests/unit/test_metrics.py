@@ -24,7 +24,9 @@ R0 = 30.0
 BEARING = 0.7  # radial out-and-back trajectories run along this bearing
 
 
-def radial(e: np.ndarray, radius: float = R0, bearing: float = BEARING) -> tuple[np.ndarray, ...]:
+def radial(
+    e: np.ndarray, radius: float = R0, bearing: float = BEARING
+) -> tuple[np.ndarray, np.ndarray]:
     """x, y of an agent on a fixed bearing whose range is radius + e."""
     r = radius + e
     return r * math.cos(bearing), r * math.sin(bearing)
@@ -38,8 +40,8 @@ def piecewise(t: np.ndarray, knots: list[tuple[float, float]]) -> np.ndarray:
 # samples at 0.2 + 0.3 k: the boundary crossings at 3, 7, 11, ... fall between samples
 T = 0.2 + 0.3 * np.arange(61)  # 0.2 .. 18.2 s
 ONE_DIP = [(0.0, -1.0), (2.0, -1.0), (5.0, 2.0), (8.0, -1.0), (20.0, -1.0)]
-# second dip: exit at 11, peak 1 at 12, back at 13 -> duration 2
-TWO_DIPS = [*ONE_DIP[:-1], (10.0, -1.0), (12.0, 1.0), (14.0, -1.0), (20.0, -1.0)]
+# second dip: exit at 11.2, peak 1 at 12.2 (a sample), back at 13.2 -> duration 2
+TWO_DIPS = [*ONE_DIP[:-1], (10.2, -1.0), (12.2, 1.0), (14.2, -1.0), (20.0, -1.0)]
 
 
 # --- range error ----------------------------------------------------------------------------------
@@ -50,7 +52,9 @@ def test_range_error_circle_and_square() -> None:
     y = np.array([0.0, 29.0, 0.0, 10.0])
     assert np.allclose(range_error(x, y, Circle(R0)), [0.0, -1.0, 1.0, math.hypot(10, 10) - 30])
     # square side 60: R_d(45 deg) = 30 sqrt 2, so the corner is on the boundary
-    assert np.allclose(range_error(np.array([30.0, 31.0]), np.array([30.0, 0.0]), Square(60)), [0, 1])
+    assert np.allclose(
+        range_error(np.array([30.0, 31.0]), np.array([30.0, 0.0]), Square(60)), [0, 1]
+    )
 
 
 def test_range_error_moving_floater() -> None:
@@ -94,7 +98,7 @@ def test_two_dips_pooled_in_one_record() -> None:
     ds = dips(T, e)
     assert [(round(d.t_start, 9), round(d.t_end, 9), round(d.peak_m, 9)) for d in ds] == [
         (3.0, 7.0, 2.0),
-        (11.0, 13.0, 1.0),
+        (11.2, 13.2, 1.0),
     ]
     m = fencing_metrics(T, *radial(e), Circle(R0))
     assert m["dips"] == 2
@@ -113,8 +117,9 @@ def test_open_dip_at_end_and_outside_start_not_counted() -> None:
     assert ds[0].t_start == pytest.approx(3.0) and ds[0].t_end == pytest.approx(7.0)
     m = fencing_metrics(T, *radial(e), Circle(R0))
     assert (m["dips"], m["mre_m"], m["art_s"]) == (1, pytest.approx(2.0), pytest.approx(4.0))
-    # the open excursion reaches 3.2 m but is not a dip; its time outside still counts
-    assert m["time_outside_frac"] == pytest.approx((1.0 + 4.0 + 3.2) / 18.0)
+    # the open excursion reaches 3.2 m but is not a dip; its time outside still counts, as does
+    # the start (outside from the first sample at 0.2 s until 1 s)
+    assert m["time_outside_frac"] == pytest.approx((0.8 + 4.0 + 3.2) / 18.0)
 
 
 def test_no_dips_gives_zeros() -> None:
@@ -268,11 +273,14 @@ def test_milling_mre_is_zero_when_always_inside() -> None:
 
 def test_milling_on_square_uses_e_not_r() -> None:
     # riding the square path 0.2 m outside: r varies from 30 to 42 m, e is a constant 0.2
+    # (never within 0.05 m of the path, so count the whole record)
     sq = parse_shape("square:60")
     theta = np.linspace(0.0, 2 * math.pi, 721)[:-1]
     r = sq.r_d_array(theta) + 0.2
     t = np.arange(len(theta), dtype=float)
-    m = milling_metrics(t, r * np.cos(theta), r * np.sin(theta), sq)
+    x, y = r * np.cos(theta), r * np.sin(theta)
+    assert milling_metrics(t, x, y, sq)["reached"] is False
+    m = milling_metrics(t, x, y, sq, settle="none")
     assert m["mu_m"] == pytest.approx(0.2)
     assert m["sigma_m"] == pytest.approx(0.0, abs=1e-9)
     assert float(np.std(r)) > 3.0  # what the naive RMS of r - mean r would have reported

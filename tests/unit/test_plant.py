@@ -42,7 +42,9 @@ def test_heading_slews_at_set_rate_and_lands_on_command() -> None:
 
 
 @pytest.mark.parametrize(("start", "cmd", "half_way"), [(350.0, 10.0, 355.0), (10.0, 350.0, 5.0)])
-def test_heading_slews_the_short_way_across_north(start: float, cmd: float, half_way: float) -> None:
+def test_heading_slews_the_short_way_across_north(
+    start: float, cmd: float, half_way: float
+) -> None:
     p = Plant(PlantParams(), [0.0], [0.0], [math.radians(start)])
     p.set_command(0, 0.0, math.radians(cmd))
     p.advance(1.0 / 6.0)  # 5 deg at 30 deg/s
@@ -52,7 +54,9 @@ def test_heading_slews_the_short_way_across_north(start: float, cmd: float, half
     assert 0.0 <= p.psi[0] < 2 * math.pi
 
 
-@pytest.mark.parametrize(("psi_deg", "axis"), [(0.0, "x"), (90.0, "y"), (180.0, "-x"), (270.0, "-y")])
+@pytest.mark.parametrize(
+    ("psi_deg", "axis"), [(0.0, "x"), (90.0, "y"), (180.0, "-x"), (270.0, "-y")]
+)
 def test_straight_line_along_heading(psi_deg: float, axis: str) -> None:
     u0 = _terminal_u(F_X)
     psi = math.radians(psi_deg)

@@ -94,15 +94,16 @@ def test_slot_deadline_follows_the_measured_range() -> None:
     s = sched(2, ping_airtime_s=0.1, turnaround_s=0.05, guard_s=0.1, speed_bound_mps=0.0,
               max_range_m=1500.0)
     p = ping(s.start(0.0))
-    assert p.deadline == pytest.approx(0.25 + 2 * 1500 / 1500 + 0.1)  # unknown: max range
+    assert p.window_s == pytest.approx(0.25 + 2 * 1500 / 1500 + 0.1, abs=2e-3)  # unknown: max
+    assert p.deadline == pytest.approx(p.window_s + 0.2)
     bcast(s.on_range(0.3, 1, 15.0, 0.2))
     s.on_broadcast_done(1.3)
     bcast(s.on_range(1.6, 2, 750.0, 1.5))
     p = ping(s.on_broadcast_done(2.6))
     assert p.agent_id == 1
     assert p.at == pytest.approx(2.7)
-    assert p.deadline - p.at == pytest.approx(0.25 + 2 * 15 / 1500 + 0.1)
-    assert s.ping_deadline(2, 0.0) == pytest.approx(0.25 + 2 * 750 / 1500 + 0.1)
+    assert p.window_s == pytest.approx(0.25 + 2 * 15 / 1500 + 0.1, abs=2e-3)
+    assert s.ping_window(2, 0.0) == pytest.approx(0.25 + 2 * 750 / 1500 + 0.1, abs=2e-3)
 
 
 def test_large_swarm_is_carried_fairly_over_several_broadcasts() -> None:

@@ -157,7 +157,9 @@ def test_circle_eq10() -> None:
 def test_square_against_table_1() -> None:
     L = 60.0
     sq = Square(L)
-    assert sorted(sq.vertices) == sorted([(30.0, 30.0), (30.0, -30.0), (-30.0, 30.0), (-30.0, -30.0)])
+    assert sorted(sq.vertices) == sorted(
+        [(30.0, 30.0), (30.0, -30.0), (-30.0, 30.0), (-30.0, -30.0)]
+    )
     # edges: north side (bearing 0) heads east, east side south, south side west, west side north
     assert sq.psi_d(0.0) == pytest.approx(90 * DEG)
     assert sq.psi_d(90 * DEG) == pytest.approx(180 * DEG)
@@ -290,7 +292,14 @@ def test_constructor_errors() -> None:
 
 @pytest.mark.parametrize(
     "spec",
-    [*SHAPES, "circle:30.5", "square:0.1", "star:30,10.25", "ellipse:1e-3,7", "polygon:1,0;0,1;-1,0;0,-1.5"],
+    [
+        *SHAPES,
+        "circle:30.5",
+        "square:0.1",
+        "star:30,10.25",
+        "ellipse:1e-3,7",
+        "polygon:1,0;0,1;-1,0;0,-1.5",
+    ],
 )
 def test_spec_round_trip(spec: str) -> None:
     shape = parse_shape(spec)
@@ -308,5 +317,11 @@ def test_spec_text_and_names() -> None:
     assert Star(30, 10).spec() == "star:30,10"
     assert Ellipse(40, 20.5).spec() == "ellipse:40,20.5"
     assert parse_shape("  Circle : 30 ").spec() == "circle:30"
-    assert [parse_shape(s).name for s in SHAPES] == ["circle", "square", "star", "ellipse", "polygon"]
+    assert [parse_shape(s).name for s in SHAPES] == [
+        "circle",
+        "square",
+        "star",
+        "ellipse",
+        "polygon",
+    ]
     assert parse_shape("square:60") != parse_shape("polygon:30,-30;30,30;-30,30;-30,-30")
