@@ -22,7 +22,7 @@ from acoustic_channel_emulator.world import World
 from common import messages as m
 from common.bus import Bus, BusClosed
 from common.clock import Clock
-from common.keys import FLOATER, Keys, KeyError_, parse_modem_key, parse_node_key
+from common.keys import FLOATER, KeyError_, Keys, parse_modem_key, parse_node_key
 from common.service import ErrorLog, Stopper, next_sample
 
 log = logging.getLogger("hsurf.emulator")

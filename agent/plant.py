@@ -28,11 +28,14 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from common.angles import wrap_2pi, wrap_pi
+from common.angles import wrap_2pi
 
 __all__ = ["Plant", "PlantParams", "terminal_surge_speed"]
 
 FloatArray = NDArray[np.float64]
+
+
+_TWO_PI = 2.0 * math.pi
 
 
 @dataclass(frozen=True)
@@ -53,7 +56,7 @@ class PlantParams:
     heading_rate_rad_s: float = math.radians(30.0)
     current_x_mps: float = 0.0
     current_y_mps: float = 0.0
-    dt_s: float = 0.05
+    dt_s: float = 0.1
 
     def __post_init__(self) -> None:
         for name in ("mass_kg", "heading_rate_rad_s", "dt_s"):
@@ -137,10 +140,11 @@ class Plant:
         p = self.params
         # Eq. 12: constant-rate slew the shorter way, landing exactly on the command.
         max_turn = p.heading_rate_rad_s * dt
-        err = wrap_pi(self.heading_cmd - self.psi)
+        # (-pi, pi] error; np.mod is the hot path here, so the generic helpers are inlined.
+        err = math.pi - np.mod(math.pi - (self.heading_cmd - self.psi), _TWO_PI)
         arrived = np.abs(err) <= max_turn
-        slewed = self.psi + np.clip(err, -max_turn, max_turn)
-        self.psi = wrap_2pi(np.where(arrived, self.heading_cmd, slewed))
+        slewed = np.mod(self.psi + np.clip(err, -max_turn, max_turn), _TWO_PI)
+        self.psi = np.where(arrived, self.heading_cmd, slewed)
         # Eq. 13: forces from the previous velocities.
         f_u = self.surge_n - p.x_uu * self.u * np.abs(self.u) - p.x_u * self.u
         f_v = -p.y_vv * self.v * np.abs(self.v) - p.y_v * self.v

@@ -1,4 +1,4 @@
-"""An agent's controller service: the paper's behaviours over the agent's own modem and vehicle link.
+"""An agent's controller service: the paper's behaviours over its own modem and vehicle link.
 
 The controller sees only what a real agent sees: its own modem events (``modem/agent<N>/rx/*``)
 and its own heading and depth (``vehicle/agent<N>/state``). It never subscribes to simulation
@@ -54,7 +54,7 @@ class BehaviourParams:
     window: int = 5
     max_correction_deg: float = 90.0
     inside: str = "random-turns"
-    inside_period_s: float = 20.0
+    inside_period_s: float = 10.0
 
 
 @dataclass(frozen=True)

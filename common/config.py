@@ -1,9 +1,10 @@
 """Scenario configuration: one TOML file, validated field by field.
 
-Every section maps to a frozen dataclass; every field has a default (the paper's simulation set-up
-of Tables 3 and 6-7), so an empty file, or no file, is the paper's HEB Fencing scenario. Command-line
-options override the file. Any wrong value raises :class:`ConfigError`, whose message names the
-field (``section.name``), the value and what is allowed; the CLI prints it and exits with code 2.
+Every section maps to a frozen dataclass; every field has a default (the paper's simulation
+set-up of Tables 3 and 6-7), so an empty file, or no file, is the paper's HEB Fencing scenario.
+Command-line options override the file. Any wrong value raises :class:`ConfigError`, whose
+message names the field (``section.name``), the value and what is allowed; the CLI prints it and
+exits with code 2.
 
 See ``docs/scenarios.md`` for every field.
 """
@@ -42,8 +43,8 @@ class ControllerConfig:
     dpsi_deg: float = 20.0  # RVB fencing rotation step (section 2.4.1)
     window: int = 5  # HEB FIFO length (Table 3)
     max_correction_deg: float = 90.0  # clip of D k (r - R_d) in Eqs. 1 and 11
-    inside: str = "keep-heading"  # in-boundary behaviour of fencing (pool tests: keep heading)
-    inside_period_s: float = 20.0  # random-turns: mean time between new headings
+    inside: str = "random-turns"  # in-boundary behaviour of fencing (calibrated, see docs)
+    inside_period_s: float = 10.0  # random-turns: time between new headings (calibrated)
     tick_s: float = 1.0  # RVB milling heading loop period (Alg. 2)
     depth_m: float = 1.0
 
@@ -51,8 +52,8 @@ class ControllerConfig:
 @dataclass(frozen=True)
 class VehicleConfig:
     mass_kg: float = 8.0  # dry 4 kg (Table 4) + added mass; see docs/paper-reproduction.md
-    heading_rate_deg_s: float = 30.0  # constant slew rate of Eq. 12
-    dt_s: float = 0.05  # plant integration step
+    heading_rate_deg_s: float = 20.0  # constant slew rate of Eq. 12 (calibrated)
+    dt_s: float = 0.1  # plant integration step
     current_x_mps: float = 0.0
     current_y_mps: float = 0.0
     state_rate_hz: float = 5.0  # vehicle-link telemetry rate (heading, depth)
@@ -204,7 +205,8 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
         positions.append(tuple(_num(f"initial.positions[{n}]", q) for q in p))  # type: ignore[arg-type]
     if i.layout == "explicit" and len(positions) < cfg.agents:
         raise ConfigError("initial.positions", list(i.positions),
-                          f"layout 'explicit' needs one [x, y, heading_deg] per agent ({cfg.agents})")
+                          f"layout 'explicit' needs one [x, y, heading_deg] per agent "
+                          f"({cfg.agents})")
     s = cfg.scheduler
     if s.guard_s is not None:
         _num("scheduler.guard_s", s.guard_s, lo=0.0, hi=10.0)

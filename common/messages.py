@@ -33,29 +33,47 @@ class Message:
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {}
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
+        for name, _hint, _req in _plan(type(self)):
+            v = getattr(self, name)
             if v is None:
                 continue  # optional fields are absent rather than nil
-            out[f.name] = v
+            out[name] = v
         return out
 
     def encode(self) -> bytes:
         return msgpack.packb(self.to_dict(), use_bin_type=True)
 
 
-_HINTS: dict[type, dict[str, Any]] = {}
+_PLAN: dict[type, list[tuple[str, Any, bool]]] = {}
 
 
-def _hints(cls: type) -> dict[str, Any]:
-    h = _HINTS.get(cls)
-    if h is None:
-        h = typing.get_type_hints(cls)
-        _HINTS[cls] = h
-    return h
+def _plan(cls: type) -> list[tuple[str, Any, bool]]:
+    """(name, type hint, required) of each field, computed once per message class."""
+    p = _PLAN.get(cls)
+    if p is None:
+        hints = typing.get_type_hints(cls)
+        p = [
+            (f.name, hints[f.name],
+             f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
+            for f in dataclasses.fields(cls)
+        ]
+        _PLAN[cls] = p
+    return p
+
+
+_SCALARS = {float: (int, float), int: (int,), bool: (bool,), str: (str,), bytes: (bytes,)}
 
 
 def _check(cls: type, name: str, hint: Any, v: Any, where: str) -> Any:
+    # Fast path: the value already has the declared scalar type.
+    ok = _SCALARS.get(hint)
+    if ok is not None and type(v) in ok and (hint is bool or type(v) is not bool):
+        if hint is float:
+            fv = float(v)
+            if not math.isfinite(fv):
+                raise MessageError(f"{where}: {cls.kind}.{name} = {v!r} is not finite")
+            return fv
+        return v
     origin = typing.get_origin(hint)
     args = typing.get_args(hint)
     if origin in (typing.Union, types.UnionType):
@@ -100,13 +118,12 @@ def _check(cls: type, name: str, hint: Any, v: Any, where: str) -> Any:
 def from_dict(cls: type[M], d: Any, where: str = "?") -> M:
     if not isinstance(d, dict):
         raise MessageError(f"{where}: {cls.kind} payload is {type(d).__name__}, expected a map")
-    hints = _hints(cls)
     kwargs: dict[str, Any] = {}
-    for f in dataclasses.fields(cls):
-        if f.name in d:
-            kwargs[f.name] = _check(cls, f.name, hints[f.name], d[f.name], where)
-        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-            raise MessageError(f"{where}: {cls.kind} lacks required field {f.name!r}")
+    for name, hint, required in _plan(cls):
+        if name in d:
+            kwargs[name] = _check(cls, name, hint, d[name], where)
+        elif required:
+            raise MessageError(f"{where}: {cls.kind} lacks required field {name!r}")
     try:
         return cls(**kwargs)
     except (TypeError, ValueError) as e:
@@ -117,7 +134,9 @@ def decode(cls: type[M], data: bytes, where: str = "?") -> M:
     try:
         d = msgpack.unpackb(data, raw=False)
     except Exception as e:  # msgpack raises several unrelated types
-        raise MessageError(f"{where}: {cls.kind} is not valid MessagePack ({e})") from e
+        raise MessageError(
+            f"{where}: {cls.kind} is not valid MessagePack ({type(e).__name__}: {e})"
+        ) from e
     return from_dict(cls, d, where)
 
 

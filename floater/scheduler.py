@@ -116,7 +116,7 @@ class TdmaScheduler:
 
     # -- commands -------------------------------------------------------------------------------
     def queue_command(self, command: Command) -> None:
-        """Ride ``command`` in the next broadcasts until every target confirms or repeats run out."""
+        """Ride ``command`` in the next broadcasts until all targets confirm or repeats run out."""
         self._commands.append((command, self.config.command_repeats))
 
     def pending_commands(self) -> list[Command]:

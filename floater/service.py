@@ -13,7 +13,7 @@ from common import acoustic
 from common import messages as m
 from common.bus import Bus, BusClosed
 from common.clock import Clock
-from common.keys import FLOATER, Keys, KeyError_, agent_id_of, agent_node
+from common.keys import FLOATER, KeyError_, Keys, agent_id_of, agent_node
 from common.service import ErrorLog, Stopper, next_sample
 from floater.scheduler import SendBroadcast, SendPing, TdmaScheduler
 

@@ -9,11 +9,11 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from common.keys import FLOATER  # noqa: E402
-from common.shapes import parse_shape  # noqa: E402
+from common.keys import FLOATER
+from common.shapes import parse_shape
 
 # Fixed metadata keeps the PNG byte-identical from run to run.
 _META = {"Software": "hsurf"}

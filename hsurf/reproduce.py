@@ -1,0 +1,139 @@
+"""``hsurf reproduce paper``: every simulation row of the paper's Tables 6 and 7, side by side.
+
+Each row is run with several seeds (initial positions and headings differ per seed); the median of
+each metric is reported with its min-max range, because one 1000 s run holds only a handful of
+dips and a single seed would make a noisy comparison. The first seed's run folder keeps its
+figure.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+
+@dataclass(frozen=True)
+class Row:
+    id: str
+    table: str
+    title: str
+    behaviour: str
+    shape: str
+    agents: int
+    paper: dict[str, float]
+    overrides: dict[str, Any] = field(default_factory=dict)
+    note: str = ""
+
+
+FENCING = ("mre_m", "mpe_m", "art_s")
+MILLING = ("mre_m", "sigma_m", "mu_m")
+
+ROWS: tuple[Row, ...] = (
+    Row("t6-heb-fencing-1", "Table 6", "HEB Fencing, circle 30 m, 1 agent", "heb-fencing",
+        "circle:30", 1, {"mre_m": 1.458, "mpe_m": 0.698, "art_s": 8.437},
+        note="calibration row"),
+    Row("t6-heb-fencing-2", "Table 6", "HEB Fencing, circle 30 m, 2 agents", "heb-fencing",
+        "circle:30", 2, {"mre_m": 1.461, "mpe_m": 0.706, "art_s": 10.113}),
+    Row("t6-heb-fencing-3", "Table 6", "HEB Fencing, circle 30 m, 3 agents", "heb-fencing",
+        "circle:30", 3, {"mre_m": 1.905, "mpe_m": 0.778, "art_s": 13.531}),
+    Row("s241-rvb-fencing-3", "Sec. 2.4.1", "RVB Fencing, circle 30 m, 3 agents",
+        "rvb-fencing", "circle:30", 3, {"mre_m": 4.0, "art_s": 22.4},
+        note="paper: MRE about 4 m, ART 22.4 s"),
+    Row("fig5-heb-fencing-square-3", "Fig. 5", "HEB Fencing, square 60 m, 3 agents",
+        "heb-fencing", "square:60", 3, {}, note="figure only in the paper"),
+    Row("fig5-heb-fencing-star-3", "Fig. 5", "HEB Fencing, star 30/10 m, 3 agents",
+        "heb-fencing", "star:30,10", 3, {}, note="figure only in the paper"),
+    Row("t7-heb-milling-1", "Table 7", "HEB Milling, circle 30 m, 1 agent", "heb-milling",
+        "circle:30", 1, {"mre_m": 0.0, "sigma_m": 0.0177, "mu_m": -0.160}),
+    Row("t7-heb-milling-2", "Table 7", "HEB Milling, circle 30 m, 2 agents", "heb-milling",
+        "circle:30", 2, {"mre_m": 0.0, "sigma_m": 0.0397, "mu_m": -0.102}),
+    Row("t7-heb-milling-3", "Table 7", "HEB Milling, circle 30 m, 3 agents", "heb-milling",
+        "circle:30", 3, {"mre_m": 0.0879, "sigma_m": 0.0625, "mu_m": 0.00501}),
+    Row("t7-rvb-milling-30-3", "Table 7", "RVB Milling, circle 30 m, 3 agents", "rvb-milling",
+        "circle:30", 3, {"mre_m": 2.875, "sigma_m": 0.00976, "mu_m": 0.0970}),
+    Row("t7-rvb-milling-2-3", "Table 7", "RVB Milling, circle 2 m, 3 agents", "rvb-milling",
+        "circle:2", 3, {"mre_m": 3.321, "sigma_m": 0.133, "mu_m": 1.221}),
+    Row("s242-heb-milling-square-3", "Sec. 2.4.2", "HEB Milling, square 60 m, 3 agents",
+        "heb-milling", "square:60", 3, {"mre_m": 5.0}, note="paper: MRE about 5 m at corners"),
+    Row("s242-heb-milling-star-3", "Sec. 2.4.2", "HEB Milling, star 30/10 m, 3 agents",
+        "heb-milling", "star:30,10", 3, {"mre_m": 8.0}, note="paper: MRE about 8 m"),
+)
+
+
+def _run_one(job: tuple[Row, int, float, str, bool]) -> dict[str, Any]:
+    from common.config import load
+    from hsurf.simulation import run_scenario
+
+    row, seed, duration, out, figure = job
+    over = {"behaviour": row.behaviour, "shape": row.shape, "agents": row.agents,
+            "seed": seed, "duration_s": duration, "name": row.id, **row.overrides}
+    cfg = load(None, over)
+    res = run_scenario(cfg, out, figure=figure)
+    return res.metrics["run"]
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.3g}" if abs(v) < 100 else f"{v:.1f}"
+    return str(v)
+
+
+def reproduce_paper(out: Path, *, seeds: int = 5, duration_s: float = 1000.0,
+                    jobs: int = 2, rows: tuple[Row, ...] = ROWS) -> list[dict[str, Any]]:
+    out.mkdir(parents=True, exist_ok=True)
+    work = [(r, s, duration_s, str(out / r.id / f"seed{s}"), s == 1)
+            for r in rows for s in range(1, seeds + 1)]
+    with ProcessPoolExecutor(max_workers=max(1, jobs)) as ex:
+        results = list(tqdm(ex.map(_run_one, work), total=len(work), desc="paper rows",
+                            unit="run"))
+    entries: list[dict[str, Any]] = []
+    for i, r in enumerate(rows):
+        runs = results[i * seeds:(i + 1) * seeds]
+        names = FENCING if r.behaviour.endswith("fencing") else MILLING
+        ours: dict[str, Any] = {}
+        spread: dict[str, Any] = {}
+        for k in names:
+            vals = [x[k] for x in runs if x.get(k) is not None]
+            ours[k] = statistics.median(vals) if vals else None
+            spread[k] = [min(vals), max(vals)] if vals else None
+        if r.behaviour.endswith("fencing"):
+            ours["dips"] = statistics.median(x["dips"] for x in runs)
+        entries.append({
+            "id": r.id, "table": r.table, "title": r.title, "note": r.note,
+            "what": {"behaviour": r.behaviour, "shape": r.shape, "agents": r.agents,
+                     "profile": "paper", "duration_s": duration_s, "seeds": seeds,
+                     **r.overrides},
+            "paper": r.paper, "ours": ours, "ours_range": spread,
+            "runs": [str(Path(r.id) / f"seed{s}") for s in range(1, seeds + 1)],
+        })
+    (out / "results.json").write_text(json.dumps(entries, indent=2) + "\n")
+    (out / "paper.md").write_text(paper_markdown(entries))
+    return entries
+
+
+def paper_markdown(entries: list[dict[str, Any]]) -> str:
+    lines = ["| row | metric | paper | ours (median) | ours (min-max) | diff |",
+             "|---|---|---|---|---|---|"]
+    for e in entries:
+        for k, v in e["ours"].items():
+            if k == "dips":
+                continue
+            p = e["paper"].get(k)
+            rng = e["ours_range"].get(k)
+            diff = "-"
+            if p is not None and v is not None and abs(p) > 1e-9:
+                diff = f"{(v - p) / abs(p) * 100:+.0f}%"
+            lines.append(f"| {e['title']} | {k} | {_fmt(p)} | {_fmt(v)} | "
+                         f"{_fmt(rng[0]) + '-' + _fmt(rng[1]) if rng else '-'} | {diff} |")
+    seeds = entries[0]["what"]["seeds"] if entries else 0
+    return ("# Paper reproduction (generated by `hsurf reproduce paper`)\n\n"
+            f"Profile `paper`, {seeds} seeds per row, median reported.\n\n"
+            + "\n".join(lines) + "\n")

@@ -1,0 +1,175 @@
+"""End-to-end runs of every behaviour, all services in one process under virtual time."""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from common import messages as m
+from common.bus import InProcessBus
+from common.clock import VirtualClock, VirtualTimeLoop
+from common.config import load
+from common.keys import Keys
+from hsurf.simulation import Swarm, compute_metrics, run_scenario
+
+
+@pytest.mark.parametrize(
+    ("behaviour", "shape"),
+    [("heb-fencing", "circle:30"), ("rvb-fencing", "circle:30"),
+     ("heb-milling", "circle:30"), ("rvb-milling", "circle:30"),
+     ("heb-fencing", "star:30,10"), ("heb-milling", "square:60")],
+)
+def test_each_behaviour_end_to_end(behaviour: str, shape: str) -> None:
+    cfg = load(None, {"behaviour": behaviour, "shape": shape, "agents": 2, "duration_s": 400,
+                      "output.figure": False})
+    res = run_scenario(cfg)
+    met = res.metrics
+    c = met["counters"]
+    # The TDMA loop ran: about one range per agent slot of ~1 s, no timeouts in `paper`.
+    assert c["ranges"] > 300 and c["ping_timeouts"] == 0
+    assert all(n > 100 for n in c["range_updates_per_agent"].values())
+    assert sum(sum(v.values()) for v in c["errors"].values()) == 0
+    run = met["run"]
+    if behaviour.endswith("fencing"):
+        assert run["mre_m"] < 6.0  # fenced: never far outside
+        for node in ("agent1", "agent2"):
+            a = res.swarm.recorder.arrays(node)
+            r = (a["x"] ** 2 + a["y"] ** 2) ** 0.5
+            assert r.max() < 30 * 1.5 + 6
+    else:
+        assert run["agents_reached"] == 2
+        assert abs(run["mu_m"]) < 3.0
+
+
+def test_same_seed_same_files_byte_for_byte(tmp_path: Path) -> None:
+    cfg = load(None, {"agents": 2, "duration_s": 150})
+    run_scenario(cfg, tmp_path / "a")
+    run_scenario(cfg, tmp_path / "b")
+    for f in ("metrics.json", "trajectory.csv", "figure.png"):
+        assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
+    other = load(None, {"agents": 2, "duration_s": 150, "seed": 2})
+    run_scenario(other, tmp_path / "c", figure=False)
+    assert (tmp_path / "c" / "trajectory.csv").read_bytes() != (
+        tmp_path / "a" / "trajectory.csv").read_bytes()
+
+
+def test_trajectory_has_every_node_every_half_second(tmp_path: Path) -> None:
+    cfg = load(None, {"agents": 3, "duration_s": 60})
+    run_scenario(cfg, tmp_path, figure=False)
+    lines = (tmp_path / "trajectory.csv").read_text().splitlines()
+    assert lines[0] == "t,node,x,y,psi,u,v"
+    rows = [ln.split(",") for ln in lines[1:]]
+    nodes = {r[1] for r in rows}
+    assert nodes == {"floater", "agent1", "agent2", "agent3"}
+    t_agent1 = [float(r[0]) for r in rows if r[1] == "agent1"]
+    steps = {round(b - a, 3) for a, b in itertools.pairwise(t_agent1)}
+    assert steps == {0.5}
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert set(metrics["per_agent"]) == {"agent1", "agent2", "agent3"}
+    for k in ("mre_m", "mpe_m", "art_s", "dips"):
+        assert k in metrics["run"] and k in metrics["per_agent"]["agent1"]
+
+
+def test_malformed_packets_are_counted_and_dropped() -> None:
+    cfg = load(None, {"agents": 2, "duration_s": 200})
+    loop = VirtualTimeLoop()
+    clock = VirtualClock(loop)
+    bus = InProcessBus()
+    swarm = Swarm.build(cfg, bus, clock)
+    keys = Keys(cfg.fleet)
+
+    async def inject() -> None:
+        await clock.sleep(50.0)
+        bad_acoustic = m.BroadcastEvent(src="floater", payload=b"\xff\x00garbage", t=clock.now())
+        bus.put(keys.modem_rx("agent1", "broadcast"), bad_acoustic.encode())
+        bus.put(keys.modem_rx("agent1", "broadcast"), b"\xc1 not msgpack")
+        bus.put(keys.modem_tx("floater", "ping"), m.BroadcastRequest(payload=b"x").encode())
+        bus.put(keys.vehicle_cmd("agent2"), b"\x93\x01\x02\x03")
+        bus.put(keys.operator_command(), m.OperatorCommand(t=1.0, op="fly").encode())
+
+    async def main() -> None:
+        task = asyncio.create_task(inject())
+        await swarm.run(cfg.duration_s)
+        await task
+
+    asyncio.set_event_loop(loop)
+    try:
+        loop.run_until_complete(main())
+    finally:
+        asyncio.set_event_loop(None)
+        loop.close()
+    errs = swarm.error_counts()
+    assert errs["agent1"] == {"bad_broadcast": 2}
+    assert errs["emulator"] == {"bad_request": 1}
+    assert errs["vehicles"] == {"bad_command": 1}
+    assert errs["floater"] == {"bad_operator_command": 1}
+    # ... and nothing else was lost: agent1 kept ranging after the garbage.
+    assert swarm.agents[0].updates > 80  # one range per 2-agent cycle of ~2.1 s
+    met = compute_metrics(cfg, swarm.recorder)
+    assert met["run"]["mre_m"] < 6.0
+
+
+def test_runtime_behaviour_switch_by_operator_command() -> None:
+    cfg = load(None, {"agents": 2, "duration_s": 400})
+    loop = VirtualTimeLoop()
+    clock = VirtualClock(loop)
+    bus = InProcessBus()
+    swarm = Swarm.build(cfg, bus, clock)
+    keys = Keys(cfg.fleet)
+
+    async def command() -> None:
+        await clock.sleep(100.0)
+        req = m.OperatorCommand(t=clock.now(), op="set_behaviour",
+                                args={"behaviour": "heb-milling", "direction": -1})
+        bus.put(keys.operator_command(), req.encode())
+
+    async def main() -> None:
+        task = asyncio.create_task(command())
+        await swarm.run(cfg.duration_s)
+        await task
+
+    asyncio.set_event_loop(loop)
+    try:
+        loop.run_until_complete(main())
+    finally:
+        asyncio.set_event_loop(None)
+        loop.close()
+    for a in swarm.agents:
+        assert a.params.behaviour == "heb-milling" and a.params.direction == -1
+        assert a.cmd_seq == 1
+    # After the switch both agents mill near the 30 m path.
+    for node in ("agent1", "agent2"):
+        arr = swarm.recorder.arrays(node)
+        late = arr["t"] > 350
+        r = (arr["x"][late] ** 2 + arr["y"][late] ** 2) ** 0.5
+        assert abs(r.mean() - 30.0) < 3.0
+
+
+def _hsurf(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "hsurf.cli", *args], capture_output=True,
+                          text=True, cwd=cwd, timeout=120)
+
+
+def test_cli_run_and_exit_codes(tmp_path: Path) -> None:
+    p = _hsurf("run", "--agents", "1", "--duration", "60", "--out", str(tmp_path / "o"),
+               cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert (tmp_path / "o" / "metrics.json").exists()
+    assert (tmp_path / "o" / "figure.png").stat().st_size > 10_000
+    bad = _hsurf("run", "--shape", "circle:-3", cwd=tmp_path)
+    assert bad.returncode == 2 and "shape" in bad.stderr and "circle:-3" in bad.stderr
+    bad = _hsurf("run", "--agents", "500", cwd=tmp_path)
+    assert bad.returncode == 2 and "agents = 500" in bad.stderr and "1..127" in bad.stderr
+    bad = _hsurf("run", "--frobnicate", cwd=tmp_path)
+    assert bad.returncode == 2 and "unrecognized arguments" in bad.stderr
+    bad = _hsurf("run", "--set", "vehicle.mass_kg=-1", cwd=tmp_path)
+    assert bad.returncode == 2 and "vehicle.mass_kg" in bad.stderr
+    (tmp_path / "s.toml").write_text('[scenario]\nprofile = "ocean"\n')
+    bad = _hsurf("run", str(tmp_path / "s.toml"), cwd=tmp_path)
+    assert bad.returncode == 2 and "ocean" in bad.stderr
