@@ -17,6 +17,17 @@ common case right after a fencing turn towards the centre), and otherwise still 
 side of the agent the Floater is. With ``u_r == 0`` exactly it gives ``K = 0`` and ``theta = 0``
 (no information, ``speed == 0``).
 
+Poorly conditioned window (the headings span less than ``min_spread_deg``, default 10 deg): the
+least-squares fit still exists but the component of ``K`` across the mean heading is set by
+noise, so ``theta`` can jump by up to 180 deg between two updates. This is the steady state of
+Milling (the heading turns by about 3 deg over a window of five 1 s updates) and of straight runs
+inside a fence. There the estimator uses the constant-speed assumption of Eq. 5 instead: with
+``A`` the surge speed learned from the last well-conditioned fits (or ``speed_prior_mps``), the
+newest pair gives ``cos(theta - psi) = u_r / A``, i.e. two bearings ``psi +- acos(u_r / A)``, and
+it takes the one nearer its previous estimate (continuity). Until a speed is known it falls back
+to the minimum-norm solution. ``fallback="min-norm"`` keeps the paper's plain least squares in
+every case.
+
 "Nearly the same": singular values of the design matrix below ``rcond`` times the largest are
 treated as zero. For two headings ``delta`` apart the ratio is ``tan(delta / 2)``, so the default
 ``rcond = 1e-3`` treats headings within about 0.1 deg of each other as one direction; the slow
@@ -44,18 +55,39 @@ class Estimate:
     speed: float
     well_conditioned: bool
     n: int
+    method: str = "lsq"  # "lsq" (Eq. 9), "speed-prior" or "min-norm" (see the module doc)
 
 
 class BearingEstimator:
     """FIFO window of ``(u_r, psi)`` pairs (Alg. 3/4: add newest, drop oldest) and Eqs. 7-9."""
 
-    def __init__(self, window: int = 5, rcond: float = 1e-3) -> None:
+    FALLBACKS = ("speed-prior", "min-norm")
+
+    def __init__(
+        self,
+        window: int = 5,
+        rcond: float = 1e-3,
+        *,
+        min_spread_deg: float = 10.0,
+        fallback: str = "speed-prior",
+        speed_prior_mps: float | None = None,
+    ) -> None:
         if isinstance(window, bool) or not isinstance(window, int) or window < 1:
             raise ValueError(f"window = {window!r} invalid: must be an integer >= 1 (Table 3: 5)")
         if not (math.isfinite(rcond) and 0.0 <= rcond < 1.0):
             raise ValueError(f"rcond = {rcond!r} invalid: must be in [0, 1)")
+        if fallback not in self.FALLBACKS:
+            raise ValueError(f"fallback = {fallback!r} invalid: allowed {self.FALLBACKS}")
+        if not (math.isfinite(min_spread_deg) and 0.0 <= min_spread_deg < 180.0):
+            raise ValueError(f"min_spread_deg = {min_spread_deg!r} invalid: must be in [0, 180)")
         self.window = window
         self.rcond = float(rcond)
+        self.fallback = fallback
+        # For two headings delta apart the smaller singular value of the (row-normalised) design
+        # matrix is sin(delta / 2).
+        self._min_sv = math.sin(math.radians(min_spread_deg) / 2.0)
+        self.speed_ref = speed_prior_mps
+        self._last_theta: float | None = None
         self._samples: deque[tuple[float, float]] = deque(maxlen=window)
 
     def __len__(self) -> int:
@@ -63,6 +95,7 @@ class BearingEstimator:
 
     def clear(self) -> None:
         self._samples.clear()
+        self._last_theta = None
 
     def add(self, u_r: float, psi: float) -> None:
         """Append one pair (the oldest drops out when the window is full). Non-finite: ignored."""
@@ -77,11 +110,28 @@ class BearingEstimator:
         data = np.asarray(self._samples, dtype=np.float64)
         u_r, psi = data[:, 0], data[:, 1]
         a = np.column_stack((np.cos(psi), np.sin(psi)))  # Eq. 8: x1, x2
-        k, _res, rank, _sv = np.linalg.lstsq(a, u_r, rcond=self.rcond)  # Eq. 7, min-norm
+        k, _res, rank, sv = np.linalg.lstsq(a, u_r, rcond=self.rcond)  # Eq. 7, min-norm
         k1, k2 = float(k[0]), float(k[1])
-        return Estimate(
-            theta=wrap_2pi(math.atan2(k2, k1)),  # Eq. 9
-            speed=math.hypot(k1, k2),
-            well_conditioned=bool(rank == 2),
-            n=n,
-        )
+        spread_ok = rank == 2 and n >= 2 and float(sv[-1]) / math.sqrt(n) >= self._min_sv
+        speed = math.hypot(k1, k2)
+        if spread_ok:
+            theta = wrap_2pi(math.atan2(k2, k1))  # Eq. 9
+            if 0.02 < speed < 5.0:  # a plausible surge speed: keep it for the fallback
+                self.speed_ref = speed if self.speed_ref is None else (
+                    0.7 * self.speed_ref + 0.3 * speed)
+            method = "lsq"
+        elif (self.fallback == "speed-prior" and self.speed_ref is not None
+              and self._last_theta is not None):
+            ur_n, psi_n = float(u_r[-1]), float(psi[-1])
+            off = math.acos(max(-1.0, min(1.0, ur_n / self.speed_ref)))
+            cands = (wrap_2pi(psi_n + off), wrap_2pi(psi_n - off))
+            last = self._last_theta
+            theta = min(cands, key=lambda c: abs(math.remainder(c - last, 2 * math.pi)))
+            speed = self.speed_ref
+            method = "speed-prior"
+        else:
+            theta = wrap_2pi(math.atan2(k2, k1))  # Eq. 9 on the min-norm solution
+            method = "min-norm"
+        self._last_theta = theta
+        return Estimate(theta=theta, speed=speed, well_conditioned=bool(spread_ok), n=n,
+                        method=method)
