@@ -439,12 +439,13 @@ class HebFencing(_HebBase, _FencingBase):
     name: str = "heb-fencing"
 
     def __init__(
-        self, shape: PathShape, window: int = 5, inside: InsideBehaviour | None = None
+        self, shape: PathShape, window: int = 5, inside: InsideBehaviour | None = None,
+        estimator_fallback: str = "speed-prior",
     ) -> None:
         _FencingBase.__init__(self, _check_inside("inside", inside))
         self.shape = _check_shape("shape", shape)
         self.window = _check_window("window", window)
-        self.estimator = BearingEstimator(self.window)
+        self.estimator = BearingEstimator(self.window, fallback=estimator_fallback)
 
     def reset(self) -> None:
         _FencingBase.reset(self)
@@ -483,6 +484,7 @@ class HebMilling(_HebBase, _Base):
         k_deg_per_m: float = 20.0,
         window: int = 5,
         max_correction_deg: float = 90.0,
+        estimator_fallback: str = "speed-prior",
     ) -> None:
         _Base.__init__(self)
         self.shape = _check_shape("shape", shape)
@@ -492,7 +494,7 @@ class HebMilling(_HebBase, _Base):
         self.max_correction_deg = _check_positive("max_correction_deg", max_correction_deg)
         self._k = math.radians(self.k_deg_per_m)
         self._max_corr = math.radians(self.max_correction_deg)
-        self.estimator = BearingEstimator(self.window)
+        self.estimator = BearingEstimator(self.window, fallback=estimator_fallback)
 
     def reset(self) -> None:
         _Base.reset(self)

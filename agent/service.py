@@ -55,6 +55,7 @@ class BehaviourParams:
     max_correction_deg: float = 90.0
     inside: str = "random-turns"
     inside_period_s: float = 10.0
+    estimator_fallback: str = "speed-prior"
 
 
 @dataclass(frozen=True)
@@ -77,10 +78,12 @@ def build_controller(p: BehaviourParams, rng: np.random.Generator) -> Controller
     else:
         inside = RandomTurns(period_s=p.inside_period_s, rng=rng)
     if p.behaviour == "heb-fencing":
-        return HebFencing(shape, window=p.window, inside=inside)
+        return HebFencing(shape, window=p.window, inside=inside,
+                          estimator_fallback=p.estimator_fallback)
     if p.behaviour == "heb-milling":
         return HebMilling(shape, direction=p.direction, k_deg_per_m=p.k_deg_per_m,
-                          window=p.window, max_correction_deg=p.max_correction_deg)
+                          window=p.window, max_correction_deg=p.max_correction_deg,
+                          estimator_fallback=p.estimator_fallback)
     if not isinstance(shape, Circle):
         raise ShapeError(f"{p.behaviour} needs a circle (RVB is range-only), got {p.shape!r}")
     if p.behaviour == "rvb-fencing":

@@ -20,6 +20,8 @@ from typing import Any
 
 BEHAVIOURS = ("heb-fencing", "heb-milling", "rvb-fencing", "rvb-milling")
 INSIDE_BEHAVIOURS = ("keep-heading", "random-turns")
+ESTIMATOR_FALLBACKS = ("speed-prior", "min-norm")
+RANGE_DELAYS = ("protocol", "paper-sim")
 LAYOUTS = ("random", "explicit")
 RANGE_RATE_SOURCES = ("differenced",)
 
@@ -42,6 +44,7 @@ class ControllerConfig:
     k_rate_deg_s: float = 0.0  # RVB milling periodic rate (Eq. 2); 0 in the paper's simulations
     dpsi_deg: float = 20.0  # RVB fencing rotation step (section 2.4.1)
     window: int = 5  # HEB FIFO length (Table 3)
+    estimator_fallback: str = "speed-prior"  # poorly conditioned HEB window; see agent/estimator
     max_correction_deg: float = 90.0  # clip of D k (r - R_d) in Eqs. 1 and 11
     inside: str = "random-turns"  # in-boundary behaviour of fencing (calibrated, see docs)
     inside_period_s: float = 10.0  # random-turns: time between new headings (calibrated)
@@ -73,6 +76,7 @@ class SchedulerSection:
     probe_every: int = 5
     speed_bound_mps: float = 1.0
     rate_across_gaps: bool = False
+    range_delay: str = "protocol"  # "protocol" (Fig. 9) or "paper-sim" (N s, section 2.4)
 
 
 @dataclass(frozen=True)
@@ -183,6 +187,7 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
     _num("controller.k_rate_deg_s", c.k_rate_deg_s, lo=0.0, hi=90.0)
     _num("controller.dpsi_deg", c.dpsi_deg, lo=0.0, hi=180.0, lo_open=True)
     _int("controller.window", c.window, lo=1, hi=100)
+    _choice("controller.estimator_fallback", c.estimator_fallback, ESTIMATOR_FALLBACKS)
     _num("controller.max_correction_deg", c.max_correction_deg, lo=0.0, hi=180.0, lo_open=True)
     _choice("controller.inside", c.inside, INSIDE_BEHAVIOURS)
     _num("controller.inside_period_s", c.inside_period_s, lo=0.0, lo_open=True)
@@ -213,6 +218,7 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
     _int("scheduler.miss_limit", s.miss_limit, lo=1, hi=100)
     _int("scheduler.probe_every", s.probe_every, lo=1, hi=1000)
     _num("scheduler.speed_bound_mps", s.speed_bound_mps, lo=0.0, hi=20.0)
+    _choice("scheduler.range_delay", s.range_delay, RANGE_DELAYS)
     if not isinstance(s.rate_across_gaps, bool):
         raise ConfigError("scheduler.rate_across_gaps", s.rate_across_gaps, "true or false")
     _num("output.trajectory_dt_s", cfg.output.trajectory_dt_s, lo=0.0, lo_open=True, hi=0.5)

@@ -49,6 +49,11 @@ class SchedulerConfig:
     rate_across_gaps: bool = False
     command_repeats: int = 3
     answer_margin_s: float = 0.2  # host-side slack after the modem's listen window
+    # Entries younger than this are held back from broadcasts. 0 is the protocol of Fig. 9 (a
+    # fresh range goes out in the broadcast right after its ping); ``paper-sim`` delay sets it
+    # to (N - 1) slots so that each agent's range reaches it N seconds late, as in the paper's
+    # own simulator ("1 s for each AUV", section 2.4).
+    min_broadcast_age_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.agents:
@@ -249,13 +254,15 @@ class TdmaScheduler:
             command = cmd
             self._commands[0] = (cmd, left - 1)
         cap = self.capacity(command)
+        hold = self.config.min_broadcast_age_s
         chosen: list[AgentSlot] = []
-        if ranged is not None and self.slots[ranged].range_m is not None:
+        if ranged is not None and self.slots[ranged].range_m is not None and hold <= 0:
             chosen.append(self.slots[ranged])
         others = sorted(
             (
                 s for s in self.slots.values()
-                if s.agent_id != ranged and s.active and s.range_m is not None
+                if (s.agent_id != ranged or hold > 0) and s.active and s.range_m is not None
+                and s.t_meas is not None and now - s.t_meas >= hold - 1e-6
             ),
             # Fewest repeats of its current measurement first, then longest unsent.
             key=lambda s: (s.times_sent, s.last_broadcast_t, s.agent_id),

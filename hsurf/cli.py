@@ -90,7 +90,7 @@ def parser() -> argparse.ArgumentParser:
     rp = sub.add_parser("reproduce", help="reproduce the paper's simulation tables")
     rp.add_argument("what", choices=["paper"])
     rp.add_argument("--out", default="out/paper", metavar="DIR")
-    rp.add_argument("--seeds", type=int, default=5, help="seeds per row (median reported)")
+    rp.add_argument("--seeds", type=int, default=9, help="seeds per row (median reported)")
     rp.add_argument("--duration", type=float, default=1000.0)
     rp.add_argument("--jobs", type=int, default=2, help="worker processes")
     rp.set_defaults(func=cmd_reproduce)

@@ -42,6 +42,14 @@ ROWS: tuple[Row, ...] = (
         "circle:30", 2, {"mre_m": 1.461, "mpe_m": 0.706, "art_s": 10.113}),
     Row("t6-heb-fencing-3", "Table 6", "HEB Fencing, circle 30 m, 3 agents", "heb-fencing",
         "circle:30", 3, {"mre_m": 1.905, "mpe_m": 0.778, "art_s": 13.531}),
+    Row("t6-heb-fencing-2-paper-sim", "Table 6", "HEB Fencing, circle 30 m, 2 agents, "
+        "paper-sim delay", "heb-fencing", "circle:30", 2,
+        {"mre_m": 1.461, "mpe_m": 0.706, "art_s": 10.113},
+        {"scheduler.range_delay": "paper-sim"}, note="range delayed N s as in the paper's sim"),
+    Row("t6-heb-fencing-3-paper-sim", "Table 6", "HEB Fencing, circle 30 m, 3 agents, "
+        "paper-sim delay", "heb-fencing", "circle:30", 3,
+        {"mre_m": 1.905, "mpe_m": 0.778, "art_s": 13.531},
+        {"scheduler.range_delay": "paper-sim"}, note="range delayed N s as in the paper's sim"),
     Row("s241-rvb-fencing-3", "Sec. 2.4.1", "RVB Fencing, circle 30 m, 3 agents",
         "rvb-fencing", "circle:30", 3, {"mre_m": 4.0, "art_s": 22.4},
         note="paper: MRE about 4 m, ART 22.4 s"),

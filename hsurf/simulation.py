@@ -86,6 +86,12 @@ def initial_states(cfg: ScenarioConfig) -> tuple[np.ndarray, np.ndarray, np.ndar
 
 def scheduler_config(cfg: ScenarioConfig, profile: ChannelProfile) -> SchedulerConfig:
     s = cfg.scheduler
+    guard = profile.guard_s if s.guard_s is None else s.guard_s
+    hold = 0.0
+    if s.range_delay == "paper-sim":
+        # (N - 1) slots of about one packet each: the range reaches its agent N slots late.
+        slot = profile.data_airtime_s + guard + 2 * profile.ping_airtime_s + profile.turnaround_s
+        hold = (cfg.agents - 1) * slot
     return SchedulerConfig(
         agents=tuple(range(1, cfg.agents + 1)),
         sound_speed_mps=profile.sound_speed_mps,
@@ -93,7 +99,8 @@ def scheduler_config(cfg: ScenarioConfig, profile: ChannelProfile) -> SchedulerC
         turnaround_s=profile.turnaround_s,
         data_airtime_s=profile.data_airtime_s,
         data_airtime_per_byte_s=profile.data_airtime_per_byte_s,
-        guard_s=profile.guard_s if s.guard_s is None else s.guard_s,
+        guard_s=guard,
+        min_broadcast_age_s=hold,
         max_range_m=profile.max_range_m,
         speed_bound_mps=s.speed_bound_mps,
         miss_limit=s.miss_limit,
@@ -108,7 +115,7 @@ def behaviour_params(cfg: ScenarioConfig) -> BehaviourParams:
         behaviour=cfg.behaviour, shape=cfg.shape, direction=c.direction,
         k_deg_per_m=c.k_deg_per_m, k_rate_deg_s=c.k_rate_deg_s, dpsi_deg=c.dpsi_deg,
         window=c.window, max_correction_deg=c.max_correction_deg, inside=c.inside,
-        inside_period_s=c.inside_period_s,
+        inside_period_s=c.inside_period_s, estimator_fallback=c.estimator_fallback,
     )
 
 

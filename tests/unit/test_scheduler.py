@@ -166,3 +166,17 @@ def test_bad_config_refused() -> None:
         SchedulerConfig(agents=())
     with pytest.raises(ValueError):
         SchedulerConfig(agents=(1, 1))
+
+
+def test_paper_sim_delay_holds_fresh_ranges_back() -> None:
+    s = sched(3, min_broadcast_age_s=2.0)
+    ping(s.start(0.0))
+    b = bcast(s.on_range(0.1, 1, 20.0, 0.05))
+    assert b.packet.entries == ()  # agent 1's range is too fresh to go out yet
+    ping(s.on_broadcast_done(1.1))
+    b = bcast(s.on_range(1.2, 2, 10.0, 1.15))
+    assert b.packet.entries == ()
+    ping(s.on_broadcast_done(2.2))
+    b = bcast(s.on_range(2.3, 3, 15.0, 2.25))
+    assert [e.agent_id for e in b.packet.entries] == [1]  # 2.25 s old now
+    assert b.packet.entries[0].age_s == pytest.approx(2.25)
