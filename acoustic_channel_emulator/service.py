@@ -14,6 +14,7 @@ Both share one :class:`~acoustic_channel_emulator.world.World`, in one process.
 from __future__ import annotations
 
 import logging
+import math
 
 import numpy as np
 
@@ -159,11 +160,13 @@ class VehicleSimService:
 
     async def run(self) -> None:
         sub = self.stopper.track(self.bus.subscribe(self.keys.vehicle_cmd_all()))
-        t0 = self.clock.now()
-        k_state = k_truth = 0
+        # Integer counters on a grid aligned to multiples of the periods from t = 0.
+        now0 = max(0.0, self.clock.now())
+        k_state = math.ceil(now0 / self.state_dt - 1e-9)
+        k_truth = math.ceil(now0 / self.truth_dt - 1e-9)
+        t0 = 0.0
         try:
             while True:
-                # Integer counters: the truth grid stays exact over any run length.
                 t_state = t0 + k_state * self.state_dt
                 t_truth = t0 + k_truth * self.truth_dt
                 deadline = min(t_state, t_truth)

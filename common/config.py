@@ -261,11 +261,18 @@ def load(path: str | Path | None, overrides: dict[str, Any] | None = None) -> Sc
     if path is not None:
         p = Path(path)
         try:
-            data = tomllib.loads(p.read_text())
+            if p.suffix == ".json":  # a resolved scenario, as the launcher hands it to processes
+                import json
+
+                data = json.loads(p.read_text())
+            else:
+                data = tomllib.loads(p.read_text())
         except FileNotFoundError as e:
             raise ConfigError("SCENARIO", str(p), "file not found") from e
         except tomllib.TOMLDecodeError as e:
             raise ConfigError("SCENARIO", str(p), f"not valid TOML ({e})") from e
+        except ValueError as e:  # json.JSONDecodeError
+            raise ConfigError("SCENARIO", str(p), f"not valid JSON ({e})") from e
     flat = dict(data.pop("scenario", {}) or {})
     merged: dict[str, Any] = {**data, **flat}
     for k, v in (overrides or {}).items():

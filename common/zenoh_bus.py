@@ -28,11 +28,13 @@ Semantics, compared with :class:`~common.bus.InProcessBus`:
   router (a few milliseconds across processes; at once within one session);
 - a list subscription declares one Zenoh subscriber per expression feeding one queue; a key
   matched by several of the expressions is delivered once (as in the in-process bus);
-- order is kept per publisher and priority; samples of keys with different priorities (see the
-  table) may overtake each other;
+- from one session, samples of one priority arrive in the order they were put, across keys too;
+  samples of different priorities (see the table) may overtake each other;
 - ``get()`` on a closed subscription ends iteration (``StopAsyncIteration``), ``get_timeout()``
   raises :class:`~common.bus.BusClosed`, exactly as on the in-process bus;
-- ``put`` after ``close()`` is ignored; ``subscribe`` after ``close()`` raises ``BusClosed``.
+- ``put`` after ``close()`` is ignored; ``subscribe`` after ``close()`` raises ``BusClosed``;
+- always ``await bus.close()`` (or ``async with``); a bus still open at interpreter exit is
+  closed by an exit hook, since Zenoh's callback threads would otherwise hang the exit.
 
 Quality of service, chosen per key by :func:`qos_for` (first matching row wins; publishers are
 declared once per key and cached):
@@ -56,9 +58,11 @@ are declared, not published.
 from __future__ import annotations
 
 import asyncio
+import atexit
 import collections
 import contextlib
 import json
+import threading
 from collections.abc import Callable, Iterable, Mapping
 from types import TracebackType
 from typing import Any, NamedTuple
@@ -194,6 +198,7 @@ class ZenohBus:
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subs: dict[QueueSubscription, list[zenoh.Subscriber[None]]] = {}
         self._tokens: set[AliveToken] = set()
+        _OPEN_BUSES.add(self)
 
     # -- life cycle ----------------------------------------------------------------------------
     @classmethod
@@ -216,8 +221,14 @@ class ZenohBus:
         """
         loop = asyncio.get_running_loop()
         conf = make_config(
-            mode=mode, connect=connect, listen=listen, config_json=config_json,
-            multicast_scouting=multicast_scouting, user=user, password=password, tls=tls,
+            mode=mode,
+            connect=connect,
+            listen=listen,
+            config_json=config_json,
+            multicast_scouting=multicast_scouting,
+            user=user,
+            password=password,
+            tls=tls,
         )
         session = await asyncio.to_thread(zenoh.open, conf)
         return cls(session, loop, mode)
@@ -237,17 +248,35 @@ class ZenohBus:
         self._closed = True
         try:
             for sub in list(self._subs):
-                sub.close()  # its on_close undeclares the zenoh subscribers
-            for token in list(self._tokens):
-                token.undeclare()
-            pubs = list(self._publishers.values())
-            self._publishers.clear()
-            for pub in pubs:
-                with contextlib.suppress(zenoh.ZError):
-                    pub.undeclare()
+                sub.close()  # wakes its waiters (BusClosed); on_close undeclares zenoh subscribers
         finally:
-            self._buffer.clear()
+            self._undeclare_all()
             await asyncio.to_thread(self.session.close)
+            _OPEN_BUSES.discard(self)
+
+    def _undeclare_all(self) -> None:
+        zsubs = [z for zs in self._subs.values() for z in zs]
+        self._subs.clear()
+        for zsub in zsubs:
+            with contextlib.suppress(zenoh.ZError):
+                zsub.undeclare()
+        for token in list(self._tokens):
+            token.undeclare()
+        pubs = list(self._publishers.values())
+        self._publishers.clear()
+        for pub in pubs:
+            with contextlib.suppress(zenoh.ZError):
+                pub.undeclare()
+        self._buffer.clear()
+
+    def _close_at_exit(self) -> None:
+        """Close without the loop (it is gone): the safety net of :func:`_close_all_at_exit`."""
+        self._closed = True
+        with contextlib.suppress(Exception):
+            self._undeclare_all()
+        with contextlib.suppress(Exception):
+            self.session.close()
+        _OPEN_BUSES.discard(self)
 
     async def __aenter__(self) -> ZenohBus:
         return self
@@ -363,10 +392,9 @@ class ZenohBus:
         self._buffer.append((sub, sample))
         if not self._wake_pending:
             self._wake_pending = True
-            try:
+            # RuntimeError: the loop is closed, so nobody is listening any more.
+            with contextlib.suppress(RuntimeError):
                 self._loop.call_soon_threadsafe(self._drain)
-            except RuntimeError:  # the loop is closed: nobody is listening any more
-                pass
 
     def _drain(self) -> None:
         # Clear the flag before draining: a sample appended after this point either is drained
@@ -377,6 +405,24 @@ class ZenohBus:
         while buf:
             sub, sample = buf.popleft()
             sub.push(sample)
+
+
+# Every bus not yet closed. Zenoh runs Python callbacks on non-daemon threads that live until
+# their subscriber is undeclared, so a bus never closed (an exception escaping asyncio.run, say)
+# would hang interpreter exit forever. threading's exit hooks run before those threads are joined:
+# there, close whatever is still open.
+_OPEN_BUSES: set[ZenohBus] = set()
+
+
+def _close_all_at_exit() -> None:
+    for bus in list(_OPEN_BUSES):
+        bus._close_at_exit()
+
+
+_register = getattr(threading, "_register_atexit", None)  # CPython >= 3.9, used by concurrent
+if _register is not None:
+    _register(_close_all_at_exit)
+atexit.register(_close_all_at_exit)
 
 
 def _first_match_filter(earlier: list[str]) -> Callable[[str], bool]:

@@ -231,7 +231,7 @@ class SentenceReader:
 
     def _flush_junk(self) -> None:
         if self._junk_dirty:
-            self._error("garbage", bytes(self._buf), "bytes outside a sentence")
+            self._error("garbage", bytes(self._buf).rstrip(b"\r"), "bytes outside a sentence")
         self._junk_dirty = False
         self._buf.clear()
 
@@ -249,7 +249,7 @@ class SentenceReader:
         if self._state == _IDLE:
             self._flush_junk()
         elif self._state == _SENTENCE:
-            line = bytes(self._buf)
+            line = bytes(self._buf[:-1] if self._buf.endswith(b"\r") else self._buf)
             self._buf.clear()
             try:
                 self._out.append(decode_sentence(line, require_checksum=self.require_checksum))

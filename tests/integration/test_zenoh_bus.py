@@ -122,11 +122,21 @@ PATTERNS = [
     "hsurf/zt/*",
 ]
 KEYS = [
-    K.modem_tx("agent1", "ping"), K.modem_tx("floater", "broadcast"), K.modem_rx("agent2", "range"),
-    K.modem_rx("agent1", "unicast"), K.modem_status("floater"), K.vehicle_cmd("agent1"),
-    K.vehicle_state("agent1"), K.sim_truth("agent3"), K.agent_telemetry("agent2"),
-    K.floater_schedule(), K.operator_command(), "hsurf/other/telemetry/agent1/controller",
-    "hsurf/zt/modem/agent1", "hsurf/zt/x", "elsewhere/range",
+    K.modem_tx("agent1", "ping"),
+    K.modem_tx("floater", "broadcast"),
+    K.modem_rx("agent2", "range"),
+    K.modem_rx("agent1", "unicast"),
+    K.modem_status("floater"),
+    K.vehicle_cmd("agent1"),
+    K.vehicle_state("agent1"),
+    K.sim_truth("agent3"),
+    K.agent_telemetry("agent2"),
+    K.floater_schedule(),
+    K.operator_command(),
+    "hsurf/other/telemetry/agent1/controller",
+    "hsurf/zt/modem/agent1",
+    "hsurf/zt/x",
+    "elsewhere/range",
 ]
 
 
@@ -167,8 +177,13 @@ async def test_list_subscription_one_queue_no_duplicates(net) -> None:
     ref = InProcessBus().subscribe(exprs)
     for e in dict.fromkeys(exprs):
         await sync(a, sub, probe_key(e))
-    keys = [K.modem_tx("agent1", "ping"), K.modem_tx("agent2", "ping"),
-            K.modem_rx("agent1", "range"), K.vehicle_cmd("agent1"), K.vehicle_cmd("agent2")]
+    keys = [
+        K.modem_tx("agent1", "ping"),
+        K.modem_tx("agent2", "ping"),
+        K.modem_rx("agent1", "range"),
+        K.vehicle_cmd("agent1"),
+        K.vehicle_cmd("agent2"),
+    ]
     expected = [Sample(k, b"x") for k in keys if ref.matches(k.split("/"))]
     assert len(expected) == 4
     for k in keys:
@@ -210,6 +225,17 @@ async def test_burst_of_2000_arrives_complete_in_order_in_few_wakeups(net, key: 
     got = [int.from_bytes(s.payload, "big") for s in await collect(sub, n)]
     assert got == list(range(n))
     assert b.wakeups - w0 < n // 2, "samples must be handed to the loop in batches"
+
+
+async def test_one_priority_keeps_order_across_keys(net) -> None:
+    _, _, a, b = net
+    keys = [K.modem_tx("agent1", "ping"), K.modem_rx("agent2", "range"), K.modem_status("floater")]
+    sub = b.subscribe(K.modem_all())
+    await sync(a, sub, keys[0])
+    for i in range(600):
+        a.put(keys[i % 3], b"%d" % i)
+    got = await collect(sub, 600)
+    assert [(s.key, int(s.payload)) for s in got] == [(keys[i % 3], i) for i in range(600)]
 
 
 async def test_close_is_idempotent_and_closed_subscriptions_raise(net) -> None:
@@ -292,8 +318,9 @@ async def test_a_separate_process_reaches_a_subscriber_here(net) -> None:
     ep, _, _, b = net
     key, ack = K.modem_rx("agent4", "broadcast"), K.operator_command()
     sub = b.subscribe(key)
-    proc = subprocess.Popen([sys.executable, "-c", CHILD_PUBLISHER, ep, key, ack],
-                            env=child_env(), cwd=ROOT, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", CHILD_PUBLISHER, ep, key, ack], env=child_env(), cwd=ROOT, text=True
+    )
     try:
         s = await within(sub.get(), 15.0)
         assert s.key == key and s.payload.startswith(b"hello ")
@@ -332,17 +359,49 @@ asyncio.run(main())
 
 async def test_the_interpreter_exits_cleanly_after_close(net) -> None:
     ep = net[0]
-    proc = subprocess.Popen([sys.executable, "-c", CHILD_OPEN_CLOSE, ep], env=child_env(),
-                            cwd=ROOT, text=True, stdout=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", CHILD_OPEN_CLOSE, ep],
+        env=child_env(),
+        cwd=ROOT,
+        text=True,
+        stdout=subprocess.PIPE,
+    )
     rc = await wait_exit(proc, 10.0)
     assert proc.stdout is not None
     assert rc == 0 and proc.stdout.read().strip() == "closed"
 
 
+CHILD_NEVER_CLOSES = r"""
+import asyncio, sys
+from common.zenoh_bus import ZenohBus
+
+async def main() -> None:
+    bus = await ZenohBus.open(mode="client", connect=[sys.argv[1]])
+    sub = bus.subscribe("hsurf/zt/**")
+    bus.subscribe_alive("hsurf/zt/alive/*")
+    bus.declare_alive("hsurf/zt/alive/agent8")
+    bus.put("hsurf/zt/modem/agent8/tx/ping", b"1")
+    await asyncio.wait_for(sub.get(), 5)
+    raise SystemExit(7)  # escapes asyncio.run without closing the bus
+
+asyncio.run(main())
+"""
+
+
+async def test_a_bus_left_open_does_not_hang_interpreter_exit(net) -> None:
+    proc = subprocess.Popen(
+        [sys.executable, "-c", CHILD_NEVER_CLOSES, net[0]], env=child_env(), cwd=ROOT, text=True
+    )
+    assert await wait_exit(proc, 10.0) == 7
+
+
 def test_qos_table() -> None:
     cc, prio = zenoh.CongestionControl, zenoh.Priority
-    for key in [K.modem_tx("agent1", "ping"), K.modem_rx("floater", "range"),
-                K.modem_status("agent2")]:
+    for key in [
+        K.modem_tx("agent1", "ping"),
+        K.modem_rx("floater", "range"),
+        K.modem_status("agent2"),
+    ]:
         assert qos_for(key) == (cc.BLOCK, prio.REAL_TIME, True)
     assert qos_for(K.operator_command()) == (cc.BLOCK, prio.INTERACTIVE_HIGH, True)
     assert qos_for(K.vehicle_cmd("agent1")) == (cc.BLOCK, prio.INTERACTIVE_HIGH, True)
@@ -353,8 +412,13 @@ def test_qos_table() -> None:
 
 
 def test_make_config_checks_its_arguments() -> None:
-    conf = make_config(mode="client", connect=["tcp/127.0.0.1:7447"], user="u", password="p",
-                       config_json={"timestamping/enabled": True})
+    conf = make_config(
+        mode="client",
+        connect=["tcp/127.0.0.1:7447"],
+        user="u",
+        password="p",
+        config_json={"timestamping/enabled": True},
+    )
     assert "tcp/127.0.0.1:7447" in conf.get_json("connect/endpoints")
     assert "false" in conf.get_json("scouting/multicast/enabled")
     with pytest.raises(ValueError):

@@ -1,0 +1,226 @@
+"""``hsurf sim``: the distributed simulation, every service its own OS process over Zenoh.
+
+The launcher starts ``hsurf router`` (a Zenoh router embedded in Python), then the emulator, the
+floater and one process per agent, all with the same resolved scenario, the same ``--epoch`` (the
+Unix time of simulated t = 0, a few seconds ahead so that every process is up by then) and the
+same ``--time-scale``. It waits for every node's liveliness token, records the ground truth
+(``sim/truth/*``) for the whole run, stops the processes (agents first, router last) and writes
+the same ``metrics.json``, ``trajectory.csv`` and ``figure.png`` as ``hsurf run``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from common.clock import ScaledClock
+from common.config import ScenarioConfig
+from common.keys import FLOATER, Keys, agent_node
+
+
+class LaunchError(RuntimeError):
+    pass
+
+
+def free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def connect_endpoint(listen: str) -> str:
+    """Where clients connect for a router listening on ``listen`` (0.0.0.0 -> 127.0.0.1)."""
+    return listen.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]")
+
+
+@dataclass
+class Proc:
+    name: str
+    popen: subprocess.Popen[bytes]
+    log_path: Path
+
+
+@dataclass
+class Launcher:
+    cfg: ScenarioConfig
+    out: Path
+    listen: str
+    time_scale: float
+    start_delay_s: float = 8.0
+    procs: list[Proc] = field(default_factory=list)
+    extra_args: list[str] = field(default_factory=list)
+    env: dict[str, str] = field(default_factory=dict)
+
+    def _spawn(self, name: str, args: list[str]) -> Proc:
+        log_path = self.out / "logs" / f"{name}.log"
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        f = log_path.open("wb")
+        cmd = [sys.executable, "-m", "hsurf.cli", *args]
+        env = {**os.environ, **self.env, "PYTHONUNBUFFERED": "1"}
+        p = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                             env=env)
+        f.close()
+        proc = Proc(name, p, log_path)
+        self.procs.append(proc)
+        return proc
+
+    def node_names(self) -> list[str]:
+        return ["emulator", FLOATER, *(agent_node(i) for i in range(1, self.cfg.agents + 1))]
+
+    def start_router(self) -> Proc:
+        proc = self._spawn("router", ["router", "--listen", self.listen, *self.extra_args])
+        host_port = self.listen.split("/", 1)[1]
+        host, _, port = host_port.rpartition(":")
+        host = "127.0.0.1" if host in ("0.0.0.0", "") else host.strip("[]")
+        deadline = time.monotonic() + 15.0
+        while time.monotonic() < deadline:
+            if proc.popen.poll() is not None:
+                raise LaunchError(f"router exited with {proc.popen.returncode}: "
+                                  f"{proc.log_path.read_text()[-2000:]}")
+            with contextlib.suppress(OSError), socket.create_connection((host, int(port)), 0.2):
+                return proc
+            time.sleep(0.05)
+        raise LaunchError(f"router did not listen on {self.listen} within 15 s")
+
+    def start_services(self, scenario_json: Path, epoch: float) -> None:
+        common = ["--connect", connect_endpoint(self.listen), "--fleet", self.cfg.fleet,
+                  "--epoch", f"{epoch:.6f}", "--time-scale", f"{self.time_scale:g}",
+                  *self.extra_args]
+        self._spawn("emulator", ["emulator", str(scenario_json), *common])
+        self._spawn(FLOATER, ["floater", str(scenario_json), *common])
+        for i in range(1, self.cfg.agents + 1):
+            self._spawn(agent_node(i), ["agent", str(scenario_json), "--id", str(i), *common])
+
+    def stop_all(self, timeout_s: float = 5.0) -> dict[str, int | None]:
+        """SIGTERM in order (agents, floater, emulator, router); SIGKILL what outlives it."""
+        order = sorted(self.procs, key=lambda p: (
+            0 if p.name.startswith("agent") else 1 if p.name == FLOATER
+            else 2 if p.name == "emulator" else 3))
+        codes: dict[str, int | None] = {}
+        for group in (0, 1, 2, 3):
+            members = [p for p in order if _rank(p.name) == group]
+            for p in members:
+                if p.popen.poll() is None:
+                    p.popen.send_signal(signal.SIGTERM)
+            for p in members:
+                try:
+                    codes[p.name] = p.popen.wait(timeout_s)
+                except subprocess.TimeoutExpired:
+                    p.popen.kill()
+                    codes[p.name] = p.popen.wait()
+        return codes
+
+
+def _rank(name: str) -> int:
+    if name.startswith("agent"):
+        return 0
+    return {FLOATER: 1, "emulator": 2}.get(name, 3)
+
+
+async def _record(launcher: Launcher, epoch: float, progress: Any) -> tuple[Any, dict[str, Any]]:
+    from common.zenoh_bus import ZenohBus
+    from hsurf.simulation import TruthRecorder
+
+    cfg = launcher.cfg
+    keys = Keys(cfg.fleet)
+    clock = ScaledClock(epoch=epoch, scale=launcher.time_scale)
+    bus = await ZenohBus.open(mode="client", connect=[connect_endpoint(launcher.listen)],
+                              **launcher_credentials(launcher))
+    try:
+        alive = bus.subscribe_alive(keys.alive("**"))
+        rec = TruthRecorder(bus, keys)
+        rec_task = asyncio.create_task(rec.run())
+        want = set(launcher.node_names())
+        seen: set[str] = set()
+        t_alive = time.time()
+        while not want <= seen:
+            left = epoch - 0.5 - time.time()
+            if left <= 0:
+                dead = [p.name for p in launcher.procs if p.popen.poll() is not None]
+                raise LaunchError(f"not alive by the epoch: {sorted(want - seen)}"
+                                  f"{'; exited: ' + ', '.join(dead) if dead else ''}")
+            s = await alive.get_timeout(left)
+            if s is not None and s.payload == b"+":
+                seen.add(s.key.rsplit("/", 1)[-1])
+        alive_after = time.time() - t_alive
+        step = max(1.0, cfg.duration_s / 100)
+        while (now := clock.now()) < cfg.duration_s:
+            await clock.sleep_until(min(cfg.duration_s, now + step))
+            if progress:
+                progress(clock.now())
+            dead = [p.name for p in launcher.procs if p.popen.poll() is not None]
+            if dead:
+                raise LaunchError(f"process(es) exited during the run: {', '.join(dead)}")
+        # Let the last truth samples arrive.
+        await asyncio.sleep(max(0.2, 2 * cfg.output.trajectory_dt_s / launcher.time_scale))
+        rec.drain()
+        rec.sub.close()
+        await asyncio.gather(rec_task, return_exceptions=True)
+        info = {"alive_after_s": round(alive_after, 3), "nodes": sorted(seen)}
+        return rec, info
+    finally:
+        await bus.close()
+
+
+def launcher_credentials(launcher: Launcher) -> dict[str, Any]:
+    args = launcher.extra_args
+    out: dict[str, Any] = {}
+    if "--user" in args:
+        out["user"] = args[args.index("--user") + 1]
+    if "--password" in args:
+        out["password"] = args[args.index("--password") + 1]
+    return out
+
+
+def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None,
+                    time_scale: float = 10.0, start_delay_s: float = 8.0,
+                    progress: Any = None, figure: bool | None = None,
+                    extra_args: list[str] | None = None) -> dict[str, Any]:
+    """Run ``cfg`` as separate processes; write the same files as ``hsurf run``."""
+    from hsurf.simulation import compute_metrics, trajectory_csv
+
+    out.mkdir(parents=True, exist_ok=True)
+    listen = listen or f"tcp/127.0.0.1:{free_tcp_port()}"
+    launcher = Launcher(cfg, out, listen, time_scale, start_delay_s,
+                        extra_args=list(extra_args or []))
+    scenario_json = out / "scenario.json"
+    scenario_json.write_text(json.dumps(cfg.to_dict(), indent=2, sort_keys=True) + "\n")
+    print(f"hsurf sim: router listening on {listen} (connect clients to "
+          f"{connect_endpoint(listen)}); fleet {cfg.fleet!r}, time scale {time_scale:g}",
+          flush=True)
+    t_wall = time.time()
+    try:
+        launcher.start_router()
+        epoch = time.time() + start_delay_s
+        launcher.start_services(scenario_json, epoch)
+        rec, info = asyncio.run(_record(launcher, epoch, progress))
+    finally:
+        codes = launcher.stop_all()
+    metrics = compute_metrics(cfg, _trim(rec, cfg.duration_s))
+    metrics["distributed"] = {
+        "time_scale": time_scale, "wall_s": round(time.time() - t_wall, 2),
+        "exit_codes": codes, "listen": listen, **info,
+    }
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    (out / "trajectory.csv").write_text(trajectory_csv(rec))
+    if cfg.output.figure if figure is None else figure:
+        from hsurf.figures import run_figure
+
+        run_figure(cfg, rec, metrics, out / "figure.png")
+    return metrics
+
+
+def _trim(rec: Any, duration_s: float) -> Any:
+    for node, rows in rec.rows.items():
+        rec.rows[node] = [r for r in rows if r[0] <= duration_s + 1e-6]
+    return rec

@@ -1,0 +1,199 @@
+"""Every service as its own OS process over Zenoh: ``hsurf router|emulator|floater|agent``.
+
+Each process opens one Zenoh client session to the router (``--connect``), holds a liveliness
+token at ``hsurf/<fleet>/alive/<node>``, waits for simulated time 0 (the launcher's ``--epoch``),
+runs its service(s) on the scaled clock, and stops cleanly on SIGINT/SIGTERM: the services are
+stopped (an agent puts thrust to zero first), then the token and the session are closed in
+``finally``. The services are exactly those of ``hsurf run``; only the bus and the clock differ.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import signal
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from common.clock import ScaledClock
+from common.config import ConfigError, ScenarioConfig
+from common.keys import FLOATER, Keys, agent_node
+
+log = logging.getLogger("hsurf.nodes")
+
+NODE_KINDS = ("router", "emulator", "floater", "agent")
+
+
+@dataclass(frozen=True)
+class NodeOptions:
+    kind: str
+    connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    listen: tuple[str, ...] = ()
+    fleet: str | None = None
+    agent_id: int | None = None
+    epoch: float | None = None  # Unix time of simulated t = 0; None: the wall clock
+    time_scale: float = 1.0
+    user: str | None = None
+    password: str | None = None
+    zenoh_config: dict[str, Any] | None = None
+
+    @property
+    def node(self) -> str:
+        if self.kind == "agent":
+            assert self.agent_id is not None
+            return agent_node(self.agent_id)
+        return FLOATER if self.kind == "floater" else self.kind
+
+
+def plan(opts: NodeOptions, cfg: ScenarioConfig) -> str:
+    """What the process would run, for ``--check``."""
+    fleet = opts.fleet or cfg.fleet
+    clock = ("wall clock" if opts.epoch is None
+             else f"scaled clock, epoch {opts.epoch:.3f}, scale {opts.time_scale:g}")
+    where = (f"listen {', '.join(opts.listen)}" if opts.kind == "router"
+             else f"connect {', '.join(opts.connect)}")
+    lines = [f"hsurf {opts.kind}: fleet {fleet!r}, {where}, {clock}"]
+    if opts.kind == "emulator":
+        lines.append(f"  acoustic channel emulator, profile {cfg.profile!r}"
+                     f"{' + ' + json.dumps(cfg.channel) if cfg.channel else ''}, "
+                     f"simulated vehicles agent1..agent{cfg.agents}, seed {cfg.seed}")
+    elif opts.kind == "floater":
+        lines.append(f"  TDMA scheduler over agent1..agent{cfg.agents}")
+    elif opts.kind == "agent":
+        lines.append(f"  {opts.node}: {cfg.behaviour} on {cfg.shape}, "
+                     f"f_x {cfg.controller.surge_n} N")
+    if opts.kind != "router":
+        lines.append(f"  liveliness token {Keys(fleet).alive(opts.node)}")
+    return "\n".join(lines)
+
+
+def check(opts: NodeOptions, cfg: ScenarioConfig) -> None:
+    """Validate what the options and the scenario say together; raise ConfigError if wrong."""
+    if opts.kind not in NODE_KINDS:
+        raise ConfigError("kind", opts.kind, f"allowed: {', '.join(NODE_KINDS)}")
+    if opts.kind == "agent" and (opts.agent_id is None or not 1 <= opts.agent_id <= cfg.agents):
+        raise ConfigError("--id", opts.agent_id, f"the scenario has agents 1..{cfg.agents}")
+    if opts.kind == "router" and not opts.listen:
+        raise ConfigError("--listen", None, "hsurf router needs an endpoint, e.g. tcp/0.0.0.0:7447")
+    if opts.kind != "router" and not opts.connect:
+        raise ConfigError("--connect", None, "an endpoint is required, e.g. tcp/127.0.0.1:7447")
+    for name, eps in (("--connect", opts.connect), ("--listen", opts.listen)):
+        for ep in eps:
+            proto, _, rest = ep.partition("/")
+            if proto not in ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream") or not rest:
+                raise ConfigError(name, ep, "expected PROTO/ADDRESS, e.g. tcp/127.0.0.1:7447")
+    if not opts.time_scale > 0:
+        raise ConfigError("--time-scale", opts.time_scale, "must be > 0")
+
+
+def _services(opts: NodeOptions, cfg: ScenarioConfig, bus: Any, clock: ScaledClock) -> list[Any]:
+    from acoustic_channel_emulator.channel import get_profile
+    from acoustic_channel_emulator.service import EmulatorService, VehicleSimService
+    from acoustic_channel_emulator.world import World
+    from agent.service import AgentService, ModemTiming
+    from floater.scheduler import TdmaScheduler
+    from floater.service import FloaterService
+    from hsurf.simulation import (
+        behaviour_params,
+        initial_states,
+        plant_params,
+        scheduler_config,
+    )
+
+    keys = Keys(opts.fleet or cfg.fleet)
+    profile = get_profile(cfg.profile, **cfg.channel)
+    if opts.kind == "emulator":
+        x, y, psi = initial_states(cfg)
+        names = [agent_node(i) for i in range(1, cfg.agents + 1)]
+        world = World(plant_params(cfg), names, x, y, psi, t0=max(0.0, clock.now()))
+        rng = np.random.default_rng([cfg.seed, 1])
+        return [
+            EmulatorService(bus, clock, keys, world, profile, rng),
+            VehicleSimService(bus, clock, keys, world, state_rate_hz=cfg.vehicle.state_rate_hz,
+                              truth_dt_s=cfg.output.trajectory_dt_s,
+                              depth_m=cfg.controller.depth_m),
+        ]
+    if opts.kind == "floater":
+        return [FloaterService(bus, clock, keys, TdmaScheduler(scheduler_config(cfg, profile)))]
+    assert opts.agent_id is not None
+    timing = ModemTiming(profile.data_airtime_s, profile.data_airtime_per_byte_s,
+                         profile.sound_speed_mps)
+    return [AgentService(bus, clock, keys, opts.agent_id, behaviour_params(cfg),
+                         surge_n=cfg.controller.surge_n, depth_m=cfg.controller.depth_m,
+                         timing=timing, tick_s=cfg.controller.tick_s, seed=cfg.seed)]
+
+
+def _install_signals(stop: Callable[[], None]) -> None:
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, stop)
+
+
+async def serve(opts: NodeOptions, cfg: ScenarioConfig, *, ready: Callable[[], None] | None = None
+                ) -> int:
+    """Run one node until SIGINT/SIGTERM; returns the process exit code."""
+    from common.zenoh_bus import ZenohBus
+
+    stopped = asyncio.Event()
+    _install_signals(stopped.set)
+    if opts.kind == "router":
+        bus = await ZenohBus.open(mode="router", listen=list(opts.listen),
+                                  config_json=opts.zenoh_config)
+        try:
+            print(f"hsurf router: listening on {', '.join(opts.listen)}", flush=True)
+            if ready:
+                ready()
+            await stopped.wait()
+            return 0
+        finally:
+            await bus.close()
+    clock = ScaledClock(epoch=opts.epoch or 0.0, scale=opts.time_scale if opts.epoch else 1.0)
+    bus = await ZenohBus.open(mode="client", connect=list(opts.connect), user=opts.user,
+                              password=opts.password, config_json=opts.zenoh_config)
+    services: list[Any] = []
+    try:
+        keys = Keys(opts.fleet or cfg.fleet)
+        bus.declare_alive(keys.alive(opts.node))
+        # Built before t = 0 so that imports and set-up do not delay the start.
+        services = _services(opts, cfg, bus, clock)
+        if ready:
+            ready()
+        if opts.epoch is not None:
+            # Everyone starts at simulated t = 0, whenever its process came up.
+            waiter = asyncio.create_task(clock.sleep_until(0.0))
+            stopper = asyncio.create_task(stopped.wait())
+            await asyncio.wait({waiter, stopper}, return_when=asyncio.FIRST_COMPLETED)
+            waiter.cancel()
+            stopper.cancel()
+            if stopped.is_set():
+                return 0
+        tasks = [asyncio.create_task(s.run(), name=type(s).__name__) for s in services]
+        stop_task = asyncio.create_task(stopped.wait())
+        done, _ = await asyncio.wait({*tasks, stop_task}, return_when=asyncio.FIRST_COMPLETED)
+        for s in services:
+            s.stop()
+        results = await asyncio.gather(*tasks, return_exceptions=True)
+        stop_task.cancel()
+        failed = [r for r in results if isinstance(r, BaseException)]
+        for r in failed:
+            log.error("%s: service failed: %r", opts.node, r)
+        return 1 if failed else 0
+    finally:
+        await bus.close()
+
+
+def main_node(opts: NodeOptions, cfg: ScenarioConfig) -> int:
+    try:
+        return asyncio.run(serve(opts, cfg))
+    except KeyboardInterrupt:
+        return 0
+    except Exception as e:  # a router that cannot be reached, a port in use...
+        print(f"hsurf {opts.kind}: error: {e}", file=sys.stderr)
+        return 1
