@@ -109,10 +109,7 @@ def cmd_node(a: argparse.Namespace) -> int:
     from hsurf.nodes import NodeOptions, check, main_node, plan
 
     kind = a.command
-    if kind == "router":
-        cfg = load(None)
-    else:
-        cfg = load(a.scenario, _overrides(a))
+    cfg = load(None) if kind == "router" else load(a.scenario, _overrides(a))
     zcfg = None
     if a.zenoh_config:
         try:

@@ -176,7 +176,7 @@ async def serve(opts: NodeOptions, cfg: ScenarioConfig, *, ready: Callable[[], N
                 return 0
         tasks = [asyncio.create_task(s.run(), name=type(s).__name__) for s in services]
         stop_task = asyncio.create_task(stopped.wait())
-        done, _ = await asyncio.wait({*tasks, stop_task}, return_when=asyncio.FIRST_COMPLETED)
+        await asyncio.wait({*tasks, stop_task}, return_when=asyncio.FIRST_COMPLETED)
         for s in services:
             s.stop()
         results = await asyncio.gather(*tasks, return_exceptions=True)

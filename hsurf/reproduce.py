@@ -108,12 +108,16 @@ def reproduce_paper(out: Path, *, seeds: int = 5, duration_s: float = 1000.0,
         names = FENCING if r.behaviour.endswith("fencing") else MILLING
         ours: dict[str, Any] = {}
         spread: dict[str, Any] = {}
+        # A fencing run without a single dip says nothing about MRE/MPE/ART (its zeros are not
+        # errors): such seeds are left out of the medians and counted.
+        counted = [x for x in runs if not r.behaviour.endswith("fencing") or x.get("dips")]
         for k in names:
-            vals = [x[k] for x in runs if x.get(k) is not None]
+            vals = [x[k] for x in counted if x.get(k) is not None]
             ours[k] = statistics.median(vals) if vals else None
             spread[k] = [min(vals), max(vals)] if vals else None
         if r.behaviour.endswith("fencing"):
             ours["dips"] = statistics.median(x["dips"] for x in runs)
+            ours["seeds_without_dips"] = len(runs) - len(counted)
         entries.append({
             "id": r.id, "table": r.table, "title": r.title, "note": r.note,
             "what": {"behaviour": r.behaviour, "shape": r.shape, "agents": r.agents,
@@ -132,7 +136,7 @@ def paper_markdown(entries: list[dict[str, Any]]) -> str:
              "|---|---|---|---|---|---|"]
     for e in entries:
         for k, v in e["ours"].items():
-            if k == "dips":
+            if k in ("dips", "seeds_without_dips"):
                 continue
             p = e["paper"].get(k)
             rng = e["ours_range"].get(k)
