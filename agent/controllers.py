@@ -89,6 +89,8 @@ class RangeUpdate:
     range_rate_mps: float | None
     heading_rad: float | None
     current_heading_rad: float
+    t_now: float | None = None  # when the controller acts (for prediction; None: unknown)
+    rate_interval_s: float | None = None  # span of the range-rate difference, if known
 
 
 @dataclass(frozen=True)
@@ -485,8 +487,10 @@ class HebMilling(_HebBase, _Base):
         window: int = 5,
         max_correction_deg: float = 90.0,
         estimator_fallback: str = "speed-prior",
+        predict: bool = False,
     ) -> None:
         _Base.__init__(self)
+        self.predict = bool(predict)
         self.shape = _check_shape("shape", shape)
         self.direction = _check_direction("direction", direction)
         self.k_deg_per_m = _check_nonneg("k_deg_per_m", k_deg_per_m)
@@ -506,11 +510,20 @@ class HebMilling(_HebBase, _Base):
         est = self._update_estimate(ev)
         if est is None:
             return self._emit(None, None, None)
-        theta = est.theta
+        theta, r = est.theta, ev.range_m
+        if self.predict and ev.t_now is not None and est.speed > 0 and r > 1.0:
+            # Beyond the paper: carry theta (estimated over the rate interval, centred half of it
+            # back) and r (measured at ev.t) forward to now along the agent's own heading, so
+            # Eq. 11 acts on where the agent is rather than where it was.
+            psi = ev.current_heading_rad
+            lead_r = max(0.0, ev.t_now - ev.t)
+            lead_theta = lead_r + 0.5 * (ev.rate_interval_s or 0.0)
+            theta = wrap_2pi(theta + est.speed * math.sin(psi - theta) / r * lead_theta)
+            r = r + est.speed * math.cos(theta - psi) * lead_r
         r_d = self.shape.r_d(theta)
-        corr = _clip(self.direction * self._k * (ev.range_m - r_d), self._max_corr)
+        corr = _clip(self.direction * self._k * (r - r_d), self._max_corr)
         cmd = self.shape.psi_d(theta, self.direction) + corr  # Eq. 11
-        return self._emit(cmd, ev.range_m > r_d, theta)
+        return self._emit(cmd, r > r_d, theta)
 
     def on_tick(self, t: float, current_heading: float) -> float | None:
         return None

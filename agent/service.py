@@ -56,6 +56,7 @@ class BehaviourParams:
     inside: str = "random-turns"
     inside_period_s: float = 10.0
     estimator_fallback: str = "speed-prior"
+    predict: bool = False
 
 
 @dataclass(frozen=True)
@@ -83,7 +84,7 @@ def build_controller(p: BehaviourParams, rng: np.random.Generator) -> Controller
     if p.behaviour == "heb-milling":
         return HebMilling(shape, direction=p.direction, k_deg_per_m=p.k_deg_per_m,
                           window=p.window, max_correction_deg=p.max_correction_deg,
-                          estimator_fallback=p.estimator_fallback)
+                          estimator_fallback=p.estimator_fallback, predict=p.predict)
     if not isinstance(shape, Circle):
         raise ShapeError(f"{p.behaviour} needs a circle (RVB is range-only), got {p.shape!r}")
     if p.behaviour == "rvb-fencing":
@@ -226,9 +227,11 @@ class AgentService:
             and (mine.seq - self._last_seq) % 4 == 1
         )
         paired = None
+        interval = None
         if consecutive and mine.range_rate_mps is not None:
             assert self._last_tm is not None
             paired = self.history.mean_between(self._last_tm, tm)
+            interval = tm - self._last_tm
         self._last_seq, self._last_tm = mine.seq, tm
         self.updates += 1
         now = self.clock.now()
@@ -237,7 +240,8 @@ class AgentService:
             return
         out = self.controller.on_range(RangeUpdate(
             t=tm, range_m=mine.range_m, range_rate_mps=mine.range_rate_mps,
-            heading_rad=paired, current_heading_rad=current,
+            heading_rad=paired, current_heading_rad=current, t_now=now,
+            rate_interval_s=interval,
         ))
         self._last_out = out.outside
         self._last_theta = out.theta_rad

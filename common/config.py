@@ -45,6 +45,7 @@ class ControllerConfig:
     dpsi_deg: float = 20.0  # RVB fencing rotation step (section 2.4.1)
     window: int = 5  # HEB FIFO length (Table 3)
     estimator_fallback: str = "speed-prior"  # poorly conditioned HEB window; see agent/estimator
+    predict: bool = True  # HEB Milling: carry theta and r forward to now (beyond the paper)
     max_correction_deg: float = 90.0  # clip of D k (r - R_d) in Eqs. 1 and 11
     inside: str = "random-turns"  # in-boundary behaviour of fencing (calibrated, see docs)
     inside_period_s: float = 10.0  # random-turns: time between new headings (calibrated)
@@ -188,6 +189,8 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
     _num("controller.dpsi_deg", c.dpsi_deg, lo=0.0, hi=180.0, lo_open=True)
     _int("controller.window", c.window, lo=1, hi=100)
     _choice("controller.estimator_fallback", c.estimator_fallback, ESTIMATOR_FALLBACKS)
+    if not isinstance(c.predict, bool):
+        raise ConfigError("controller.predict", c.predict, "true or false")
     _num("controller.max_correction_deg", c.max_correction_deg, lo=0.0, hi=180.0, lo_open=True)
     _choice("controller.inside", c.inside, INSIDE_BEHAVIOURS)
     _num("controller.inside_period_s", c.inside_period_s, lo=0.0, lo_open=True)

@@ -160,12 +160,9 @@ def cmd_sim(a: argparse.Namespace) -> int:
         bar.update(max(0.0, min(t, cfg.duration_s) - last[0]))
         last[0] = min(t, cfg.duration_s)
 
-    extra: list[str] = []
-    if a.user:
-        extra += ["--user", a.user, "--password", a.password or ""]
     try:
         metrics = run_distributed(cfg, Path(a.out), listen=a.listen, time_scale=a.time_scale,
-                                  progress=progress, extra_args=extra)
+                                  progress=progress, secure=not a.insecure)
     except LaunchError as e:
         bar.close()
         print(f"hsurf sim: error: {e} (logs in {a.out}/logs)", file=sys.stderr)
@@ -191,8 +188,8 @@ def parser() -> argparse.ArgumentParser:
     sm.add_argument("--listen", metavar="ENDPOINT",
                     help="where the router listens (default tcp/127.0.0.1:<free port>)")
     sm.add_argument("--out", default="out/sim", metavar="DIR")
-    sm.add_argument("--user", help=argparse.SUPPRESS)
-    sm.add_argument("--password", help=argparse.SUPPRESS)
+    sm.add_argument("--insecure", action="store_true",
+                    help="no authentication and no access control on the router")
     sm.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     sm.set_defaults(func=cmd_sim)
     for kind, help_ in (("router", "a Zenoh router embedded in Python"),

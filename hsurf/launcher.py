@@ -14,6 +14,7 @@ import asyncio
 import contextlib
 import json
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -30,6 +31,58 @@ from common.keys import FLOATER, Keys, agent_node
 
 class LaunchError(RuntimeError):
     pass
+
+
+TRUTH_READERS = ("emulator", "recorder", "observer")
+
+
+def access_control(fleet: str, agents: list[str]) -> dict[str, Any]:
+    """Zenoh ACL of the simulation: agent processes can neither subscribe to nor receive the
+    ground truth (``hsurf/<fleet>/sim/**``); everything else is allowed. Subjects are matched by
+    the user name each process authenticates with (``transport/auth/usrpwd``)."""
+    return {
+        "enabled": True,
+        "default_permission": "allow",
+        "rules": [{
+            "id": "no-ground-truth",
+            "messages": ["declare_subscriber", "put", "delete", "query", "reply"],
+            "flows": ["ingress", "egress"],
+            "permission": "deny",
+            "key_exprs": [f"hsurf/{fleet}/sim/**"],
+        }],
+        "subjects": [{"id": "agents", "usernames": agents}],
+        "policies": [{"id": "agents-see-no-truth", "rules": ["no-ground-truth"],
+                      "subjects": ["agents"]}],
+    }
+
+
+def write_credentials(zdir: Path, fleet: str, nodes: list[str]) -> dict[str, Path]:
+    """One random password per user; the router's dictionary and each user's config file (0600).
+
+    Returns the config file of every user (the nodes, ``recorder`` for the launcher and
+    ``observer`` for an independent client). The router's file also carries the ACL.
+    """
+    zdir.mkdir(parents=True, exist_ok=True)
+    users = [*nodes, "recorder", "observer"]
+    pw = {u: secrets.token_urlsafe(12) for u in users}
+    dictionary = zdir / "credentials.txt"
+    dictionary.write_text("".join(f"{u}:{pw[u]}\n" for u in users))
+    dictionary.chmod(0o600)
+    files: dict[str, Path] = {}
+    for u in users:
+        f = zdir / f"{u}.json"
+        f.write_text(json.dumps({"transport/auth/usrpwd/user": u,
+                                 "transport/auth/usrpwd/password": pw[u]}, indent=1) + "\n")
+        f.chmod(0o600)
+        files[u] = f
+    router = zdir / "router.json"
+    router.write_text(json.dumps({
+        "transport/auth/usrpwd/dictionary_file": str(dictionary.resolve()),
+        "access_control": access_control(fleet, [n for n in nodes if n.startswith("agent")]),
+    }, indent=1) + "\n")
+    router.chmod(0o600)
+    files["router"] = router
+    return files
 
 
 def free_tcp_port() -> int:
@@ -60,6 +113,11 @@ class Launcher:
     procs: list[Proc] = field(default_factory=list)
     extra_args: list[str] = field(default_factory=list)
     env: dict[str, str] = field(default_factory=dict)
+    zenoh_files: dict[str, Path] = field(default_factory=dict)  # user -> config (secure runs)
+
+    def _zargs(self, user: str) -> list[str]:
+        f = self.zenoh_files.get(user)
+        return ["--zenoh-config", str(f)] if f else []
 
     def _spawn(self, name: str, args: list[str]) -> Proc:
         log_path = self.out / "logs" / f"{name}.log"
@@ -78,7 +136,8 @@ class Launcher:
         return ["emulator", FLOATER, *(agent_node(i) for i in range(1, self.cfg.agents + 1))]
 
     def start_router(self) -> Proc:
-        proc = self._spawn("router", ["router", "--listen", self.listen, *self.extra_args])
+        proc = self._spawn("router", ["router", "--listen", self.listen, *self._zargs("router"),
+                                      *self.extra_args])
         host_port = self.listen.split("/", 1)[1]
         host, _, port = host_port.rpartition(":")
         host = "127.0.0.1" if host in ("0.0.0.0", "") else host.strip("[]")
@@ -96,10 +155,13 @@ class Launcher:
         common = ["--connect", connect_endpoint(self.listen), "--fleet", self.cfg.fleet,
                   "--epoch", f"{epoch:.6f}", "--time-scale", f"{self.time_scale:g}",
                   *self.extra_args]
-        self._spawn("emulator", ["emulator", str(scenario_json), *common])
-        self._spawn(FLOATER, ["floater", str(scenario_json), *common])
+        self._spawn("emulator", ["emulator", str(scenario_json), *common,
+                                 *self._zargs("emulator")])
+        self._spawn(FLOATER, ["floater", str(scenario_json), *common, *self._zargs(FLOATER)])
         for i in range(1, self.cfg.agents + 1):
-            self._spawn(agent_node(i), ["agent", str(scenario_json), "--id", str(i), *common])
+            n = agent_node(i)
+            self._spawn(n, ["agent", str(scenario_json), "--id", str(i), *common,
+                            *self._zargs(n)])
 
     def stop_all(self, timeout_s: float = 5.0) -> dict[str, int | None]:
         """SIGTERM in order (agents, floater, emulator, router); SIGKILL what outlives it."""
@@ -127,15 +189,19 @@ def _rank(name: str) -> int:
     return {FLOATER: 1, "emulator": 2}.get(name, 3)
 
 
-async def _record(launcher: Launcher, epoch: float, progress: Any) -> tuple[Any, dict[str, Any]]:
+async def _record(launcher: Launcher, epoch: float, progress: Any,
+                  ready: Any = None) -> tuple[Any, dict[str, Any]]:
     from common.zenoh_bus import ZenohBus
     from hsurf.simulation import TruthRecorder
 
     cfg = launcher.cfg
     keys = Keys(cfg.fleet)
     clock = ScaledClock(epoch=epoch, scale=launcher.time_scale)
+    zconf = None
+    if "recorder" in launcher.zenoh_files:
+        zconf = json.loads(launcher.zenoh_files["recorder"].read_text())
     bus = await ZenohBus.open(mode="client", connect=[connect_endpoint(launcher.listen)],
-                              **launcher_credentials(launcher))
+                              config_json=zconf)
     try:
         alive = bus.subscribe_alive(keys.alive("**"))
         rec = TruthRecorder(bus, keys)
@@ -153,6 +219,8 @@ async def _record(launcher: Launcher, epoch: float, progress: Any) -> tuple[Any,
             if s is not None and s.payload == b"+":
                 seen.add(s.key.rsplit("/", 1)[-1])
         alive_after = time.time() - t_alive
+        if ready is not None:
+            ready(launcher)
         step = max(1.0, cfg.duration_s / 100)
         while (now := clock.now()) < cfg.duration_s:
             await clock.sleep_until(min(cfg.duration_s, now + step))
@@ -172,38 +240,38 @@ async def _record(launcher: Launcher, epoch: float, progress: Any) -> tuple[Any,
         await bus.close()
 
 
-def launcher_credentials(launcher: Launcher) -> dict[str, Any]:
-    args = launcher.extra_args
-    out: dict[str, Any] = {}
-    if "--user" in args:
-        out["user"] = args[args.index("--user") + 1]
-    if "--password" in args:
-        out["password"] = args[args.index("--password") + 1]
-    return out
-
-
 def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None,
                     time_scale: float = 10.0, start_delay_s: float = 8.0,
                     progress: Any = None, figure: bool | None = None,
-                    extra_args: list[str] | None = None) -> dict[str, Any]:
-    """Run ``cfg`` as separate processes; write the same files as ``hsurf run``."""
+                    extra_args: list[str] | None = None, secure: bool = True,
+                    ready: Any = None) -> dict[str, Any]:
+    """Run ``cfg`` as separate processes; write the same files as ``hsurf run``.
+
+    ``secure``: every process authenticates with its own user and random password, and the
+    router enforces :func:`access_control` (agents cannot see the ground truth); the files are in
+    ``out/zenoh/`` (``observer.json`` is for an independent client). ``ready(launcher)`` is
+    called once every node is alive (tests use it to kill or inspect processes)."""
     from hsurf.simulation import compute_metrics, trajectory_csv
 
     out.mkdir(parents=True, exist_ok=True)
     listen = listen or f"tcp/127.0.0.1:{free_tcp_port()}"
     launcher = Launcher(cfg, out, listen, time_scale, start_delay_s,
                         extra_args=list(extra_args or []))
+    if secure:
+        launcher.zenoh_files = write_credentials(out / "zenoh", cfg.fleet,
+                                                 launcher.node_names())
     scenario_json = out / "scenario.json"
     scenario_json.write_text(json.dumps(cfg.to_dict(), indent=2, sort_keys=True) + "\n")
     print(f"hsurf sim: router listening on {listen} (connect clients to "
-          f"{connect_endpoint(listen)}); fleet {cfg.fleet!r}, time scale {time_scale:g}",
+          f"{connect_endpoint(listen)}); fleet {cfg.fleet!r}, time scale {time_scale:g}"
+          + (f"; observer credentials in {out / 'zenoh' / 'observer.json'}" if secure else ""),
           flush=True)
     t_wall = time.time()
     try:
         launcher.start_router()
         epoch = time.time() + start_delay_s
         launcher.start_services(scenario_json, epoch)
-        rec, info = asyncio.run(_record(launcher, epoch, progress))
+        rec, info = asyncio.run(_record(launcher, epoch, progress, ready))
     finally:
         codes = launcher.stop_all()
     metrics = compute_metrics(cfg, _trim(rec, cfg.duration_s))

@@ -116,6 +116,7 @@ def behaviour_params(cfg: ScenarioConfig) -> BehaviourParams:
         k_deg_per_m=c.k_deg_per_m, k_rate_deg_s=c.k_rate_deg_s, dpsi_deg=c.dpsi_deg,
         window=c.window, max_correction_deg=c.max_correction_deg, inside=c.inside,
         inside_period_s=c.inside_period_s, estimator_fallback=c.estimator_fallback,
+        predict=c.predict,
     )
 
 

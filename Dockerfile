@@ -1,0 +1,30 @@
+# One image for every H-SURF process: `hsurf router|emulator|floater|agent ...` (see
+# docker-compose.yml and docs/distributed.md). Build: docker build -t hsurf:local .
+FROM python:3.11-slim
+
+ENV PYTHONUNBUFFERED=1 \
+    PYTHONDONTWRITEBYTECODE=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    MPLBACKEND=Agg
+
+WORKDIR /app
+
+# Only what the package needs, so that edits to tests or docs do not invalidate the install layer.
+COPY pyproject.toml README.md ./
+COPY common ./common
+COPY agent ./agent
+COPY floater ./floater
+COPY acoustic_channel_emulator ./acoustic_channel_emulator
+COPY hsurf ./hsurf
+RUN pip install .
+
+# Scenario files are read at run time from the working directory (scenarios/compose.toml).
+COPY scenarios ./scenarios
+
+RUN useradd --create-home --uid 10001 hsurf
+USER hsurf
+
+# SIGTERM (docker stop) stops a node cleanly: thrust to zero, token and Zenoh session closed, exit 0.
+ENTRYPOINT ["hsurf"]
+CMD ["--help"]

@@ -1,0 +1,95 @@
+# H-SURF swarm simulation, one process per container, all on one fleet and one Zenoh router:
+#   router    a Zenoh router embedded in Python (no zenohd), port 7447
+#   emulator  the acoustic channel emulator: the water, every modem and the simulated vehicles
+#   floater   the Floater's polled TDMA scheduler
+#   agentN    one agent's controller (HEB Fencing, scenarios/compose.toml)
+#
+# Run (build once, then start; t = 0 of the simulation is 15 s from now):
+#
+#   HSURF_EPOCH=$(($(date +%s)+15)) docker compose up --build
+#
+# HSURF_EPOCH (required): the Unix time of simulated t = 0. Separate containers cannot be handed
+#   one epoch at launch as `hsurf sim` does, so every service reads the same value from the
+#   environment. Choose it far enough ahead for all containers to be up (15 s is ample); a
+#   service that starts later joins at the current simulated time. Every docker compose command
+#   interpolates the whole file, so stopping needs a value too: HSURF_EPOCH=0 docker compose down
+# HSURF_TIME_SCALE (default 1): simulated seconds per wall second, the same for every service.
+# HSURF_FLEET (default sim): the <fleet> of every key, hsurf/<fleet>/...
+#
+# Every client connects to the router by its service name (tcp/router:7447): multicast scouting
+# does not cross a Docker bridge network. A restarted emulator starts a new simulated world; the
+# floater and agents pick up from whatever they next hear.
+#
+# More agents: copy the agent3 block as agent4 with `--id 4` (ids 1..N, no gaps) and set
+# `agents` in scenarios/compose.toml to N; tests/integration/test_compose.py checks they agree.
+# Without Docker (one network namespace per service): docs/distributed.md.
+
+name: hsurf
+
+x-hsurf: &hsurf
+  image: hsurf:local
+  build:
+    context: .
+    dockerfile: Dockerfile
+  init: true
+  restart: on-failure
+  stop_grace_period: 5s
+  environment:
+    PYTHONUNBUFFERED: "1"
+
+# Every service but the router: the shared settings, and start once the router accepts connections
+# (a Zenoh client exits with an error if it cannot reach its router when it opens).
+x-hsurf-node: &hsurf-node
+  <<: *hsurf
+  depends_on:
+    router:
+      condition: service_healthy
+
+services:
+  router:
+    <<: *hsurf
+    command: [router, --listen, tcp/0.0.0.0:7447]
+    ports:
+      - "7447:7447"
+    healthcheck:
+      test: [CMD, python, -c, "import socket; socket.create_connection(('127.0.0.1', 7447), 1).close()"]
+      interval: 2s
+      timeout: 2s
+      retries: 15
+      start_period: 2s
+
+  emulator:
+    <<: *hsurf-node
+    command: [emulator, scenarios/compose.toml, --connect, tcp/router:7447,
+              --fleet, "${HSURF_FLEET:-sim}",
+              --epoch, "${HSURF_EPOCH:?HSURF_EPOCH, the Unix time of simulated t = 0, is required}",
+              --time-scale, "${HSURF_TIME_SCALE:-1}"]
+
+  floater:
+    <<: *hsurf-node
+    command: [floater, scenarios/compose.toml, --connect, tcp/router:7447,
+              --fleet, "${HSURF_FLEET:-sim}",
+              --epoch, "${HSURF_EPOCH:?HSURF_EPOCH, the Unix time of simulated t = 0, is required}",
+              --time-scale, "${HSURF_TIME_SCALE:-1}"]
+
+  agent1:
+    <<: *hsurf-node
+    command: [agent, scenarios/compose.toml, --id, "1", --connect, tcp/router:7447,
+              --fleet, "${HSURF_FLEET:-sim}",
+              --epoch, "${HSURF_EPOCH:?HSURF_EPOCH, the Unix time of simulated t = 0, is required}",
+              --time-scale, "${HSURF_TIME_SCALE:-1}"]
+
+  agent2:
+    <<: *hsurf-node
+    command: [agent, scenarios/compose.toml, --id, "2", --connect, tcp/router:7447,
+              --fleet, "${HSURF_FLEET:-sim}",
+              --epoch, "${HSURF_EPOCH:?HSURF_EPOCH, the Unix time of simulated t = 0, is required}",
+              --time-scale, "${HSURF_TIME_SCALE:-1}"]
+
+  # To add an agent, copy this block: rename it agent4, `--id, "4"`, and raise `agents`.
+  agent3:
+    <<: *hsurf-node
+    command: [agent, scenarios/compose.toml, --id, "3", --connect, tcp/router:7447,
+              --fleet, "${HSURF_FLEET:-sim}",
+              --epoch, "${HSURF_EPOCH:?HSURF_EPOCH, the Unix time of simulated t = 0, is required}",
+              --time-scale, "${HSURF_TIME_SCALE:-1}"]
