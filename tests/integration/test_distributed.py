@@ -16,8 +16,13 @@ from common import messages as m
 from common.config import load
 from common.keys import Keys
 from common.zenoh_bus import ZenohBus
-from hsurf.launcher import Launcher, connect_endpoint, free_tcp_port, run_distributed, \
-    write_credentials
+from hsurf.launcher import (
+    Launcher,
+    connect_endpoint,
+    free_tcp_port,
+    run_distributed,
+    write_credentials,
+)
 
 FLEET = "t"
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import re
 import struct
@@ -336,7 +337,7 @@ def test_junk_with_zeros_between_frames() -> None:
         (b"\x00\x01\x01\x00", "short_frame", None, None),  # COBS of two zero bytes
         (b"\x00\x09\x01\x02\x00", "bad_cobs", None, None),
         (b"\x00" + bytes(range(1, 101)) + b"\x00", "too_long", None, None),
-        (frame_with_good_crc(b"\x07\x05"), "unknown_type", 0x07, 5),
+        (frame_with_good_crc(b"\x07\x05"), "wrong_direction", 0x07, 5),  # bit 7 clear
         (frame_with_good_crc(b"\x01\x06" + b"\x00" * 11), "wrong_direction", 0x01, 6),
         (frame_with_good_crc(b"\x8f\x06"), "unknown_type", 0x8F, 6),
         (frame_with_good_crc(b"\x81\x06" + b"\x00" * 30), "bad_length", 0x81, 6),
@@ -477,5 +478,5 @@ def test_events_do_not_depend_on_how_the_stream_is_split(pieces: list[bytes],
                                                          cuts: list[int]) -> None:
     stream = b"".join(pieces)
     bounds = sorted({0, len(stream), *(c % (len(stream) + 1) for c in cuts)})
-    chunks = [stream[a:b] for a, b in zip(bounds, bounds[1:], strict=False)]
+    chunks = [stream[a:b] for a, b in itertools.pairwise(bounds)]
     assert feed(HostCodec, chunks) == feed(HostCodec, [stream])

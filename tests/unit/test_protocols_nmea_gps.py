@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import calendar
+import itertools
 import math
 from collections import Counter
 from collections.abc import Callable
@@ -290,7 +291,7 @@ def test_the_parser_fills_x_y_with_a_plane() -> None:
 
 
 def test_knot() -> None:
-    assert KNOT_MPS == pytest.approx(0.514444, abs=1e-6)
+    assert abs(KNOT_MPS - 0.514444) < 1e-6
 
 
 # -- properties ---------------------------------------------------------------------------------
@@ -325,5 +326,5 @@ def test_events_do_not_depend_on_how_the_stream_is_split(pieces: list[bytes],
                                                          cuts: list[int]) -> None:
     stream = b"".join(pieces)
     bounds = sorted({0, len(stream), *(c % (len(stream) + 1) for c in cuts)})
-    chunks = [stream[a:b] for a, b in zip(bounds, bounds[1:], strict=False)]
+    chunks = [stream[a:b] for a, b in itertools.pairwise(bounds)]
     assert feed(GpsParser, chunks) == feed(GpsParser, [stream])

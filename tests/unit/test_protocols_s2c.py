@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from collections import Counter
 from collections.abc import Callable
 from typing import Any
@@ -386,7 +387,7 @@ def test_events_do_not_depend_on_how_the_stream_is_split(pieces: list[bytes],
                                                          cuts: list[int]) -> None:
     stream = b"".join(pieces)
     bounds = sorted({0, len(stream), *(c % (len(stream) + 1) for c in cuts)})
-    chunks = [stream[a:b] for a, b in zip(bounds, bounds[1:], strict=False)]
+    chunks = [stream[a:b] for a, b in itertools.pairwise(bounds)]
 
     def make() -> S2CCodec:
         return _host_with_queries(*[QueryAddress()] * 20)
