@@ -48,6 +48,8 @@ Profiles
   1.0 (one packet per agent per cycle, the Delphis V3 ~1 s packet time of Table 5),
   ``ping_airtime_s`` 0 and ``turnaround_s`` 0 (the paper models no ranging overhead), no loss, no
   quantum, no noise, no Doppler; ``max_range_m`` 2000 (Delphis V3 at sea, Table 5);
+  if Doppler is switched on by override (``doppler = true``, for the ``doppler`` and ``fused``
+  range rates), its noise is the pool's, 0.05 m/s with a 0.01 m/s resolution;
   ``ping_timeout_s`` ``2 * 2000 / 1500 + 0.5``. A ping plus a broadcast takes ``1 s + 2r/c``.
 ``pool`` -- the paper's pool tests: one agent is updated at about 0.625 Hz, a 1.6 s TDMA cycle
   that we split as ping 0.15 s + turnaround 0.1 s + answer 0.15 s + broadcast 1.0 s + 0.2 s
@@ -218,8 +220,8 @@ PROFILES: dict[str, ChannelProfile] = {
         range_quantum_m=0.0,
         range_noise_std_m=0.0,
         doppler=False,
-        doppler_noise_std_mps=0.0,
-        doppler_resolution_mps=0.0,
+        doppler_noise_std_mps=0.05,  # used only if doppler is switched on: the pool's
+        doppler_resolution_mps=0.01,
         ping_timeout_s=2 * 2000.0 / 1500.0 + 0.5,
     ),
     "pool": ChannelProfile(

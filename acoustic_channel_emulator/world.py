@@ -9,6 +9,11 @@ its own modem messages and its own heading and depth from the vehicle link.
 
 The world integrates lazily: ``advance_to(t)`` runs the plant (Eqs. 12-15) from its last time to
 ``t`` in sub-steps of at most ``dt``; positions between steps are exactly the explicit-Euler path.
+
+The Floater (beyond the paper's still beacon) starts at ``floater_xy`` and either moves at the
+constant ``floater_velocity`` or follows ``floater_waypoints``: ``(t, x, y)`` points, ``t`` in
+seconds from the start, reached in order along straight legs at constant speed (from
+``floater_xy`` at the start to the first point), holding still after the last.
 """
 
 from __future__ import annotations
@@ -16,6 +21,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+from collections.abc import Sequence
 
 from agent.plant import Plant, PlantParams
 from common.keys import FLOATER
@@ -32,6 +39,7 @@ class World:
         *,
         floater_xy: tuple[float, float] = (0.0, 0.0),
         floater_velocity: tuple[float, float] = (0.0, 0.0),
+        floater_waypoints: Sequence[tuple[float, float, float]] = (),
         t0: float = 0.0,
     ) -> None:
         self.agents = list(agents)
@@ -41,6 +49,12 @@ class World:
         self._t0 = t0
         self._floater0 = floater_xy
         self.floater_velocity = floater_velocity
+        wps = [(0.0, float(floater_xy[0]), float(floater_xy[1]))]
+        for t, x, y in floater_waypoints:
+            if not t > wps[-1][0]:
+                raise ValueError(f"floater waypoint times must increase from 0, got {t!r}")
+            wps.append((float(t), float(x), float(y)))
+        self._waypoints = wps if len(wps) > 1 else None
         self.last_cmd_t = np.full(len(self.agents), -math.inf)
 
     @property
@@ -53,8 +67,21 @@ class World:
             self.plant.advance(dt)
             self.t = t
 
+    def _leg(self, dt: float) -> tuple[tuple[float, float], tuple[float, float]]:
+        """Position and velocity along the waypoints ``dt`` seconds after the start."""
+        assert self._waypoints is not None
+        for (ta, xa, ya), (tb, xb, yb) in zip(self._waypoints, self._waypoints[1:], strict=False):
+            if dt < tb:
+                vx, vy = (xb - xa) / (tb - ta), (yb - ya) / (tb - ta)
+                h = max(0.0, dt - ta)
+                return (xa + vx * h, ya + vy * h), (vx, vy)
+        _, x, y = self._waypoints[-1]
+        return (x, y), (0.0, 0.0)
+
     def floater_position(self) -> tuple[float, float]:
         dt = self.t - self._t0
+        if self._waypoints is not None:
+            return self._leg(dt)[0]
         return (
             self._floater0[0] + self.floater_velocity[0] * dt,
             self._floater0[1] + self.floater_velocity[1] * dt,
@@ -68,10 +95,15 @@ class World:
 
     def velocity(self, node: str) -> tuple[float, float]:
         if node == FLOATER:
-            return self.floater_velocity
+            return self.floater_ground_velocity()
         vx, vy = self.plant.ground_velocity()
         i = self.index[node]
         return float(vx[i]), float(vy[i])
+
+    def floater_ground_velocity(self) -> tuple[float, float]:
+        if self._waypoints is not None:
+            return self._leg(self.t - self._t0)[1]
+        return self.floater_velocity
 
     def heading(self, node: str) -> float:
         return float(self.plant.psi[self.index[node]])
@@ -94,7 +126,7 @@ class World:
         """(x, y, psi, u, v) of a node now."""
         if node == FLOATER:
             fx, fy = self.floater_position()
-            vx, vy = self.floater_velocity
+            vx, vy = self.floater_ground_velocity()
             return fx, fy, math.atan2(vy, vx) % (2 * math.pi), math.hypot(vx, vy), 0.0
         i = self.index[node]
         p = self.plant

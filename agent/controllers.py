@@ -91,6 +91,9 @@ class RangeUpdate:
     current_heading_rad: float
     t_now: float | None = None  # when the controller acts (for prediction; None: unknown)
     rate_interval_s: float | None = None  # span of the range-rate difference, if known
+    # HEB only: (u_r, psi, weight) pairs to add instead of (range_rate_mps, heading_rad), e.g.
+    # a Doppler and a differenced pair with inverse-variance weights (agent/range_rate.py).
+    pairs: tuple[tuple[float, float, float], ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -424,7 +427,10 @@ class _HebBase:
     estimator: BearingEstimator
 
     def _update_estimate(self, ev: RangeUpdate) -> Estimate | None:
-        if ev.range_rate_mps is not None and ev.heading_rad is not None:
+        if ev.pairs is not None:
+            for u_r, psi, weight in ev.pairs:
+                self.estimator.add(u_r, psi, weight)
+        elif ev.range_rate_mps is not None and ev.heading_rad is not None:
             self.estimator.add(ev.range_rate_mps, ev.heading_rad)
         return self.estimator.estimate()
 

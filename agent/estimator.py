@@ -28,6 +28,14 @@ it takes the one nearer its previous estimate (continuity). Until a speed is kno
 to the minimum-norm solution. ``fallback="min-norm"`` keeps the paper's plain least squares in
 every case.
 
+Weights (beyond the paper, for the ``fused`` range rate): each pair may carry a weight ``w``, the
+inverse variance of its ``u_r``. The fit is then the weighted least squares of Eq. 7 (Aitken's
+generalised least squares for independent errors): minimise ``sum w_i (u_r,i - K1 cos psi_i -
+K2 sin psi_i)^2``, i.e. ``numpy.linalg.lstsq`` on rows scaled by ``sqrt(w_i)``; this is the
+minimum-variance linear unbiased estimate of ``K`` (Gauss-Markov) when the ``w_i`` are the true
+inverse variances. The conditioning test stays on the unweighted headings (it is a question of
+geometry). With every weight equal (the default 1) the computation is exactly the paper's.
+
 "Nearly the same": singular values of the design matrix below ``rcond`` times the largest are
 treated as zero. For two headings ``delta`` apart the ratio is ``tan(delta / 2)``, so the default
 ``rcond = 1e-3`` treats headings within about 0.1 deg of each other as one direction; the slow
@@ -89,18 +97,23 @@ class BearingEstimator:
         self.speed_ref = speed_prior_mps
         self._last_theta: float | None = None
         self._samples: deque[tuple[float, float]] = deque(maxlen=window)
+        self._weights: deque[float] = deque(maxlen=window)
 
     def __len__(self) -> int:
         return len(self._samples)
 
     def clear(self) -> None:
         self._samples.clear()
+        self._weights.clear()
         self._last_theta = None
 
-    def add(self, u_r: float, psi: float) -> None:
-        """Append one pair (the oldest drops out when the window is full). Non-finite: ignored."""
-        if math.isfinite(u_r) and math.isfinite(psi):
+    def add(self, u_r: float, psi: float, weight: float = 1.0) -> None:
+        """Append one pair (the oldest drops out when the window is full). Non-finite: ignored.
+
+        ``weight``: inverse variance of ``u_r`` (see the module doc), finite and > 0."""
+        if math.isfinite(u_r) and math.isfinite(psi) and math.isfinite(weight) and weight > 0:
             self._samples.append((float(u_r), float(psi)))
+            self._weights.append(float(weight))
 
     def estimate(self) -> Estimate | None:
         """Least-squares ``theta`` (Eqs. 7-9) over the window, or None with no samples."""
@@ -110,7 +123,13 @@ class BearingEstimator:
         data = np.asarray(self._samples, dtype=np.float64)
         u_r, psi = data[:, 0], data[:, 1]
         a = np.column_stack((np.cos(psi), np.sin(psi)))  # Eq. 8: x1, x2
-        k, _res, rank, sv = np.linalg.lstsq(a, u_r, rcond=self.rcond)  # Eq. 7, min-norm
+        w = np.asarray(self._weights, dtype=np.float64)
+        if np.all(w == w[0]):
+            k, _res, rank, sv = np.linalg.lstsq(a, u_r, rcond=self.rcond)  # Eq. 7, min-norm
+        else:  # weighted Eq. 7 (module doc); conditioning judged on the plain headings
+            sw = np.sqrt(w)
+            k, _res, rank, _sv = np.linalg.lstsq(a * sw[:, None], u_r * sw, rcond=self.rcond)
+            sv = np.linalg.svd(a, compute_uv=False)
         k1, k2 = float(k[0]), float(k[1])
         spread_ok = rank == 2 and n >= 2 and float(sv[-1]) / math.sqrt(n) >= self._min_sv
         speed = math.hypot(k1, k2)

@@ -110,12 +110,23 @@ class HeadingHistory:
         exactly one full turn: no mean direction). ``t0 == t1`` gives ``at(t0)``; ``t1 < t0`` is a
         ValueError.
         """
+        got = self.resultant_between(t0, t1)
+        return None if got is None or got[1] <= 1e-9 else got[0]
+
+    def resultant_between(self, t0: float, t1: float) -> tuple[float, float] | None:
+        """``(mean heading, mean resultant length)`` over ``[t0, t1]``, or None if not covered.
+
+        The length ``R`` in [0, 1] of the time-averaged unit heading vector: 1 for a constant
+        heading, less across a turn. With constant speed ``u`` and bearing ``theta`` the mean of
+        ``u cos(theta - psi(t))`` over the interval is exactly ``u R cos(theta - mean)``.
+        """
         if t1 < t0:
             raise ValueError(f"mean_between: t1 = {t1!r} is before t0 = {t0!r}")
         if not (self._covered(t0) and self._covered(t1)):
             return None
         if t1 == t0:
-            return self.at(t0)
+            h = self.at(t0)
+            return None if h is None else (h, 1.0)
         # breakpoints: t0, the sample times strictly inside (t0, t1), t1
         ts = self._t
         lo = bisect.bisect_right(ts, t0)
@@ -138,9 +149,10 @@ class HeadingHistory:
                 # exact integral of (cos, sin) of a linear angle
                 sx += (math.sin(hb) - math.sin(ha)) / dh * dt
                 sy += (math.cos(ha) - math.cos(hb)) / dh * dt
-        if math.hypot(sx, sy) <= 1e-9 * (t1 - t0):
-            return None  # the headings cancel out (e.g. one full turn): no mean direction
-        return wrap_2pi(math.atan2(sy, sx))
+        length = min(1.0, math.hypot(sx, sy) / (t1 - t0))
+        if length <= 1e-9:
+            return (0.0, 0.0)  # the headings cancel out (e.g. one full turn): no mean direction
+        return wrap_2pi(math.atan2(sy, sx)), length
 
     def _value_right(self, t: float) -> float:
         """Heading just after ``t`` (the later sample wins at a step)."""

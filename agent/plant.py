@@ -14,7 +14,18 @@ One step of length ``dt`` (explicit Euler, in the paper's order):
 4. Eq. 15 (as printed, with the updated velocities and heading, which makes sway positive to
    port): ``x += (u cos psi + v sin psi) dt``, ``y += (u sin psi - v cos psi) dt``, plus the
    uniform current ``(current_x_mps, current_y_mps)`` (a ground-frame drift, it does not enter
-   the hydrodynamic drag).
+   the hydrodynamic drag), plus an optional wave disturbance (below).
+
+Waves (beyond the paper, optional; the field tests "experienced weak underwater currents and
+small waves", section 4): one long-crested linear wave train travelling towards compass
+``wave_direction_rad`` with period ``T`` adds its horizontal orbital velocity at the vehicle's
+depth, ``U_w cos(omega t - k s)`` along the travel direction, ``omega = 2 pi / T``, deep-water
+``k = omega^2 / g``, ``s`` the position along the travel direction. ``U_w =
+wave_velocity_mps`` is the amplitude at depth (``a omega exp(-k z)`` for a wave of amplitude
+``a``: 0.1 m at 3 s and 1 m depth gives about 0.13 m/s). Like the current it is a ground-frame
+drift: it moves the vehicle back and forth by ``U_w / omega`` and makes the instantaneous radial
+speed (and every Doppler sample) oscillate, which is what breaks Eq. 5's constant-speed
+assumption. Off by default (``U_w = 0``).
 
 This is simulation ground truth: it goes to the acoustic channel emulator only, never to an
 agent's controller.
@@ -57,6 +68,9 @@ class PlantParams:
     current_x_mps: float = 0.0
     current_y_mps: float = 0.0
     dt_s: float = 0.1
+    wave_velocity_mps: float = 0.0
+    wave_period_s: float = 4.0
+    wave_direction_rad: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("mass_kg", "heading_rate_rad_s", "dt_s"):
@@ -67,10 +81,16 @@ class PlantParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"PlantParams.{name} = {value!r} invalid: must be finite and >= 0")
-        for name in ("current_x_mps", "current_y_mps"):
+        for name in ("current_x_mps", "current_y_mps", "wave_direction_rad"):
             value = getattr(self, name)
             if not math.isfinite(value):
                 raise ValueError(f"PlantParams.{name} = {value!r} invalid: must be finite")
+        if not (math.isfinite(self.wave_velocity_mps) and self.wave_velocity_mps >= 0.0):
+            raise ValueError(f"PlantParams.wave_velocity_mps = {self.wave_velocity_mps!r} "
+                             "invalid: must be finite and >= 0")
+        if not (math.isfinite(self.wave_period_s) and self.wave_period_s > 0.0):
+            raise ValueError(f"PlantParams.wave_period_s = {self.wave_period_s!r} invalid: must "
+                             "be finite and > 0")
 
 
 def terminal_surge_speed(params: PlantParams, surge_n: float) -> float:
@@ -178,4 +198,12 @@ class Plant:
         c, s = np.cos(self.psi), np.sin(self.psi)
         vx = self.u * c + self.v * s + self.params.current_x_mps
         vy = self.u * s - self.v * c + self.params.current_y_mps
+        p = self.params
+        if p.wave_velocity_mps > 0.0:
+            omega = _TWO_PI / p.wave_period_s
+            k = omega * omega / 9.81  # deep water
+            cb, sb = math.cos(p.wave_direction_rad), math.sin(p.wave_direction_rad)
+            w = p.wave_velocity_mps * np.cos(omega * self.t - k * (self.x * cb + self.y * sb))
+            vx = vx + w * cb
+            vy = vy + w * sb
         return vx, vy

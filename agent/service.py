@@ -30,6 +30,7 @@ from agent.controllers import (
     RvbMilling,
 )
 from agent.heading_history import HeadingHistory
+from agent.range_rate import RangeTrack, RateNoise
 from common import acoustic
 from common import messages as m
 from common.bus import Bus, BusClosed
@@ -57,6 +58,9 @@ class BehaviourParams:
     inside_period_s: float = 10.0
     estimator_fallback: str = "speed-prior"
     predict: bool = False
+    range_rate: str = "differenced"  # differenced | doppler | fused (agent/range_rate.py)
+    carry_range: bool = True  # doppler/fused: carry the own range forward by the Doppler
+    rate_noise: RateNoise = RateNoise()  # the modem's noise figures, for the fused weights
 
 
 @dataclass(frozen=True)
@@ -129,6 +133,9 @@ class AgentService:
         self.errors = ErrorLog(self.node)
         self.stopper = Stopper()
         self.updates = 0
+        self.doppler_updates = 0
+        self.track = RangeTrack(params.rate_noise, kalman=params.range_rate == "fused",
+                                carry=params.carry_range)
         self._last_seq: int | None = None
         self._last_tm: float | None = None
         self._last_out: bool | None = None
@@ -213,46 +220,98 @@ class AgentService:
         if pkt.command is not None and pkt.command.target in (0, self.agent_id):
             self.apply_command(pkt.command)
         mine = next((e for e in pkt.entries if e.agent_id == self.agent_id), None)
+        if self.params.range_rate != "differenced":
+            self._on_broadcast_doppler(ev, mine)
+            return
         if mine is None:
             return
+        own = self._new_own(ev, mine)
+        if own is None:
+            return
+        tm, t_prev = own
+        paired = None
+        interval = None
+        if t_prev is not None:
+            paired = self.history.mean_between(t_prev, tm)
+            interval = tm - t_prev
+        if self.state != "running":
+            return
+        self._act(RangeUpdate(
+            t=tm, range_m=mine.range_m, range_rate_mps=mine.range_rate_mps,
+            heading_rad=paired, current_heading_rad=self._current(), t_now=self.clock.now(),
+            rate_interval_s=interval,
+        ), tm)
+
+    def _current(self) -> float:
+        return self.heading if self.heading is not None else 0.0
+
+    def _new_own(self, ev: m.BroadcastEvent,
+                 mine: acoustic.BroadcastEntry) -> tuple[float, float | None] | None:
+        """Date the own entry; None if it is not a new measurement. Returns ``(t_measured,
+        t_previous)``, ``t_previous`` only when the entry's rate spans two consecutive ones."""
         tm = (ev.t - self.timing.airtime(len(ev.payload))
               - mine.range_m / self.timing.sound_speed_mps - mine.age_s)
         if self._last_tm is not None:
             if mine.seq == self._last_seq and abs(tm - self._last_tm) < 1.0:
-                return  # the same measurement, broadcast again
+                return None  # the same measurement, broadcast again
             if tm <= self._last_tm:
-                return
+                return None
         consecutive = (
             self._last_seq is not None and self._last_tm is not None
             and (mine.seq - self._last_seq) % 4 == 1
         )
-        paired = None
-        interval = None
-        if consecutive and mine.range_rate_mps is not None:
-            assert self._last_tm is not None
-            paired = self.history.mean_between(self._last_tm, tm)
-            interval = tm - self._last_tm
+        t_prev = self._last_tm if consecutive and mine.range_rate_mps is not None else None
         self._last_seq, self._last_tm = mine.seq, tm
         self.updates += 1
-        now = self.clock.now()
-        current = self.heading if self.heading is not None else 0.0
-        if self.state != "running":
+        return tm, t_prev
+
+    def _on_broadcast_doppler(self, ev: m.BroadcastEvent,
+                              mine: acoustic.BroadcastEntry | None) -> None:
+        """``doppler`` / ``fused`` range rate: one update per broadcast heard (agent/range_rate).
+
+        The pair is (the Doppler radial speed the modem measured on this broadcast, the heading
+        at reception); ``fused`` adds the differenced pair of a new own range, both weighted by
+        their inverse variances. The range is the own range carried to the reception time.
+        """
+        pairs: list[tuple[float, float, float]] = []
+        noise = self.params.rate_noise
+        if mine is not None and (own := self._new_own(ev, mine)) is not None:
+            tm, t_prev = own
+            self.track.on_range(tm, mine.range_m)
+            if self.params.range_rate == "fused" and t_prev is not None:
+                assert mine.range_rate_mps is not None
+                res = self.history.resultant_between(t_prev, tm)
+                if res is not None and res[1] > 0.2:  # a pair taken across a U-turn says little
+                    psi_bar, length = res
+                    pairs.append((mine.range_rate_mps / length, psi_bar,
+                                  noise.differenced_weight(tm - t_prev, length)))
+        psi_rx = self.history.at(ev.t)
+        d = ev.doppler_mps
+        if d is not None and psi_rx is not None:
+            self.track.on_doppler(ev.t, d)
+            pairs.append((d, psi_rx, noise.doppler_weight()))
+            self.doppler_updates += 1
+        r = self.track.range_at(ev.t)
+        if r is None or self.state != "running" or not pairs:
             return
-        out = self.controller.on_range(RangeUpdate(
-            t=tm, range_m=mine.range_m, range_rate_mps=mine.range_rate_mps,
-            heading_rad=paired, current_heading_rad=current, t_now=now,
-            rate_interval_s=interval,
-        ))
+        self._act(RangeUpdate(
+            t=ev.t, range_m=r, range_rate_mps=d, heading_rad=psi_rx,
+            current_heading_rad=self._current(), t_now=self.clock.now(), pairs=tuple(pairs),
+        ), self.track.t_anchor if self.track.t_anchor is not None else ev.t)
+
+    def _act(self, upd: RangeUpdate, t_range: float) -> None:
+        now = self.clock.now()
+        out = self.controller.on_range(upd)
         self._last_out = out.outside
         self._last_theta = out.theta_rad
         if out.heading_cmd_rad is not None:
             self.heading_cmd = out.heading_cmd_rad % (2 * math.pi)
             self._send_vehicle()
         tel = m.AgentTelemetry(
-            t=now, behaviour=self.params.behaviour, state=self.state, range_m=mine.range_m,
-            range_rate_mps=mine.range_rate_mps, range_age_s=now - tm, theta_rad=out.theta_rad,
-            heading_cmd_rad=self.heading_cmd, heading_rad=self.heading, outside=out.outside,
-            cmd_seq=self.cmd_seq, errors=self.errors.total,
+            t=now, behaviour=self.params.behaviour, state=self.state, range_m=upd.range_m,
+            range_rate_mps=upd.range_rate_mps, range_age_s=now - t_range,
+            theta_rad=out.theta_rad, heading_cmd_rad=self.heading_cmd, heading_rad=self.heading,
+            outside=out.outside, cmd_seq=self.cmd_seq, errors=self.errors.total,
         )
         self.bus.put(self._k_tel, tel.encode())
         self._send_status()

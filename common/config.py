@@ -23,7 +23,7 @@ INSIDE_BEHAVIOURS = ("keep-heading", "random-turns")
 ESTIMATOR_FALLBACKS = ("speed-prior", "min-norm")
 RANGE_DELAYS = ("protocol", "paper-sim")
 LAYOUTS = ("random", "explicit")
-RANGE_RATE_SOURCES = ("differenced",)
+RANGE_RATE_SOURCES = ("differenced", "doppler", "fused")  # see agent/range_rate.py
 
 
 class ConfigError(ValueError):
@@ -46,6 +46,8 @@ class ControllerConfig:
     window: int = 5  # HEB FIFO length (Table 3)
     estimator_fallback: str = "speed-prior"  # poorly conditioned HEB window; see agent/estimator
     predict: bool = True  # HEB Milling: carry theta and r forward to now (beyond the paper)
+    carry_range: bool = True  # doppler/fused range rate: carry the own range by the Doppler
+    rate_floor_mps: float = 0.01  # fused range rate: noise floor of every pair (range_rate.py)
     max_correction_deg: float = 90.0  # clip of D k (r - R_d) in Eqs. 1 and 11
     inside: str = "random-turns"  # in-boundary behaviour of fencing (calibrated, see docs)
     inside_period_s: float = 10.0  # random-turns: time between new headings (calibrated)
@@ -61,6 +63,9 @@ class VehicleConfig:
     current_x_mps: float = 0.0
     current_y_mps: float = 0.0
     state_rate_hz: float = 5.0  # vehicle-link telemetry rate (heading, depth)
+    wave_velocity_mps: float = 0.0  # amplitude of the wave orbital velocity (agent/plant.py)
+    wave_period_s: float = 4.0
+    wave_direction_deg: float = 0.0  # where the waves travel to (compass)
 
 
 @dataclass(frozen=True)
@@ -78,6 +83,15 @@ class SchedulerSection:
     speed_bound_mps: float = 1.0
     rate_across_gaps: bool = False
     range_delay: str = "protocol"  # "protocol" (Fig. 9) or "paper-sim" (N s, section 2.4)
+
+
+@dataclass(frozen=True)
+class FloaterConfig:
+    """The Floater's motion (beyond the paper's still beacon). It starts at (0, 0) at t = 0."""
+
+    velocity_mps: tuple[float, float] = (0.0, 0.0)  # constant (north, east) velocity
+    waypoints: tuple[tuple[float, float, float], ...] = ()  # [t_s, x_m, y_m], straight legs
+    drift: bool = False  # also drift with the current (vehicle.current_x/y_mps)
 
 
 @dataclass(frozen=True)
@@ -101,6 +115,7 @@ class ScenarioConfig:
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     initial: InitialConfig = field(default_factory=InitialConfig)
     scheduler: SchedulerSection = field(default_factory=SchedulerSection)
+    floater: FloaterConfig = field(default_factory=FloaterConfig)
     channel: dict[str, Any] = field(default_factory=dict)  # overrides of the profile's fields
     output: OutputConfig = field(default_factory=OutputConfig)
 
@@ -113,6 +128,7 @@ _SECTIONS: dict[str, type] = {
     "vehicle": VehicleConfig,
     "initial": InitialConfig,
     "scheduler": SchedulerSection,
+    "floater": FloaterConfig,
     "output": OutputConfig,
 }
 
@@ -177,9 +193,18 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
         raise ConfigError("shape", cfg.shape, f"{cfg.behaviour} supports only circle:R (RVB is "
                           "range-only, section 2.2)")
     try:
-        get_profile(cfg.profile, **cfg.channel)
+        profile = get_profile(cfg.profile, **cfg.channel)
     except ChannelConfigError as e:
         raise ConfigError("profile/channel", {"profile": cfg.profile, **cfg.channel}, str(e)) from e
+    if cfg.range_rate != "differenced":
+        if not cfg.behaviour.startswith("heb"):
+            raise ConfigError("range_rate", cfg.range_rate, f"{cfg.behaviour} uses ranges only "
+                              "(RVB, section 2.2); doppler and fused apply to heb-fencing and "
+                              "heb-milling")
+        if not profile.doppler:
+            raise ConfigError("range_rate", cfg.range_rate, f"needs Doppler, and channel profile "
+                              f"{cfg.profile!r} has doppler off: use --profile pool|field, or "
+                              "--set channel.doppler=true (docs/beyond-the-paper.md)")
     c = cfg.controller
     _num("controller.surge_n", c.surge_n, lo=0.0, hi=20.0)
     if c.direction not in (1, -1):
@@ -191,6 +216,13 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
     _choice("controller.estimator_fallback", c.estimator_fallback, ESTIMATOR_FALLBACKS)
     if not isinstance(c.predict, bool):
         raise ConfigError("controller.predict", c.predict, "true or false")
+    if not isinstance(c.carry_range, bool):
+        raise ConfigError("controller.carry_range", c.carry_range, "true or false")
+    _num("controller.rate_floor_mps", c.rate_floor_mps, lo=0.0, hi=10.0)
+    if c.rate_floor_mps == 0 and profile.doppler_noise_std_mps == 0 and (
+            profile.doppler_resolution_mps == 0 and cfg.range_rate != "differenced"):
+        raise ConfigError("controller.rate_floor_mps", c.rate_floor_mps, "must be > 0 when the "
+                          "profile's Doppler has neither noise nor resolution (infinite weight)")
     _num("controller.max_correction_deg", c.max_correction_deg, lo=0.0, hi=180.0, lo_open=True)
     _choice("controller.inside", c.inside, INSIDE_BEHAVIOURS)
     _num("controller.inside_period_s", c.inside_period_s, lo=0.0, lo_open=True)
@@ -203,6 +235,9 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
     _num("vehicle.current_x_mps", v.current_x_mps, lo=-5.0, hi=5.0)
     _num("vehicle.current_y_mps", v.current_y_mps, lo=-5.0, hi=5.0)
     _num("vehicle.state_rate_hz", v.state_rate_hz, lo=0.0, lo_open=True, hi=100.0)
+    _num("vehicle.wave_velocity_mps", v.wave_velocity_mps, lo=0.0, hi=5.0)
+    _num("vehicle.wave_period_s", v.wave_period_s, lo=0.0, lo_open=True, hi=60.0)
+    _num("vehicle.wave_direction_deg", v.wave_direction_deg, lo=-360.0, hi=360.0)
     i = cfg.initial
     _choice("initial.layout", i.layout, LAYOUTS)
     _num("initial.radius_m", i.radius_m, lo=0.0)
@@ -226,8 +261,50 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
         raise ConfigError("scheduler.rate_across_gaps", s.rate_across_gaps, "true or false")
     _num("output.trajectory_dt_s", cfg.output.trajectory_dt_s, lo=0.0, lo_open=True, hi=0.5)
     return dataclasses.replace(
-        cfg, shape=shape.spec(), initial=dataclasses.replace(i, positions=tuple(positions))
+        cfg, shape=shape.spec(), initial=dataclasses.replace(i, positions=tuple(positions)),
+        floater=_floater(cfg.floater),
     )
+
+
+FLOATER_MAX_SPEED_MPS = 5.0
+
+
+def _floater(f: FloaterConfig) -> FloaterConfig:
+    """Validate and normalise ``[floater]`` (tuples of floats)."""
+    if not isinstance(f.drift, bool):
+        raise ConfigError("floater.drift", f.drift, "true or false")
+    v = f.velocity_mps
+    if not isinstance(v, list | tuple) or len(v) != 2:
+        raise ConfigError("floater.velocity_mps", v, "[v_north, v_east] in m/s")
+    vel = (_num("floater.velocity_mps", v[0], lo=-FLOATER_MAX_SPEED_MPS,
+                hi=FLOATER_MAX_SPEED_MPS),
+           _num("floater.velocity_mps", v[1], lo=-FLOATER_MAX_SPEED_MPS,
+                hi=FLOATER_MAX_SPEED_MPS))
+    if not isinstance(f.waypoints, list | tuple):
+        raise ConfigError("floater.waypoints", f.waypoints, "a list of [t_s, x_m, y_m]")
+    wps: list[tuple[float, float, float]] = []
+    prev = (0.0, 0.0, 0.0)  # the Floater starts at (0, 0) at t = 0
+    for n, w in enumerate(f.waypoints):
+        name = f"floater.waypoints[{n}]"
+        if not isinstance(w, list | tuple) or len(w) != 3:
+            raise ConfigError(name, w, "each waypoint is [t_s, x_m, y_m]")
+        t, x, y = (_num(name, q) for q in w)
+        if t <= prev[0]:
+            raise ConfigError(name, list(w), f"times must increase, after {prev[0]:g} s "
+                              "(the Floater starts at (0, 0) at t = 0)")
+        speed = math.hypot(x - prev[1], y - prev[2]) / (t - prev[0])
+        if speed > FLOATER_MAX_SPEED_MPS:
+            raise ConfigError(name, list(w), f"needs {speed:.3g} m/s from the previous point; "
+                              f"at most {FLOATER_MAX_SPEED_MPS:g} m/s")
+        wps.append((t, x, y))
+        prev = (t, x, y)
+    if wps and f.drift:
+        raise ConfigError("floater.drift", f.drift, "drift moves a Floater with a velocity, not "
+                          "one that follows waypoints")
+    if wps and vel != (0.0, 0.0):
+        raise ConfigError("floater.velocity_mps", list(v), "give velocity_mps or waypoints, "
+                          "not both")
+    return FloaterConfig(velocity_mps=vel, waypoints=tuple(wps), drift=f.drift)
 
 
 _TOP = {f.name for f in dataclasses.fields(ScenarioConfig)}

@@ -305,6 +305,7 @@ class TdmaScheduler:
                 "age_s": None if s.t_meas is None else now - s.t_meas,
                 "success_rate": s.successes / s.attempts if s.attempts else None,
                 "attempts": s.attempts,
+                "successes": s.successes,
                 "misses": s.consecutive_misses,
             }
         return out

@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from common.config import BEHAVIOURS, ConfigError, load
+from common.config import BEHAVIOURS, RANGE_RATE_SOURCES, ConfigError, load
 
 
 def _value(text: str) -> Any:
@@ -43,6 +43,11 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, metavar="S", help="simulated seconds")
     p.add_argument("--profile", help="acoustic channel profile: paper | pool | field")
     p.add_argument("--seed", type=int)
+    p.add_argument("--range-rate", choices=RANGE_RATE_SOURCES,
+                   help="HEB range rate: differenced (the paper) | doppler | fused "
+                        "(doppler and fused need a profile with Doppler)")
+    p.add_argument("--floater-velocity", metavar="VX,VY",
+                   help="a Floater moving at constant velocity, m/s north,east (e.g. 0.08,0)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                    help="override any scenario field, e.g. --set vehicle.heading_rate_deg_s=25")
 
@@ -50,10 +55,20 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
 def _overrides(a: argparse.Namespace) -> dict[str, Any]:
     o: dict[str, Any] = {}
     for name, key in (("behaviour", "behaviour"), ("shape", "shape"), ("agents", "agents"),
-                      ("duration", "duration_s"), ("profile", "profile"), ("seed", "seed")):
+                      ("duration", "duration_s"), ("profile", "profile"), ("seed", "seed"),
+                      ("range_rate", "range_rate")):
         v = getattr(a, name)
         if v is not None:
             o[key] = v
+    if a.floater_velocity is not None:
+        parts = a.floater_velocity.split(",")
+        try:
+            if len(parts) != 2:
+                raise ValueError
+            o["floater.velocity_mps"] = [float(parts[0]), float(parts[1])]
+        except ValueError:
+            raise ConfigError("--floater-velocity", a.floater_velocity,
+                              "expected VX,VY in m/s (north, east), e.g. 0.08,0") from None
     for item in a.set:
         if "=" not in item:
             raise ConfigError("--set", item, "expected SECTION.FIELD=VALUE")

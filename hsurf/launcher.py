@@ -206,6 +206,7 @@ async def _record(launcher: Launcher, epoch: float, progress: Any,
         alive = bus.subscribe_alive(keys.alive("**"))
         rec = TruthRecorder(bus, keys)
         rec_task = asyncio.create_task(rec.run())
+        sched_sub = bus.subscribe(keys.floater_schedule(), maxsize=4)
         want = set(launcher.node_names())
         seen: set[str] = set()
         t_alive = time.time()
@@ -234,7 +235,16 @@ async def _record(launcher: Launcher, epoch: float, progress: Any,
         rec.drain()
         rec.sub.close()
         await asyncio.gather(rec_task, return_exceptions=True)
-        info = {"alive_after_s": round(alive_after, 3), "nodes": sorted(seen)}
+        last = None
+        while (smp := sched_sub.get_nowait()) is not None:
+            last = smp
+        schedule: dict[str, Any] = {}
+        if last is not None:
+            from common import messages as m
+
+            schedule = m.decode(m.ScheduleTelemetry, last.payload).agents
+        info = {"alive_after_s": round(alive_after, 3), "nodes": sorted(seen),
+                "schedule": schedule}
         return rec, info
     finally:
         await bus.close()

@@ -22,6 +22,7 @@ from acoustic_channel_emulator.channel import ChannelProfile, get_profile
 from acoustic_channel_emulator.service import EmulatorService, VehicleSimService
 from acoustic_channel_emulator.world import World
 from agent.plant import PlantParams
+from agent.range_rate import RateNoise
 from agent.service import AgentService, BehaviourParams, ModemTiming
 from common import messages as m
 from common.bus import Bus, BusClosed, InProcessBus
@@ -109,6 +110,24 @@ def scheduler_config(cfg: ScenarioConfig, profile: ChannelProfile) -> SchedulerC
     )
 
 
+def rate_noise(cfg: ScenarioConfig) -> RateNoise:
+    """The modem noise figures an agent weighs its range rates with (agent/range_rate.py)."""
+    p = get_profile(cfg.profile, **cfg.channel)
+    return RateNoise(doppler_noise_std_mps=p.doppler_noise_std_mps,
+                     doppler_resolution_mps=p.doppler_resolution_mps,
+                     range_noise_std_m=p.range_noise_std_m, range_quantum_m=p.range_quantum_m,
+                     rate_floor_mps=cfg.controller.rate_floor_mps)
+
+
+def floater_motion(cfg: ScenarioConfig) -> dict[str, Any]:
+    """``World`` keyword arguments for the Floater's motion (``[floater]``)."""
+    f = cfg.floater
+    vx, vy = f.velocity_mps
+    if f.drift:
+        vx, vy = vx + cfg.vehicle.current_x_mps, vy + cfg.vehicle.current_y_mps
+    return {"floater_velocity": (vx, vy), "floater_waypoints": tuple(f.waypoints)}
+
+
 def behaviour_params(cfg: ScenarioConfig) -> BehaviourParams:
     c = cfg.controller
     return BehaviourParams(
@@ -116,14 +135,17 @@ def behaviour_params(cfg: ScenarioConfig) -> BehaviourParams:
         k_deg_per_m=c.k_deg_per_m, k_rate_deg_s=c.k_rate_deg_s, dpsi_deg=c.dpsi_deg,
         window=c.window, max_correction_deg=c.max_correction_deg, inside=c.inside,
         inside_period_s=c.inside_period_s, estimator_fallback=c.estimator_fallback,
-        predict=c.predict,
+        predict=c.predict, range_rate=cfg.range_rate, carry_range=c.carry_range,
+        rate_noise=rate_noise(cfg),
     )
 
 
 def plant_params(cfg: ScenarioConfig) -> PlantParams:
     v = cfg.vehicle
     return PlantParams(mass_kg=v.mass_kg, heading_rate_rad_s=math.radians(v.heading_rate_deg_s),
-                       current_x_mps=v.current_x_mps, current_y_mps=v.current_y_mps, dt_s=v.dt_s)
+                       current_x_mps=v.current_x_mps, current_y_mps=v.current_y_mps, dt_s=v.dt_s,
+                       wave_velocity_mps=v.wave_velocity_mps, wave_period_s=v.wave_period_s,
+                       wave_direction_rad=math.radians(v.wave_direction_deg))
 
 
 @dataclass
@@ -146,7 +168,8 @@ class Swarm:
         profile = get_profile(cfg.profile, **cfg.channel)
         x, y, psi = initial_states(cfg)
         names = [agent_node(i) for i in range(1, cfg.agents + 1)]
-        world = World(plant_params(cfg), names, x, y, psi, t0=clock.now())
+        world = World(plant_params(cfg), names, x, y, psi, t0=clock.now(),
+                      **floater_motion(cfg))
         rng = np.random.default_rng([cfg.seed, 1])
         emulator = EmulatorService(bus, clock, keys, world, profile, rng)
         vehicles = VehicleSimService(bus, clock, keys, world,
@@ -233,6 +256,7 @@ def compute_metrics(cfg: ScenarioConfig, rec: TruthRecorder) -> dict[str, Any]:
     run = aggregate_fencing(list(per.values()), all_dips) if fencing else aggregate_milling(series)
     return {"behaviour": cfg.behaviour, "shape": cfg.shape, "agents": cfg.agents,
             "profile": cfg.profile, "seed": cfg.seed, "duration_s": cfg.duration_s,
+            "range_rate": cfg.range_rate,
             "run": run, "per_agent": per}
 
 
@@ -279,6 +303,9 @@ def run_scenario(cfg: ScenarioConfig, out_dir: str | Path | None = None,
         "ping_timeouts": swarm.floater.scheduler.timeouts,
         "channel": dict(sorted(swarm.emulator.medium.counters.items())),
         "range_updates_per_agent": {a.node: a.updates for a in swarm.agents},
+        "doppler_updates_per_agent": {a.node: a.doppler_updates for a in swarm.agents},
+        "bus_messages": getattr(swarm.bus, "published", None),
+        "schedule": swarm.floater.scheduler.snapshot(cfg.duration_s),
         "errors": swarm.error_counts(),
     }
     out = None

@@ -19,23 +19,23 @@ sentence                       command               meaning
 Modem -> host (:class:`MicroModemParser` events)
 =================================================
 
-=====================================  ======================  ==============================
-sentence                               event                   meaning
-=====================================  ======================  ==============================
-``$CAMPA,SRC,DEST``                    :class:`PingReceived`   SRC pinged us; we answered
-``$CAMPR,SRC,DEST,TRAVELTIME``         :class:`PingReply`      a ping's answer: one-way
-                                                               travel time, seconds
-``$CADRQ,HHMMSS,SRC,DEST,ACK,N,F#``    :class:`DataRequest`    the modem wants frame F# (N
-                                                               bytes at most): send CCTXD
-``$CARXD,SRC,DEST,ACK,F#,HEX``         :class:`ReceivedData`   a received data frame
-``$CAACK,SRC,DEST,F#,ACK``             :class:`Acknowledgement`  frame F# acknowledged
-``$CAMUA,SRC,DEST,HHHH``               :class:`MiniPacket`     a received mini-packet
-``$CACYC,CMD,SRC,DEST,R,ACK,N``        :class:`CycleInit`      a cycle starts (ours or not)
-``$CAREV,HHMMSS,IDENT,VERSION``        :class:`Revision`       ``INIT``: the modem rebooted
-``$CAERR,HHMMSS,MODULE,NUM,MESSAGE``   :class:`ModemError`     the modem reports an error
-``$CATXD`` / ``$CAMPC`` / ``$CAMUC``   :class:`Echo`           echo of our command
-anything else                          :class:`UnknownSentence`  counted in ``unknown``
-=====================================  ======================  ==============================
+=====================================  =========================  ==============================
+sentence                               event                      meaning
+=====================================  =========================  ==============================
+``$CAMPA,SRC,DEST``                    :class:`PingReceived`      SRC pinged us; we answered
+``$CAMPR,SRC,DEST,TRAVELTIME``         :class:`PingReply`         a ping's answer: one-way
+                                                                  travel time, seconds
+``$CADRQ,HHMMSS,SRC,DEST,ACK,N,F#``    :class:`DataRequest`       the modem wants frame F# (N
+                                                                  bytes at most): send CCTXD
+``$CARXD,SRC,DEST,ACK,F#,HEX``         :class:`ReceivedData`      a received data frame
+``$CAACK,SRC,DEST,F#,ACK``             :class:`Acknowledgement`   frame F# acknowledged
+``$CAMUA,SRC,DEST,HHHH``               :class:`MiniPacket`        a received mini-packet
+``$CACYC,CMD,SRC,DEST,R,ACK,N``        :class:`CycleInit`         a cycle starts (ours or not)
+``$CAREV,HHMMSS,IDENT,VERSION``        :class:`Revision`          ``INIT``: the modem rebooted
+``$CAERR,HHMMSS,MODULE,NUM,MESSAGE``   :class:`ModemError`        the modem reports an error
+``$CATXD`` / ``$CAMPC`` / ``$CAMUC``   :class:`Echo`              echo of our command
+anything else                          :class:`UnknownSentence`   counted in ``unknown``
+=====================================  =========================  ==============================
 
 Wrong checksums, garbled, truncated or overlong lines, bad numbers and non-hex data are
 :class:`ErrorEvent` s counted in ``errors`` (see :mod:`common.protocols.nmea` for the framing

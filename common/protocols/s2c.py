@@ -4,16 +4,16 @@ Host -> modem commands end with ``\\n``; modem -> host lines end with ``\\r\\n``
 accepted too). Broadcast address: ``255`` (:data:`BROADCAST`). Instant messages carry 1 to 64
 bytes (:data:`MAX_IM_BYTES`).
 
-=====================================  =======================  =============================
-host -> modem                          command                  synchronous answer
-=====================================  =======================  =============================
-``AT*SENDIM,<len>,<dest>,ack|noack,``  :class:`SendIm`          ``OK`` (then, later,
-``<data>``                                                      ``DELIVEREDIM`` / ``FAILEDIM``
-                                                                if ``ack``)
+=====================================  =============================  =============================
+host -> modem                          command                        synchronous answer
+=====================================  =============================  =============================
+``AT*SENDIM,<len>,<dest>,ack|noack,``  :class:`SendIm`                ``OK`` (then, later,
+``<data>``                                                            ``DELIVEREDIM`` / ``FAILEDIM``
+                                                                      if ``ack``)
 ``AT?T``                               :class:`QueryPropagationTime`  an integer: microseconds
-``AT?AL``                              :class:`QueryAddress`    an integer: the address
-``AT!AL<n>``                           :class:`SetAddress`      ``OK``
-=====================================  =======================  =============================
+``AT?AL``                              :class:`QueryAddress`          an integer: the address
+``AT!AL<n>``                           :class:`SetAddress`            ``OK``
+=====================================  =============================  =============================
 
 Any command may instead be answered ``BUSY <reason>`` or ``ERROR <reason>``.
 
@@ -70,19 +70,23 @@ number in ``DELIVEREDIM`` / ``FAILEDIM``), ``unexpected_answer``.
 Mapping to the modem keys (``docs/keys.md``)
 ============================================
 
-* ``tx/ping {dst}`` -> ``AT*SENDIM,<n>,<dst>,ack,<reply payload or a 1-byte probe>``; on
-  ``DELIVEREDIM,<dst>`` -> ``AT?T``; the :class:`PropagationTime` answer -> ``rx/range {peer:
-  dst, range_m = ranging_from_propagation_time(us), travel_time_s = 2 * us * 1e-6}`` (S2C gives
-  the ONE-WAY time, the key the two-way time). ``FAILEDIM,<dst>`` or no answer within
-  ``timeout_s`` -> ``rx/range {peer: dst, timeout: true}``.
-* ``tx/unicast {dst, payload}`` -> ``AT*SENDIM,<len>,<dst>,noack,<payload>`` (``ack`` when the
-  driver wants a delivery report); ``tx/broadcast {payload}`` -> ``AT*SENDIM,<len>,255,noack,
-  <payload>``.
-* ``RECVIM`` -> ``rx/broadcast`` when ``dst`` is 255, else ``rx/unicast``; ``src`` is the
-  sender's node name, ``payload`` the data, ``doppler_mps`` the velocity. A ``RECVIM`` with
-  ``ack`` from the node that pings us -> also ``rx/ping {src}``.
-* ``status``: ``busy`` from a ``SENDIM`` to its ``OK``/``DELIVEREDIM``; ``BUSY <reason>`` ->
-  ``{state: busy, reason}``; ``ERROR <reason>`` -> ``{state: error, reason}``.
+* ``tx/ping {dst}`` -> ``AT*SENDIM,<n>,<dst>,ack,<a short probe>``; on ``DELIVEREDIM,<dst>``
+  -> ``AT?T``; its :class:`PropagationTime` answer -> ``rx/range {peer: dst, range_m =
+  ranging_from_propagation_time(us), travel_time_s = 2 * us * 1e-6, t}`` (S2C gives the ONE-WAY
+  time, the key the two-way time; ``t`` is when the peer answered: the ``DELIVEREDIM`` arrival
+  minus ``us``). ``FAILEDIM,<dst>`` or no ``DELIVEREDIM`` within ``timeout_s`` -> ``rx/range
+  {peer: dst, timeout: true}``. S2C acknowledgements carry no data, so ``tx/reply`` has no
+  counterpart in this command set.
+* ``tx/unicast {dst, payload}`` -> ``AT*SENDIM,<len>,<dst>,noack,<payload>``;
+  ``tx/broadcast {payload}`` -> ``AT*SENDIM,<len>,255,noack,<payload>``.
+* ``RECVIM`` -> ``rx/broadcast`` when ``dst`` is 255, else ``rx/unicast``, with ``src`` the
+  sender's node name, ``payload`` the data and ``doppler_mps`` = ``velocity_mps``. A ``RECVIM``
+  flagged ``ack`` addressed to us is one our modem acknowledged, i.e. a ping it answered ->
+  also ``rx/ping {src}``.
+* ``status``: ``busy`` from a ``SENDIM``'s ``OK`` until its ``DELIVEREDIM`` / ``FAILEDIM``
+  (``ack``) or for the message's airtime (``noack``), then ``idle``; a refused command ->
+  ``error`` with ``reason`` ``busy: <reason>`` for ``BUSY`` and ``bad request: <reason>`` for
+  ``ERROR``.
 
 Sans-I/O, standard library only. :class:`S2CDevice` is the modem's side of the same protocol,
 for fake modems.
@@ -543,7 +547,8 @@ class S2CCodec(_LineStream):
         return n, (src, dst, f[3] == b"ack", duration, int(f[5]), int(f[6]), float(f[7]))
 
     def _binary(self, header: Any, data: bytes) -> RecvIm:
-        return RecvIm(*header, data)
+        src, dst, ack, duration, rssi, integrity, velocity = header
+        return RecvIm(src, dst, ack, duration, rssi, integrity, velocity, data)
 
     def _line(self, line: bytes) -> Event | None:
         if line == b"OK":

@@ -217,7 +217,7 @@ def test_nan_telemetry_survives_as_not_available() -> None:
         Command(0.0, math.inf, 0.0),
         Command(0.0, 0.0, -0.5),
         Command(1e39, 0.0, 0.0),
-        Command(True, 0.0, 0.0),  # type: ignore[arg-type]
+        Command(True, 0.0, 0.0),
         Config(timeout_ms=50),
         Config(telemetry_period_ms=20000),
         Config(low_battery_mv=70000),
@@ -235,7 +235,7 @@ def test_each_side_only_sends_its_own_messages() -> None:
     with pytest.raises(LocalProtocolError):
         HostCodec().send(DEVICE_MESSAGES[1])
     with pytest.raises(LocalProtocolError):
-        DeviceCodec().send(Heartbeat())
+        DeviceCodec().send(Heartbeat())  # type: ignore[arg-type]  # the point of the test
     with pytest.raises(LocalProtocolError):
         HostCodec().send(Heartbeat(seq=256))
 

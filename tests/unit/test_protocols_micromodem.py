@@ -53,7 +53,7 @@ def feed(make: Callable[[], Any], chunks: list[bytes]) -> tuple[list[Any], Count
     for c in chunks:
         p.receive_data(c)
         out.extend(p.events())
-    return out, p.errors, getattr(p, "unknown", Counter())
+    return out, p.errors, p.unknown
 
 
 def assert_split_invariant(make: Callable[[], Any], stream: bytes) -> list[Any]:

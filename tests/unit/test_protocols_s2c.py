@@ -119,7 +119,7 @@ def test_sendim_carries_raw_bytes_and_64_fit() -> None:
         SendIm(1, b""),
         SendIm(0, b"x"),
         SendIm(256, b"x"),
-        SendIm(True, b"x"),  # type: ignore[arg-type]
+        SendIm(True, b"x"),
         SendIm(BROADCAST, b"x", ack=True),
         SetAddress(0),
         SetAddress(255),
@@ -276,7 +276,7 @@ def test_ranging_from_propagation_time() -> None:
 
 # -- round trips through the other side ----------------------------------------------------------
 
-COMMANDS = [
+COMMANDS: list[Any] = [
     SendIm(3, b"hello", ack=True),
     SendIm(BROADCAST, NASTY),
     SendIm(254, bytes(range(64))),
@@ -340,7 +340,9 @@ def test_a_fake_modem_and_the_host_codec_talk() -> None:
     host.receive_data(modem.send(PropagationTime(666_667)))
     events = list(host.events())
     assert events == [Ok("SENDIM"), DeliveredIm(5), PropagationTime(666_667)]
-    assert ranging_from_propagation_time(events[-1].us) == pytest.approx(1000.0, abs=1e-3)
+    last = events[-1]
+    assert isinstance(last, PropagationTime)
+    assert ranging_from_propagation_time(last.us) == pytest.approx(1000.0, abs=1e-3)
 
 
 def test_replies_that_cannot_be_sent_are_local_errors() -> None:
@@ -349,7 +351,7 @@ def test_replies_that_cannot_be_sent_are_local_errors() -> None:
     with pytest.raises(LocalProtocolError):
         encode_reply(RecvIm(1, 2, False, 0, 0, 0, 0.0, b"x" * 65))
     with pytest.raises(LocalProtocolError):
-        encode_reply(QueryAddress())  # type: ignore[arg-type]
+        encode_reply(QueryAddress())  # type: ignore[arg-type]  # a command is no reply
 
 
 # -- properties ---------------------------------------------------------------------------------
