@@ -26,7 +26,12 @@ inside a fence. There the estimator uses the constant-speed assumption of Eq. 5 
 newest pair gives ``cos(theta - psi) = u_r / A``, i.e. two bearings ``psi +- acos(u_r / A)``, and
 it takes the one nearer its previous estimate (continuity). Until a speed is known it falls back
 to the minimum-norm solution. ``fallback="min-norm"`` keeps the paper's plain least squares in
-every case.
+every case. ``fallback="speed-prior-mean"`` (beyond the paper, for noisy Doppler rates) uses the
+weighted mean ``u_r`` and the circular mean heading of the whole window instead of the newest
+pair: with ``sigma`` the noise of one ``u_r``, near radial motion ``acos(u_r / A)`` turns a
+noise ``e`` into an angle of about ``sqrt(2 e / A)``, so averaging the window's ``n`` pairs first
+matters (with ``sigma = 0.05`` m/s, ``A = 0.34`` m/s: about 31 deg for one pair, 15 deg for the
+mean of five; and none once the mean reaches ``-A``, where ``theta = psi + pi`` exactly).
 
 Weights (beyond the paper, for the ``fused`` range rate): each pair may carry a weight ``w``, the
 inverse variance of its ``u_r``. The fit is then the weighted least squares of Eq. 7 (Aitken's
@@ -69,7 +74,7 @@ class Estimate:
 class BearingEstimator:
     """FIFO window of ``(u_r, psi)`` pairs (Alg. 3/4: add newest, drop oldest) and Eqs. 7-9."""
 
-    FALLBACKS = ("speed-prior", "min-norm")
+    FALLBACKS = ("speed-prior", "min-norm", "speed-prior-mean")
 
     def __init__(
         self,
@@ -139,9 +144,13 @@ class BearingEstimator:
                 self.speed_ref = speed if self.speed_ref is None else (
                     0.7 * self.speed_ref + 0.3 * speed)
             method = "lsq"
-        elif (self.fallback == "speed-prior" and self.speed_ref is not None
+        elif (self.fallback != "min-norm" and self.speed_ref is not None
               and self._last_theta is not None):
             ur_n, psi_n = float(u_r[-1]), float(psi[-1])
+            if self.fallback == "speed-prior-mean":
+                ur_n = float(np.average(u_r, weights=w))
+                psi_n = math.atan2(float(np.average(np.sin(psi), weights=w)),
+                                   float(np.average(np.cos(psi), weights=w)))
             off = math.acos(max(-1.0, min(1.0, ur_n / self.speed_ref)))
             cands = (wrap_2pi(psi_n + off), wrap_2pi(psi_n - off))
             last = self._last_theta

@@ -47,6 +47,7 @@ FloatArray = NDArray[np.float64]
 
 
 _TWO_PI = 2.0 * math.pi
+_SCALAR_MAX_N = 16  # up to this many vehicles, advance() integrates in plain floats
 
 
 @dataclass(frozen=True)
@@ -189,9 +190,43 @@ class Plant:
             return
         h = self.params.dt_s
         n_steps = max(1, math.ceil(dt_total / h - 1e-9))
-        for _ in range(n_steps - 1):
-            self.step(h)
-        self.step(dt_total - (n_steps - 1) * h)
+        steps = [h] * (n_steps - 1) + [dt_total - (n_steps - 1) * h]
+        if self.n <= _SCALAR_MAX_N:
+            self._advance_scalar(steps)
+            return
+        for dt in steps:
+            self.step(dt)
+
+    def _advance_scalar(self, steps: list[float]) -> None:
+        """The same Euler steps as :meth:`step`, one vehicle at a time in plain floats: for a few
+        vehicles numpy's per-call overhead dominates (about 3x slower here)."""
+        p = self.params
+        rate, x_u, x_uu, y_v, y_vv, m = (p.heading_rate_rad_s, p.x_u, p.x_uu, p.y_v, p.y_vv,
+                                         p.mass_kg)
+        cx, cy = p.current_x_mps, p.current_y_mps
+        pi, tau = math.pi, _TWO_PI
+        for i in range(self.n):
+            psi, u, v = float(self.psi[i]), float(self.u[i]), float(self.v[i])
+            x, y = float(self.x[i]), float(self.y[i])
+            cmd, f_x = float(self.heading_cmd[i]), float(self.surge_n[i])
+            for dt in steps:
+                if dt <= 0.0:
+                    continue
+                max_turn = rate * dt
+                err = pi - (pi - (cmd - psi)) % tau  # Eq. 12, (-pi, pi]
+                if abs(err) <= max_turn:
+                    psi = cmd
+                else:
+                    psi = (psi + (max_turn if err > 0 else -max_turn)) % tau
+                f_u = f_x - x_uu * u * abs(u) - x_u * u  # Eq. 13
+                f_v = -y_vv * v * abs(v) - y_v * v
+                u += f_u / m * dt  # Eq. 14
+                v += f_v / m * dt
+                c, s = math.cos(psi), math.sin(psi)
+                x += (u * c + v * s + cx) * dt  # Eq. 15
+                y += (u * s - v * c + cy) * dt
+            self.psi[i], self.u[i], self.v[i], self.x[i], self.y[i] = psi, u, v, x, y
+        self.t += sum(d for d in steps if d > 0.0)
 
     def ground_velocity(self) -> tuple[FloatArray, FloatArray]:
         """(vx north, vy east) in m/s over ground: Eq. 15's body-to-world map plus the current."""

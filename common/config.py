@@ -20,7 +20,7 @@ from typing import Any
 
 BEHAVIOURS = ("heb-fencing", "heb-milling", "rvb-fencing", "rvb-milling")
 INSIDE_BEHAVIOURS = ("keep-heading", "random-turns")
-ESTIMATOR_FALLBACKS = ("speed-prior", "min-norm")
+ESTIMATOR_FALLBACKS = ("speed-prior", "min-norm", "speed-prior-mean")
 RANGE_DELAYS = ("protocol", "paper-sim")
 LAYOUTS = ("random", "explicit")
 RANGE_RATE_SOURCES = ("differenced", "doppler", "fused")  # see agent/range_rate.py

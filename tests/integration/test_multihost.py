@@ -49,6 +49,8 @@ TIME_SCALE = 10.0
 START_LEAD_S = 6.0  # wall seconds from spawning the services to simulated t = 0
 MISSION_S = 60.0  # simulated seconds with every link up
 LEASE_MS = 2000  # Zenoh lease (default 10 s): how long a cut link keeps a token alive
+TOKEN_WAIT_S = 3 * LEASE_MS / 1000 + 5
+ZENOH_CONFIG: dict[str, Any] = {"transport/link/tx/lease": LEASE_MS}  # --zenoh-config of all
 CUT = "agent3"
 INACTIVE_WAIT_S = 6.0  # wall seconds (60 simulated) for the Floater to give up on the cut agent
 EXIT_WITHIN_S = 2.0
@@ -56,12 +58,13 @@ TRUTH_DT_S = 0.5  # output.trajectory_dt_s of scenarios/compose.toml (the defaul
 
 # A client from one more namespace: liveliness with history, truth and schedule, as JSON lines.
 RECORDER = r'''
-import asyncio, json, signal, sys
+import asyncio, json, signal, sys, time
 from common import messages as m
 from common.keys import Keys
 from common.zenoh_bus import ALIVE_UP, ZenohBus
 
 def emit(**ev):
+    ev["w"] = time.time()  # when it arrived here: the test reads the lines later
     sys.stdout.write(json.dumps(ev) + "\n")
     sys.stdout.flush()
 
@@ -232,7 +235,8 @@ class Seen:
     ended: bool = False
     alive: dict[str, bool] = field(default_factory=dict)
     alive_log: list[tuple[float, str, bool]] = field(default_factory=list)
-    truth: dict[str, list[float]] = field(default_factory=dict)
+    truth: dict[str, list[float]] = field(default_factory=dict)  # simulated times, by node
+    truth_w: list[float] = field(default_factory=list)  # arrival (Unix) times, all nodes
     schedules: list[tuple[float, float, dict[str, Any]]] = field(default_factory=list)
 
     def reader(self, stream: Any) -> None:
@@ -248,11 +252,12 @@ class Seen:
             self.ready = True
         elif ev["ev"] == "alive":
             self.alive[ev["node"]] = ev["up"]
-            self.alive_log.append((time.monotonic(), ev["node"], ev["up"]))
+            self.alive_log.append((ev["w"], ev["node"], ev["up"]))
         elif ev["ev"] == "truth":
             self.truth.setdefault(ev["node"], []).append(ev["t"])
+            self.truth_w.append(ev["w"])
         elif ev["ev"] == "schedule":
-            self.schedules.append((time.monotonic(), ev["t"], ev["agents"]))
+            self.schedules.append((ev["w"], ev["t"], ev["agents"]))
 
     def wait(self, cond: Callable[[], bool], timeout_s: float) -> bool:
         """Take the recorder's lines until ``cond()`` holds (True) or the time is up (False)."""
@@ -261,10 +266,8 @@ class Seen:
             left = deadline - time.monotonic()
             if left <= 0 or self.ended:
                 return cond()
-            try:
+            with contextlib.suppress(queue.Empty):
                 self._take(self.lines.get(timeout=left))
-            except queue.Empty:
-                pass
         return True
 
     def schedule_t(self) -> float:
@@ -280,13 +283,29 @@ class Mission:
     ran_s: float | None = None  # wall seconds of the MISSION_S simulated seconds
     truth: dict[str, list[float]] = field(default_factory=dict)
     ranges: dict[str, list[float]] = field(default_factory=dict)
-    cut_at: float | None = None
-    token_gone_after_s: float | None = None
-    others_alive_after_cut: dict[str, bool] = field(default_factory=dict)
-    inactive_after_s: float | None = None
-    cut_agent_after: dict[str, Any] = field(default_factory=dict)
+    cut_at: float | None = None  # Unix times, as the recorder's
+    stop_at: float | None = None
     exits: dict[str, tuple[int | None, float]] = field(default_factory=dict)
     wall_s: float = 0.0
+
+    def after_cut(self) -> list[tuple[float, str, bool]]:
+        """Liveliness changes between the cut and the first SIGTERM."""
+        assert self.cut_at is not None and self.stop_at is not None
+        return [e for e in self.seen.alive_log if self.cut_at < e[0] <= self.stop_at]
+
+    def token_gone_after_s(self) -> float | None:
+        gone = [w for w, n, up in self.after_cut() if n == CUT and not up]
+        return gone[0] - self.cut_at if gone and self.cut_at else None  # type: ignore[operator]
+
+    def schedule_of(self, agent_id: str, since: float) -> list[tuple[float, dict[str, Any]]]:
+        assert self.stop_at is not None
+        return [(w, a[agent_id]) for w, _, a in self.seen.schedules
+                if since < w <= self.stop_at and agent_id in a]
+
+    def longest_truth_silence_s(self, t0: float, t1: float) -> float:
+        """Longest wall-clock gap between truth samples at the recorder within [t0, t1]."""
+        ws = [w for w in self.seen.truth_w if t0 <= w <= t1]
+        return max((b - a for a, b in zip([t0, *ws], [*ws, t1], strict=True)), default=t1 - t0)
 
     def logs(self) -> str:
         return "\n".join(f"--- {n} (exit {p.popen.poll()}):\n{p.tail()}"
@@ -317,7 +336,7 @@ def wait_for_log(proc: Proc, text: str, timeout_s: float) -> bool:
 
 def run_mission(m: Mission, net: Net, tmp: Path) -> None:
     zcfg = tmp / "zenoh.json"
-    zcfg.write_text(json.dumps({"transport/link/tx/lease": LEASE_MS}))
+    zcfg.write_text(json.dumps(ZENOH_CONFIG))
     extra = ["--zenoh-config", str(zcfg)]
     cmds = compose_commands({"HSURF_EPOCH": "0", "HSURF_TIME_SCALE": f"{TIME_SCALE:g}"})
     router = spawn(m, net, tmp, "router", "router", ["-m", "hsurf.cli", *cmds["router"], *extra])
@@ -362,20 +381,13 @@ def run_mission(m: Mission, net: Net, tmp: Path) -> None:
                 m.ranges.setdefault(f"agent{aid}", []).append(slot["range_m"])
 
     net.cut(CUT)
-    m.cut_at = time.monotonic()
-    if seen.wait(lambda: seen.alive.get(CUT) is False, 5 * LEASE_MS / 1000 + 5):
-        m.token_gone_after_s = time.monotonic() - m.cut_at
-    m.others_alive_after_cut = {n: bool(seen.alive.get(n)) for n in m.nodes if n != CUT}
-
+    m.cut_at = time.time()
+    seen.wait(lambda: seen.alive.get(CUT) is False, TOKEN_WAIT_S)
     cut_id = CUT.removeprefix("agent")
-
-    def cut_agent_inactive() -> bool:
-        return any(w > m.cut_at and a.get(cut_id, {}).get("active") is False
-                   for w, _, a in seen.schedules[-5:])
-
-    if seen.wait(cut_agent_inactive, INACTIVE_WAIT_S):
-        m.inactive_after_s = time.monotonic() - m.cut_at
-    m.cut_agent_after = seen.schedules[-1][2].get(cut_id, {}) if seen.schedules else {}
+    # The Floater's verdict on the cut agent; watch the rest of the fleet meanwhile.
+    seen.wait(lambda: any(w > m.cut_at and a.get(cut_id, {}).get("active") is False  # type: ignore[operator]
+                          for w, _, a in seen.schedules[-5:]), INACTIVE_WAIT_S)
+    m.stop_at = time.time()
 
 
 def stop_all(m: Mission) -> None:
@@ -457,20 +469,55 @@ def test_floater_ranges_every_agent(mission: Mission) -> None:
         assert all(0.0 < r < 200.0 for r in rs), f"{node}: ranges {rs[:5]}..."
 
 
+def cut_phase(mission: Mission) -> Mission:
+    if mission.cut_at is None or mission.stop_at is None:
+        pytest.fail(f"the mission did not get to cutting {CUT}'s link\n{mission.logs()}")
+    return mission
+
+
 def test_cut_link_drops_the_agents_liveliness_within_the_lease(mission: Mission) -> None:
-    assert mission.cut_at is not None, mission.logs()
-    assert mission.token_gone_after_s is not None, \
-        f"{CUT}'s token outlived its cut link\n{mission.logs()}"
+    m = cut_phase(mission)
+    gone = m.token_gone_after_s()
+    assert gone is not None, f"{CUT}'s token outlived its cut link by {TOKEN_WAIT_S:g} s"
     # The shortened lease is in force: the default lease alone would take 10 s.
-    assert mission.token_gone_after_s < 3 * LEASE_MS / 1000, mission.token_gone_after_s
-    assert all(mission.others_alive_after_cut.values()), mission.others_alive_after_cut
+    assert gone < 2 * LEASE_MS / 1000, gone
+    dropped = [(round(w - m.cut_at, 2), n) for w, n, up in m.after_cut()  # type: ignore[operator]
+               if n != CUT and not up]
+    assert not dropped, f"other tokens dropped after the cut (s after it, node): {dropped}"
 
 
+@pytest.mark.xfail(strict=True, reason=(
+    "by design of the emulator: the cut agent's modem is simulated in the emulator's namespace "
+    "and still answers the Floater's pings; only the agent's host lost its network"))
 def test_floater_marks_the_cut_agent_inactive(mission: Mission) -> None:
-    assert mission.cut_at is not None, mission.logs()
-    assert mission.inactive_after_s is not None, \
-        f"{CUT} still in the schedule {INACTIVE_WAIT_S * TIME_SCALE:g} simulated s after its " \
-        f"link was cut: {mission.cut_agent_after}"
+    m = cut_phase(mission)
+    slots = m.schedule_of(CUT.removeprefix("agent"), m.cut_at)  # type: ignore[arg-type]
+    assert any(s.get("active") is False for _, s in slots), \
+        f"{CUT} still active {INACTIVE_WAIT_S * TIME_SCALE:g} simulated s after the cut: " \
+        f"{slots[-1][1] if slots else None}"
+
+
+def test_cut_agents_modem_keeps_answering(mission: Mission) -> None:
+    """What the Floater sees instead: ranges to the cut agent go on (its modem is in the water)."""
+    m = cut_phase(mission)
+    slots = m.schedule_of(CUT.removeprefix("agent"), m.cut_at)  # type: ignore[arg-type]
+    assert slots, "no schedule telemetry after the cut"
+    assert slots[-1][1]["active"], slots[-1]
+    assert slots[-1][1]["successes"] > slots[0][1]["successes"], (slots[0], slots[-1])
+
+
+@pytest.mark.xfail(strict=False, reason=(
+    "head-of-line blocking: modem keys use CongestionControl.BLOCK, so the router stops "
+    "forwarding the emulator's samples while the dead link's queue is full, for up to "
+    "transport/link/tx/queue/congestion_control/block/wait_before_close"))
+def test_one_dead_link_does_not_stall_the_rest(mission: Mission) -> None:
+    m = cut_phase(mission)
+    assert m.cut_at is not None and m.stop_at is not None
+    before = m.longest_truth_silence_s(m.cut_at - MISSION_S / TIME_SCALE / 2, m.cut_at)
+    during = m.longest_truth_silence_s(m.cut_at, m.stop_at)
+    # Truth comes every 0.05 wall s; a 0.5 s silence is 5 simulated s without the emulator.
+    assert during < max(0.5, 3 * before), \
+        f"emulator silent for {during:.2f} s during the cut (at most {before:.2f} s before it)"
 
 
 def test_sigterm_stops_every_process_cleanly(mission: Mission) -> None:

@@ -342,3 +342,25 @@ def test_closed_loop_heb_milling_settles_on_circle(
 ) -> None:
     ranges = _closed_loop(HebMilling(CircleDouble(30.0), direction=direction), x0, y0, psi0)
     assert max(abs(r - 30.0) for r in ranges[300:]) < 0.5
+
+
+def test_heb_milling_prediction_carries_theta_forward_along_the_motion() -> None:
+    """Beyond Alg. 4: with ``predict`` the bearing moves on by u sin(psi - theta) / r per second
+    of lead (the agent on the path at theta = 0 heading 90 deg sweeps clockwise)."""
+    outs = []
+    for predict in (False, True):
+        ctrl = HebMilling(CircleDouble(30.0), predict=predict)
+        headings = (60.0, 75.0, 90.0, 105.0, 120.0)
+        for i, h in enumerate(headings):
+            psi = R(h)
+            ev = RangeUpdate(t=float(i), range_m=30.0, range_rate_mps=U * math.cos(0.0 - psi),
+                             heading_rad=psi, current_heading_rad=R(90.0), t_now=i + 2.0,
+                             rate_interval_s=1.0)
+            out = ctrl.on_range(ev)
+        outs.append(out)
+    plain, pred = outs
+    assert plain.theta_rad is not None and pred.theta_rad is not None
+    assert _ang_err(plain.theta_rad, 0.0) < R(0.5)  # Eq. 9 on exact data
+    lead = 2.0 + 0.5  # to now, plus half the rate interval
+    assert math.remainder(pred.theta_rad - plain.theta_rad, TAU) == pytest.approx(
+        U / 30.0 * lead, rel=0.05)

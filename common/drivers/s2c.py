@@ -1,0 +1,232 @@
+"""EvoLogics S2C modem driver: :class:`~common.protocols.s2c.S2CCodec` on a serial port.
+
+The mapping of the modem keys to AT commands is the codec's (``common/protocols/s2c.py``):
+
+* ``tx/ping {dst}``: ``AT*SENDIM,1,<dst>,ack,R`` (a one-byte probe); on ``DELIVEREDIM,<dst>``
+  the driver asks ``AT?T``, and the one-way propagation time ``us`` it answers gives
+  ``rx/range {range_m = c * us, travel_time_s = 2 * us, t = (DELIVEREDIM arrival) - us}``.
+  ``FAILEDIM``, a refused command, or no ``DELIVEREDIM`` within the ping's ``timeout_s`` give
+  ``rx/range {timeout: true}``.
+* ``tx/unicast`` / ``tx/broadcast``: ``AT*SENDIM,<len>,<dst or 255>,noack,<payload>``.
+* ``tx/reply``: the S2C's acknowledgements carry no data; counted and ignored.
+* ``RECVIM`` -> ``rx/broadcast`` (dst 255) or ``rx/unicast`` (dst ours) with ``doppler_mps`` =
+  the ``velocity`` field; an acknowledged ``RECVIM`` addressed to us is a ping we answered ->
+  ``rx/ping``.
+* ``status``: ``busy`` on a ``SENDIM``'s ``OK``; ``idle`` on the modem's ``SENDEND`` notification
+  (extended notifications, ``AT@ZX1``, switched on at connection) or, if the modem sends none,
+  after the packet's configured airtime; ``error`` ``busy: <reason>`` on ``BUSY``, ``bad
+  request: <reason>`` on ``ERROR``, ``no answer from modem`` when a command goes unanswered.
+
+At every (re)connection the driver sets the modem's address (``AT!AL<n>``) from the address book.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+from common import messages as m
+from common.drivers.modem import AddressError, SerialModemDriver, _Ping
+from common.protocols import s2c
+
+PROBE = b"R"
+
+
+@dataclass
+class _Tx:
+    """One transmission the modem accepted (or is about to), until it ends."""
+
+    kind: str
+    dst: str | None
+    nbytes: int
+    timer: asyncio.TimerHandle | None = None
+    done: bool = False
+
+
+@dataclass
+class _Pending:
+    """A command awaiting its synchronous answer (parallel to the codec's ``pending``)."""
+
+    what: str  # "tx" | "?T" | "!AL" | "@ZX"
+    tx: _Tx | None = None
+    timer: asyncio.TimerHandle | None = None
+
+
+class S2CDriver(SerialModemDriver):
+    kind = "s2c"
+
+    def _reset(self) -> None:
+        self.codec = s2c.S2CCodec()
+        for p in getattr(self, "_pending", ()):
+            if p.timer is not None:
+                p.timer.cancel()
+        for tx in getattr(self, "_inflight", ()):
+            if tx.timer is not None:
+                tx.timer.cancel()
+        self._pending: deque[_Pending] = deque()
+        self._inflight: deque[_Tx] = deque()
+        self._ping_tx: _Tx | None = None
+
+    def _send(self, cmd: Any, what: str, tx: _Tx | None = None) -> None:
+        data = self.codec.send(cmd)
+        p = _Pending(what, tx)
+        p.timer = self.later(self.settings.command_timeout_s, lambda: self._no_answer(p))
+        self._pending.append(p)
+        self.write(data)
+
+    def _on_connect(self) -> None:
+        self._reset()
+        self.write(b"AT@ZX1\n")  # extended notifications (SENDEND); answered OK or ERROR
+        self.codec._pending.append("@ZX")  # noqa: SLF001 - the codec knows no AT@ZX command
+        self._pending.append(_Pending("@ZX"))
+        self._send(s2c.SetAddress(self.address), "!AL")
+
+    # -- requests -----------------------------------------------------------------------------
+    def _request(self, kind: str, msg: Any) -> None:
+        if kind == "reply":
+            self.errors.counts["reply_not_carried"] += 1
+            return
+        if kind == "ping":
+            p = self.start_ping(msg.dst, msg.timeout_s)
+            if p is None:
+                return
+            tx = _Tx("ping", msg.dst, len(PROBE))
+            self._ping_tx = tx
+            self._send(s2c.SendIm(p.address, PROBE, ack=True), "tx", tx)
+            return
+        dst = msg.dst if kind == "unicast" else None
+        if not self.check_payload(kind, msg.payload, dst):
+            return
+        try:
+            dest = s2c.BROADCAST if dst is None else self.book.address(dst)
+        except AddressError as e:
+            self.refuse(kind, dst, f"bad request: {e}")
+            return
+        self._send(s2c.SendIm(dest, msg.payload, ack=False), "tx", _Tx(kind, dst,
+                                                                         len(msg.payload)))
+
+    # -- modem events --------------------------------------------------------------------------
+    def _pop(self) -> _Pending | None:
+        if not self._pending:
+            return None
+        p = self._pending.popleft()
+        if p.timer is not None:
+            p.timer.cancel()
+        return p
+
+    def _no_answer(self, p: _Pending) -> None:
+        if p not in self._pending:
+            return
+        self.errors.record("no_answer", self.settings.url, p.what)
+        pend = list(self._pending)
+        self._pending.clear()
+        self.codec.clear_pending()
+        for q in pend:
+            if q.timer is not None:
+                q.timer.cancel()
+        self.status("error", "no answer from modem")
+        if self._ping is not None and any(q.what in ("tx", "?T") and (q.tx is None or
+                                                                         q.tx.kind == "ping")
+                                          for q in pend):
+            self.end_ping(self._ping, None)
+
+    def _finish(self, tx: _Tx) -> None:
+        if tx.done:
+            return
+        tx.done = True
+        if tx.timer is not None:
+            tx.timer.cancel()
+        if tx in self._inflight:
+            self._inflight.remove(tx)
+        self.status("idle", f"tx {tx.kind} done")
+
+    def _ping_ended(self, p: _Ping) -> None:
+        if self._ping_tx is not None:
+            self._finish(self._ping_tx)
+            self._ping_tx = None
+
+    def _answer(self, ev: s2c.Ok | s2c.Busy | s2c.Error) -> None:
+        p = self._pop()
+        if p is None:
+            self.device_error("unexpected_answer", ev)
+            return
+        if isinstance(ev, s2c.Ok):
+            if p.what == "tx" and p.tx is not None:
+                tx = p.tx
+                self._inflight.append(tx)
+                self.status("busy", f"tx {tx.kind}")
+                if tx.kind != "ping":
+                    tx.timer = self.later(self.settings.airtime(tx.nbytes),
+                                          lambda: self._finish(tx))
+            return
+        reason = ("busy: " if isinstance(ev, s2c.Busy) else "bad request: ") + (ev.reason or "?")
+        if p.what == "@ZX":
+            return  # a modem without extended notifications: idle after the airtime instead
+        if p.what == "tx" and p.tx is not None:
+            p.tx.done = True
+            if p.tx.kind == "ping" and self._ping is not None:
+                self._ping_tx = None
+                self.status("error", reason)
+                self.end_ping(self._ping, None)
+                return
+        elif p.what == "?T" and self._ping is not None:
+            self.end_ping(self._ping, None)
+        self.status("error", reason)
+
+    def _on_bytes(self, data: bytes) -> None:
+        self.codec.receive_data(data)
+        for ev in self.codec.events():
+            self._event(ev)
+
+    def _event(self, ev: s2c.Event) -> None:
+        if isinstance(ev, s2c.Ok | s2c.Busy | s2c.Error):
+            self._answer(ev)
+        elif isinstance(ev, s2c.DeliveredIm):
+            p = self._ping
+            if p is not None and ev.dest == p.address and p.t_delivered is None:
+                p.t_delivered = self.now()
+                self._send(s2c.QueryPropagationTime(), "?T")
+        elif isinstance(ev, s2c.FailedIm):
+            p = self._ping
+            if p is not None and ev.dest == p.address:
+                self.end_ping(p, None)
+        elif isinstance(ev, s2c.PropagationTime):
+            self._pop()
+            p = self._ping
+            if p is None or p.t_delivered is None:
+                self.device_error("unexpected_answer", ev)
+                return
+            one_way = ev.us * 1e-6
+            self.end_ping(p, s2c.ranging_from_propagation_time(ev.us, self.settings.sound_speed_mps),
+                          t=p.t_delivered - one_way, travel_time_s=2 * one_way)
+        elif isinstance(ev, s2c.Address):
+            self._pop()
+        elif isinstance(ev, s2c.RecvIm):
+            self._received(ev)
+        elif isinstance(ev, s2c.UnknownLine):
+            if ev.line.startswith(b"SENDEND"):
+                if self._inflight:
+                    self._finish(self._inflight[0])
+            else:
+                self.errors.counts["unknown_line"] += 1
+        elif isinstance(ev, s2c.ErrorEvent):
+            self.device_error(ev.kind, f"{ev.detail} {ev.line[:60]!r}")
+
+    def _received(self, ev: s2c.RecvIm) -> None:
+        src = self.peer(ev.src)
+        if src is None:
+            return
+        now = self.now()
+        if ev.ack:
+            if ev.dst == self.address:
+                self.publish("ping", m.PingEvent(src=src, t=now))
+            return
+        doppler = ev.velocity_mps if self.settings.doppler else None
+        if ev.dst == s2c.BROADCAST:
+            self.publish("broadcast", m.BroadcastEvent(src=src, payload=ev.data, t=now,
+                                                       doppler_mps=doppler))
+        elif ev.dst == self.address:
+            self.publish("unicast", m.UnicastEvent(src=src, payload=ev.data, t=now,
+                                                   doppler_mps=doppler))
