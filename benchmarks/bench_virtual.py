@@ -25,21 +25,23 @@ def main() -> None:
     a = ap.parse_args()
     sizes = [int(s) for s in a.sizes.split(",")]
     times: dict[int, list[float]] = {n: [] for n in sizes}
+    cpu: dict[int, list[float]] = {n: [] for n in sizes}
     for _ in range(a.repeats):
         for n in sizes:  # interleaved, so machine noise spreads over every size
             cfg = load(None, {"agents": n, "duration_s": a.duration, "output.figure": False})
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res = run_scenario(cfg)
             times[n].append(time.perf_counter() - t0)
+            cpu[n].append(time.process_time() - c0)
             assert res.metrics["counters"]["ranges"] > 0
     print(f"# {platform.processor() or platform.machine()}, Python {platform.python_version()}, "
           f"{a.repeats} repeats, median")
-    print("| agents | wall time (s), median | min-max | x real time |")
-    print("|---|---|---|---|")
+    print("| agents | wall time (s), median | min-max | CPU time (s), median | x real time (wall) |")
+    print("|---|---|---|---|---|")
     for n in sizes:
         med = statistics.median(times[n])
         print(f"| {n} | {med:.2f} | {min(times[n]):.2f}-{max(times[n]):.2f} | "
-              f"{a.duration / med:.0f}x |")
+              f"{statistics.median(cpu[n]):.2f} | {a.duration / med:.0f}x |")
     print(json.dumps({str(n): times[n] for n in sizes}))
 
 
