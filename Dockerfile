@@ -25,6 +25,6 @@ COPY scenarios ./scenarios
 RUN useradd --create-home --uid 10001 hsurf
 USER hsurf
 
-# SIGTERM (docker stop) stops a node cleanly: thrust to zero, token and Zenoh session closed, exit 0.
+# SIGTERM (docker stop) stops a node cleanly: thrust to zero, token and session closed, exit 0.
 ENTRYPOINT ["hsurf"]
 CMD ["--help"]

@@ -448,12 +448,13 @@ class HebFencing(_HebBase, _FencingBase):
 
     def __init__(
         self, shape: PathShape, window: int = 5, inside: InsideBehaviour | None = None,
-        estimator_fallback: str = "speed-prior",
+        estimator_fallback: str = "speed-prior", max_theta_std_deg: float | None = None,
     ) -> None:
         _FencingBase.__init__(self, _check_inside("inside", inside))
         self.shape = _check_shape("shape", shape)
         self.window = _check_window("window", window)
-        self.estimator = BearingEstimator(self.window, fallback=estimator_fallback)
+        self.estimator = BearingEstimator(self.window, fallback=estimator_fallback,
+                                          max_theta_std_deg=max_theta_std_deg)
 
     def reset(self) -> None:
         _FencingBase.reset(self)
@@ -494,6 +495,7 @@ class HebMilling(_HebBase, _Base):
         max_correction_deg: float = 90.0,
         estimator_fallback: str = "speed-prior",
         predict: bool = False,
+        max_theta_std_deg: float | None = None,
     ) -> None:
         _Base.__init__(self)
         self.predict = bool(predict)
@@ -504,7 +506,8 @@ class HebMilling(_HebBase, _Base):
         self.max_correction_deg = _check_positive("max_correction_deg", max_correction_deg)
         self._k = math.radians(self.k_deg_per_m)
         self._max_corr = math.radians(self.max_correction_deg)
-        self.estimator = BearingEstimator(self.window, fallback=estimator_fallback)
+        self.estimator = BearingEstimator(self.window, fallback=estimator_fallback,
+                                          max_theta_std_deg=max_theta_std_deg)
 
     def reset(self) -> None:
         _Base.reset(self)

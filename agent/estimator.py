@@ -84,6 +84,7 @@ class BearingEstimator:
         min_spread_deg: float = 10.0,
         fallback: str = "speed-prior",
         speed_prior_mps: float | None = None,
+        max_theta_std_deg: float | None = None,
     ) -> None:
         if isinstance(window, bool) or not isinstance(window, int) or window < 1:
             raise ValueError(f"window = {window!r} invalid: must be an integer >= 1 (Table 3: 5)")
@@ -93,6 +94,11 @@ class BearingEstimator:
             raise ValueError(f"fallback = {fallback!r} invalid: allowed {self.FALLBACKS}")
         if not (math.isfinite(min_spread_deg) and 0.0 <= min_spread_deg < 180.0):
             raise ValueError(f"min_spread_deg = {min_spread_deg!r} invalid: must be in [0, 180)")
+        if max_theta_std_deg is not None and not (
+                math.isfinite(max_theta_std_deg) and max_theta_std_deg > 0):
+            raise ValueError(f"max_theta_std_deg = {max_theta_std_deg!r} invalid: must be > 0")
+        self.max_theta_std = None if max_theta_std_deg is None else math.radians(
+            max_theta_std_deg)
         self.window = window
         self.rcond = float(rcond)
         self.fallback = fallback
@@ -138,6 +144,14 @@ class BearingEstimator:
         k1, k2 = float(k[0]), float(k[1])
         spread_ok = rank == 2 and n >= 2 and float(sv[-1]) / math.sqrt(n) >= self._min_sv
         speed = math.hypot(k1, k2)
+        if self.max_theta_std is not None and rank == 2 and n >= 2:
+            # Weights are inverse variances: the fit's covariance is (A^T W A)^-1, and the
+            # bearing's standard error is that of K across its own direction, over |K|.
+            aw = a * w[:, None]
+            cov = np.linalg.inv(a.T @ aw)
+            e_perp = np.array([-k2, k1]) / max(speed, 1e-12)
+            theta_std = math.sqrt(max(0.0, float(e_perp @ cov @ e_perp))) / max(speed, 1e-12)
+            spread_ok = theta_std <= self.max_theta_std
         if spread_ok:
             theta = wrap_2pi(math.atan2(k2, k1))  # Eq. 9
             if 0.02 < speed < 5.0:  # a plausible surge speed: keep it for the fallback

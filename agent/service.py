@@ -61,6 +61,7 @@ class BehaviourParams:
     range_rate: str = "differenced"  # differenced | doppler | fused (agent/range_rate.py)
     carry_range: bool = True  # doppler/fused: carry the own range forward by the Doppler
     rate_noise: RateNoise = RateNoise()  # the modem's noise figures, for the fused weights
+    max_theta_std_deg: float | None = None  # HEB: noise-aware conditioning test (estimator)
 
 
 @dataclass(frozen=True)
@@ -84,11 +85,13 @@ def build_controller(p: BehaviourParams, rng: np.random.Generator) -> Controller
         inside = RandomTurns(period_s=p.inside_period_s, rng=rng)
     if p.behaviour == "heb-fencing":
         return HebFencing(shape, window=p.window, inside=inside,
-                          estimator_fallback=p.estimator_fallback)
+                          estimator_fallback=p.estimator_fallback,
+                          max_theta_std_deg=p.max_theta_std_deg)
     if p.behaviour == "heb-milling":
         return HebMilling(shape, direction=p.direction, k_deg_per_m=p.k_deg_per_m,
                           window=p.window, max_correction_deg=p.max_correction_deg,
-                          estimator_fallback=p.estimator_fallback, predict=p.predict)
+                          estimator_fallback=p.estimator_fallback, predict=p.predict,
+                          max_theta_std_deg=p.max_theta_std_deg)
     if not isinstance(shape, Circle):
         raise ShapeError(f"{p.behaviour} needs a circle (RVB is range-only), got {p.shape!r}")
     if p.behaviour == "rvb-fencing":

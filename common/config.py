@@ -48,6 +48,8 @@ class ControllerConfig:
     predict: bool = True  # HEB Milling: carry theta and r forward to now (beyond the paper)
     carry_range: bool = True  # doppler/fused range rate: carry the own range by the Doppler
     rate_floor_mps: float = 0.01  # fused range rate: noise floor of every pair (range_rate.py)
+    max_theta_std_deg: float = 15.0  # doppler/fused: largest bearing std error of a fit
+    doppler_window: int = 10  # doppler/fused: HEB FIFO length (pairs come every broadcast)
     max_correction_deg: float = 90.0  # clip of D k (r - R_d) in Eqs. 1 and 11
     inside: str = "random-turns"  # in-boundary behaviour of fencing (calibrated, see docs)
     inside_period_s: float = 10.0  # random-turns: time between new headings (calibrated)
@@ -213,12 +215,14 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
     _num("controller.k_rate_deg_s", c.k_rate_deg_s, lo=0.0, hi=90.0)
     _num("controller.dpsi_deg", c.dpsi_deg, lo=0.0, hi=180.0, lo_open=True)
     _int("controller.window", c.window, lo=1, hi=100)
+    _int("controller.doppler_window", c.doppler_window, lo=1, hi=100)
     _choice("controller.estimator_fallback", c.estimator_fallback, ESTIMATOR_FALLBACKS)
     if not isinstance(c.predict, bool):
         raise ConfigError("controller.predict", c.predict, "true or false")
     if not isinstance(c.carry_range, bool):
         raise ConfigError("controller.carry_range", c.carry_range, "true or false")
     _num("controller.rate_floor_mps", c.rate_floor_mps, lo=0.0, hi=10.0)
+    _num("controller.max_theta_std_deg", c.max_theta_std_deg, lo=0.0, lo_open=True, hi=90.0)
     if c.rate_floor_mps == 0 and profile.doppler_noise_std_mps == 0 and (
             profile.doppler_resolution_mps == 0 and cfg.range_rate != "differenced"):
         raise ConfigError("controller.rate_floor_mps", c.rate_floor_mps, "must be > 0 when the "

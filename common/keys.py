@@ -110,11 +110,27 @@ class Keys:
     def floater_schedule(self) -> str:
         return f"{self.prefix}/telemetry/floater/schedule"
 
+    def floater_gps(self) -> str:
+        """The Floater's GPS position in local x/y around the datum (``GpsFix``)."""
+        return f"{self.prefix}/telemetry/floater/gps"
+
     def telemetry_all(self) -> str:
         return f"{self.prefix}/telemetry/**"
 
     def operator_command(self) -> str:
         return f"{self.prefix}/operator/command"
+
+    def operator_ack(self) -> str:
+        """The Floater's answer to operator commands: accepted/refused, then per-agent state."""
+        return f"{self.prefix}/operator/ack"
+
+    def floater_mission(self) -> str:
+        """What the Floater last told the swarm to do (behaviour, boundary), for operators."""
+        return f"{self.prefix}/telemetry/floater/mission"
+
+    def fleet_all(self) -> str:
+        """Every key of this fleet (what a recorder or a dashboard listens to)."""
+        return f"{self.prefix}/**"
 
     def alive(self, node: str) -> str:
         return f"{self.prefix}/alive/{node}"

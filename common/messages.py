@@ -303,6 +303,28 @@ class AgentTelemetry(Message):
 
 
 @dataclass(frozen=True, slots=True)
+class GpsFix(Message):
+    """``telemetry/floater/gps``: the Floater's position, x north / y east metres from the datum.
+
+    ``t`` is when the host received the fix; ``t_fix`` the receiver's UTC time of the fix (Unix
+    seconds) where known. ``source`` is ``serial`` (a receiver) or ``sim`` (the World's truth).
+    """
+
+    kind: ClassVar[str] = "telemetry/gps"
+    t: float
+    x: float
+    y: float
+    lat: float | None = None
+    lon: float | None = None
+    t_fix: float | None = None
+    speed_mps: float | None = None
+    course_rad: float | None = None
+    hdop: float | None = None
+    sats: int | None = None
+    source: str = "serial"
+
+
+@dataclass(frozen=True, slots=True)
 class ScheduleTelemetry(Message):
     kind: ClassVar[str] = "telemetry/schedule"
     t: float
@@ -321,3 +343,50 @@ class OperatorCommand(Message):
     target: int = 0
     args: dict[str, Any] = field(default_factory=dict)
     request_id: str = ""
+
+
+COMMAND_STATES = ("queued", "sent", "applied", "unconfirmed")
+
+
+@dataclass(frozen=True, slots=True)
+class OperatorAck(Message):
+    """``operator/ack``: the Floater's answer to an :class:`OperatorCommand` (same ``request_id``).
+
+    Published once when the request is accepted or refused (``reason`` says why, e.g. an
+    out-of-range value or an unknown agent; nothing is queued then), and again each time the
+    command's state at an agent changes: ``agents`` maps each target node to ``queued`` (waiting
+    for the next broadcast), ``sent`` (rode in at least one broadcast), ``applied`` (the agent's
+    ping reply confirms it, ``cmd_seq``) or ``unconfirmed`` (the broadcast repeats ran out before
+    the agent confirmed; it may still be confirmed later).
+    """
+
+    kind: ClassVar[str] = "operator/ack"
+    t: float
+    request_id: str
+    accepted: bool
+    reason: str = ""
+    op: str = ""
+    target: int = 0
+    cmd_seq: int | None = None
+    agents: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class Mission(Message):
+    """``telemetry/floater/mission``: what the Floater last told the swarm (for operators' maps).
+
+    ``shape`` is a :func:`common.shapes.parse_shape` spec; ``agents`` maps nodes whose behaviour
+    or shape differs from the fleet's to ``{behaviour, shape}``; ``state`` is the last of
+    ``running``, ``stopped`` or ``aborted`` commanded to all agents.
+    """
+
+    kind: ClassVar[str] = "telemetry/mission"
+    t: float
+    behaviour: str
+    shape: str
+    direction: int = 1
+    k_deg_per_m: float = 20.0
+    k_rate_deg_s: float = 0.0
+    dpsi_deg: float = 20.0
+    state: str = "running"
+    agents: dict[str, Any] = field(default_factory=dict)

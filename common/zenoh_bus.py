@@ -41,7 +41,7 @@ declared once per key and cached):
 
 | key expression | congestion control | priority | express |
 |---|---|---|---|
-| `hsurf/*/modem/**` (modem tx, rx, status) | BLOCK | REAL_TIME | yes |
+| `hsurf/*/modem/**` (modem tx, rx, status) | DROP | REAL_TIME | yes |
 | `hsurf/*/operator/**` (operator commands) | BLOCK | INTERACTIVE_HIGH | yes |
 | `hsurf/*/vehicle/*/cmd` | BLOCK | INTERACTIVE_HIGH | yes |
 | `hsurf/*/vehicle/*/state` | DROP | DATA | no |
@@ -49,8 +49,11 @@ declared once per key and cached):
 | `hsurf/*/sim/**` (simulation truth) | DROP | DATA_LOW | no |
 | anything else | DROP | DATA | no |
 
-BLOCK keys are rare and must not be lost: a full transmission queue makes ``put`` wait (Zenoh
-closes a transport blocked for about 5 s). DROP keys are periodic: a newer sample replaces a lost
+BLOCK keys are rare and must not be lost: a full transmission queue makes ``put`` wait; sessions
+opened here close a transport blocked for 1 s (``wait_before_close``, Zenoh's default is 5 s)
+so that one dead link cannot stall the others for long. Modem keys are DROP with the highest
+priority: they are what the acoustic channel carries, it loses packets anyway, and a stalled
+router would cost every agent its pings. DROP keys are periodic: a newer sample replaces a lost
 one, and a slow link never stalls the publisher. Liveliness tokens (``hsurf/<fleet>/alive/<node>``)
 are declared, not published.
 """
@@ -97,7 +100,10 @@ class QoS(NamedTuple):
 
 
 QOS_RULES: tuple[tuple[str, QoS], ...] = (
-    ("hsurf/*/modem/**", QoS(_CC.BLOCK, _PRIO.REAL_TIME, True)),
+    # DROP, not BLOCK: the acoustic channel loses packets anyway (every consumer has a timeout),
+    # and a BLOCK sample towards one dead link stalls the router's forwarding to everyone
+    # (seen in tests/integration/test_multihost.py: the whole fleet missed pings for 5 s).
+    ("hsurf/*/modem/**", QoS(_CC.DROP, _PRIO.REAL_TIME, True)),
     ("hsurf/*/operator/**", QoS(_CC.BLOCK, _PRIO.INTERACTIVE_HIGH, True)),
     ("hsurf/*/vehicle/*/cmd", QoS(_CC.BLOCK, _PRIO.INTERACTIVE_HIGH, True)),
     ("hsurf/*/vehicle/*/state", QoS(_CC.DROP, _PRIO.DATA, False)),
@@ -144,6 +150,9 @@ def make_config(
     settings: dict[str, Any] = {
         "mode": mode,
         "scouting/multicast/enabled": bool(multicast_scouting),
+        # A BLOCK put towards a dead link holds the queue this long (us) before the transport is
+        # closed; Zenoh's 5 s default stalls every other subscriber meanwhile.
+        "transport/link/tx/queue/congestion_control/block/wait_before_close": 1_000_000,
     }
     if mode == "router" and not multicast_scouting:
         # A router otherwise waits scouting/delay (500 ms) in open() for peers to scout.

@@ -2,12 +2,16 @@
 
 It speaks only the modem keys of its own node (``modem/floater/...``), so the same service runs
 against the acoustic channel emulator in simulation and against a serial modem driver on the real
-Floater. Operator commands arrive on ``operator/command`` and ride in the next broadcast.
+Floater. Operator commands arrive on ``operator/command``: each is accepted or refused with a
+reason (:mod:`floater.commands`), answered on ``operator/ack``, and, if accepted, rides in the
+next broadcasts; every change of its state at an agent (queued, sent, applied) is published on
+``operator/ack`` again. What the swarm was last told goes out on ``telemetry/floater/mission``.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 
 from common import acoustic
 from common import messages as m
@@ -15,14 +19,31 @@ from common.bus import Bus, BusClosed
 from common.clock import Clock
 from common.keys import FLOATER, KeyError_, Keys, agent_id_of, agent_node
 from common.service import ErrorLog, Stopper, next_sample
+from floater.commands import (
+    CommandLimits,
+    CommandTracker,
+    MissionView,
+    Refused,
+    Tracked,
+    apply_to_mission,
+    validate,
+)
 from floater.scheduler import SendBroadcast, SendPing, TdmaScheduler
 
 log = logging.getLogger("hsurf.floater")
 
 
 class FloaterService:
-    def __init__(self, bus: Bus, clock: Clock, keys: Keys, scheduler: TdmaScheduler) -> None:
+    MISSION_EVERY_S = 5.0
+
+    def __init__(self, bus: Bus, clock: Clock, keys: Keys, scheduler: TdmaScheduler,
+                 *, mission: MissionView | None = None,
+                 limits: CommandLimits | None = None) -> None:
         self.bus, self.clock, self.keys, self.scheduler = bus, clock, keys, scheduler
+        self.mission = mission or MissionView()
+        self.limits = limits or CommandLimits()
+        self.tracker = CommandTracker()
+        self._mission_t = -math.inf
         self.errors = ErrorLog("floater")
         self.stopper = Stopper()
         self._cmd_seq = 0
@@ -34,35 +55,65 @@ class FloaterService:
         self._k_ping = keys.modem_tx(FLOATER, "ping")
         self._k_bcast = keys.modem_tx(FLOATER, "broadcast")
         self._k_sched = keys.floater_schedule()
+        self._k_ack = keys.operator_ack()
+        self._k_mission = keys.floater_mission()
 
     # -- operator commands -------------------------------------------------------------------
     def submit(self, req: m.OperatorCommand) -> acoustic.Command:
-        """Turn an operator request into an acoustic command queued for the next broadcast."""
-        self._cmd_seq = (self._cmd_seq + 1) % 256
-        a = req.args
-        cmd = acoustic.Command(
-            seq=self._cmd_seq,
-            target=req.target,
-            op=req.op,
-            behaviour=a.get("behaviour"),
-            direction=int(a.get("direction", 1)),
-            k_deg_per_m=float(a.get("k_deg_per_m", 20.0)),
-            k_rate_deg_s=float(a.get("k_rate_deg_s", 0.0)),
-            dpsi_deg=float(a.get("dpsi_deg", 20.0)),
-            shape=a.get("shape"),
-            a_m=float(a.get("a_m", 0.0)),
-            b_m=float(a.get("b_m", 0.0)),
-        )
-        acoustic.encode_broadcast(acoustic.Broadcast(seq=0, entries=(), command=cmd))  # validates
+        """Validate an operator request and queue its acoustic command for the next broadcast;
+        raises :class:`~floater.commands.Refused` (nothing queued) with the reason."""
+        agents = tuple(self.scheduler.slots)
+        seq = self._cmd_seq % 255 + 1  # 1..255: an agent starts at cmd_seq 0, "nothing applied"
+        cmd = validate(req.op, req.target, req.args, agents, self.mission, self.limits, seq)
+        try:
+            acoustic.encode_broadcast(acoustic.Broadcast(seq=0, entries=(), command=cmd))
+        except acoustic.AcousticCodecError as e:
+            raise Refused(str(e)) from None
+        self._cmd_seq = seq
         self.scheduler.queue_command(cmd)
+        self.tracker.add(req.request_id, cmd, agents)
+        self.mission = apply_to_mission(self.mission, cmd, agents)
+        self._mission_t = -math.inf  # publish the new mission at the next telemetry
         return cmd
+
+    def _ack(self, request_id: str, accepted: bool, reason: str = "", op: str = "",
+             target: int = 0, tracked: Tracked | None = None) -> None:
+        ack = m.OperatorAck(
+            t=self.clock.now(), request_id=request_id, accepted=accepted, reason=reason, op=op,
+            target=target, cmd_seq=tracked.command.seq if tracked else None,
+            agents=tracked.nodes() if tracked else {},
+        )
+        self.bus.put(self._k_ack, ack.encode())
+
+    def _acks(self, changed: list[Tracked]) -> None:
+        for t in changed:
+            self._ack(t.request_id, True, op=t.command.op, target=t.command.target, tracked=t)
 
     def _operator(self, payload: bytes) -> None:
         try:
             req = m.decode(m.OperatorCommand, payload, self._k_operator)
-            self.submit(req)
-        except (m.MessageError, acoustic.AcousticCodecError, ValueError, TypeError) as e:
+        except (m.MessageError, ValueError, TypeError) as e:
             self.errors.record("bad_operator_command", self._k_operator, e)
+            return
+        try:
+            self.submit(req)
+        except Refused as e:
+            self.errors.record("bad_operator_command", self._k_operator, e)
+            target = req.target if isinstance(req.target, int) else 0
+            self._ack(req.request_id, False, str(e), op=req.op, target=target)
+            return
+        self._acks(self.tracker.tracked[-1:])
+
+    def _publish_mission(self, now: float) -> None:
+        if now - self._mission_t < self.MISSION_EVERY_S:
+            return
+        self._mission_t = now
+        mi = self.mission
+        msg = m.Mission(t=now, behaviour=mi.behaviour, shape=mi.shape, direction=mi.direction,
+                        k_deg_per_m=mi.k_deg_per_m, k_rate_deg_s=mi.k_rate_deg_s,
+                        dpsi_deg=mi.dpsi_deg, state=mi.state,
+                        agents={agent_node(a): v for a, v in sorted(mi.agents.items())})
+        self.bus.put(self._k_mission, msg.encode())
 
     # -- the loop ----------------------------------------------------------------------------
     def _send(self, action: SendPing | SendBroadcast) -> None:
@@ -74,6 +125,8 @@ class FloaterService:
             payload = acoustic.encode_broadcast(action.packet)
             self.bus.put(self._k_bcast, m.BroadcastRequest(payload=payload, t=now).encode())
             self.broadcasts += 1
+            if action.packet.command is not None:
+                self._acks(self.tracker.on_broadcast(action.packet.command.seq))
 
     def _telemetry(self) -> None:
         s = self.scheduler
@@ -81,6 +134,10 @@ class FloaterService:
         tel = m.ScheduleTelemetry(t=now, cycle_s=s.last_cycle_s or 0.0, agents=s.snapshot(now),
                                   errors=self.errors.total)
         self.bus.put(self._k_sched, tel.encode())
+        if self.tracker.tracked:
+            pending = {c.seq for c in s.pending_commands()}
+            self._acks(self.tracker.on_dropped(pending, s.cycle, s.queue_command))
+        self._publish_mission(now)
 
     def _range(self, payload: bytes) -> tuple[int, m.RangeEvent] | None:
         try:
@@ -147,7 +204,10 @@ class FloaterService:
                         else:
                             assert ev.range_m is not None
                             self.ranges += 1
-                            nxt = sched.on_range(now, aid, ev.range_m, ev.t, self._status_reply(ev))
+                            status = self._status_reply(ev)
+                            nxt = sched.on_range(now, aid, ev.range_m, ev.t, status)
+                            if status is not None and self.tracker.tracked:
+                                self._acks(self.tracker.on_status(aid, status.cmd_seq))
                             if not isinstance(action, SendPing):
                                 nxt = None  # late answer while broadcasting: recorded only
                     elif sample.key == self._k_status and isinstance(action, SendBroadcast):

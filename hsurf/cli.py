@@ -5,6 +5,10 @@
 ``hsurf reproduce`` every simulation row of the paper's Tables 6 and 7, side by side
 ``hsurf router|emulator|floater|agent``  one process of the distributed system (``--check``
                     validates the configuration, prints what it would run, exits 0 or 2)
+``hsurf monitor``   the operators' web dashboard on a fleet's bus (``docs/operators.md``)
+``hsurf record``    every bus sample of a fleet to an MCAP file (and live to Foxglove)
+``hsurf replay``    a recorded MCAP file back on a bus, or its range and error figure
+``hsurf access``    users, roles and TLS certificates for the Floater's router
 
 Exit codes: 0 success, 2 bad input (an unknown option, a wrong scenario value: the message names
 the field, the value and what is allowed), 1 an unexpected failure.
@@ -112,7 +116,16 @@ def _node_args(p: argparse.ArgumentParser, kind: str) -> None:
         p.add_argument("--user", help="Zenoh user (transport/auth/usrpwd)")
         p.add_argument("--password", help="Zenoh password")
     if kind == "agent":
-        p.add_argument("--id", type=int, required=True, metavar="N", help="agent number")
+        p.add_argument("--id", type=int, metavar="N",
+                       help="agent number (required without --config)")
+    if kind in ("floater", "agent"):
+        p.add_argument("--config", metavar="FILE.toml",
+                       help="the node's hardware and network: serial ports, modem driver and "
+                            "addresses, vehicle link, GPS, router, credentials (docs/deploy.md)")
+    if kind == "emulator":
+        p.add_argument("--devices", metavar="SPEC.json",
+                       help="serve emulated serial devices (modems, ESP32s, GPS) on ptys or TCP "
+                            "instead of the modem and vehicle keys (hardware in the loop)")
     p.add_argument("--fleet", help="fleet name (default: the scenario's)")
     p.add_argument("--zenoh-config", metavar="FILE.json",
                    help="extra Zenoh settings: a JSON map of config paths to values")
@@ -124,6 +137,10 @@ def cmd_node(a: argparse.Namespace) -> int:
     from hsurf.nodes import NodeOptions, check, main_node, plan
 
     kind = a.command
+    if getattr(a, "config", None):
+        from hsurf.deploy import cmd_configured
+
+        return cmd_configured(a)
     cfg = load(None) if kind == "router" else load(a.scenario, _overrides(a))
     zcfg = None
     if a.zenoh_config:
@@ -152,6 +169,7 @@ def cmd_node(a: argparse.Namespace) -> int:
         user=getattr(a, "user", None),
         password=getattr(a, "password", None),
         zenoh_config=zcfg,
+        devices=getattr(a, "devices", None),
     )
     check(opts, cfg)
     if a.check:
@@ -177,7 +195,8 @@ def cmd_sim(a: argparse.Namespace) -> int:
 
     try:
         metrics = run_distributed(cfg, Path(a.out), listen=a.listen, time_scale=a.time_scale,
-                                  progress=progress, secure=not a.insecure)
+                                  progress=progress, secure=not a.insecure, record=a.record,
+                                  hil=a.hil_modem if a.hil else None)
     except LaunchError as e:
         bar.close()
         print(f"hsurf sim: error: {e} (logs in {a.out}/logs)", file=sys.stderr)
@@ -186,6 +205,264 @@ def cmd_sim(a: argparse.Namespace) -> int:
     print(json.dumps(metrics["run"], indent=2, sort_keys=True))
     print(f"wrote {a.out}/metrics.json, trajectory.csv, figure.png")
     return 0
+
+
+def _zenoh_file(path: str | None) -> dict[str, Any] | None:
+    if not path:
+        return None
+    try:
+        d = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as e:
+        raise ConfigError("--zenoh-config", path, f"unreadable JSON ({e})") from e
+    if not isinstance(d, dict):
+        raise ConfigError("--zenoh-config", path, "expected a JSON map of config paths to values")
+    return d
+
+
+def _datum(text: str | None) -> tuple[float, float] | None:
+    if text is None:
+        return None
+    try:
+        lat, lon = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigError("--datum", text, "expected LAT,LON in degrees, e.g. 43.70,10.30") from None
+    if not (-89 <= lat <= 89 and -180 <= lon <= 180):
+        raise ConfigError("--datum", text, "latitude within +-89, longitude within +-180")
+    return lat, lon
+
+
+def _fleet(name: str) -> str:
+    from common.keys import KeyError_, check_fleet
+
+    try:
+        return check_fleet(name)
+    except KeyError_ as e:
+        raise ConfigError("--fleet", name, str(e)) from e
+
+
+def _run_until_signal(main: Any) -> int:
+    """Run ``main(stop_event)`` until it returns or SIGINT/SIGTERM sets the event."""
+    import asyncio
+    import contextlib
+    import signal
+
+    async def go() -> int:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.add_signal_handler(sig, stop.set)
+        return int(await main(stop))
+
+    try:
+        return asyncio.run(go())
+    except KeyboardInterrupt:
+        return 0
+
+
+def cmd_monitor(a: argparse.Namespace) -> int:
+    from hsurf.monitor.server import parse_listen, serve_monitor
+
+    try:
+        parse_listen(a.listen)
+    except ValueError as e:
+        raise ConfigError("--listen", a.listen, str(e)) from None
+    zcfg, fleet, datum = _zenoh_file(a.zenoh_config), _fleet(a.fleet), _datum(a.datum)
+
+    async def main(stop: Any) -> int:
+        return await serve_monitor(connect=a.connect or ["tcp/127.0.0.1:7447"], fleet=fleet,
+                                   listen=a.listen, role=a.role, zenoh_config=zcfg,
+                                   record=a.record, foxglove=a.foxglove, datum=datum, stop=stop)
+
+    try:
+        return _run_until_signal(main)
+    except Exception as e:  # a router that cannot be reached, a port in use...
+        print(f"hsurf monitor: error: {e}", file=sys.stderr)
+        return 1
+
+
+def cmd_record(a: argparse.Namespace) -> int:
+    import asyncio
+    import contextlib
+
+    from common.keys import Keys
+
+    zcfg, fleet, datum = _zenoh_file(a.zenoh_config), _fleet(a.fleet), _datum(a.datum)
+    if a.duration is not None and not a.duration > 0:
+        raise ConfigError("--duration", a.duration, "must be > 0 (wall seconds)")
+
+    async def main(stop: Any) -> int:
+        from common.zenoh_bus import ZenohBus
+        from hsurf.recording import McapRecorder
+
+        bus = await ZenohBus.open(mode="client", connect=a.connect or ["tcp/127.0.0.1:7447"],
+                                  config_json=zcfg)
+        rec = McapRecorder(bus, Keys(fleet), a.out, foxglove=a.foxglove, datum=datum)
+        task = asyncio.create_task(rec.run())
+        print(f"hsurf record: recording fleet {fleet!r} to {a.out}"
+              + (f", live on ws://{rec.foxglove_url}" if a.foxglove else ""), flush=True)
+        try:
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(stop.wait(), a.duration)
+        finally:
+            rec.close()
+            await asyncio.gather(task, return_exceptions=True)
+            await bus.close()
+        print(f"hsurf record: {sum(rec.counts.values())} messages on {len(rec.counts)} keys "
+              f"in {a.out}", flush=True)
+        return 0
+
+    try:
+        return _run_until_signal(main)
+    except Exception as e:
+        print(f"hsurf record: error: {e}", file=sys.stderr)
+        return 1
+
+
+def cmd_replay(a: argparse.Namespace) -> int:
+    if not Path(a.file).is_file():
+        raise ConfigError("FILE", a.file, "no such recording")
+    if a.figure:
+        from hsurf.recording import range_error_figure
+
+        try:
+            out = range_error_figure(a.file, a.figure)
+        except ValueError as e:
+            raise ConfigError("FILE", a.file, str(e)) from None
+        print(f"wrote {out}")
+        return 0
+    speed = float("inf") if a.speed == 0 else a.speed
+    if not speed > 0:
+        raise ConfigError("--speed", a.speed, "must be > 0 (0: as fast as possible)")
+    if a.connect and a.listen:
+        raise ConfigError("--listen", a.listen, "give --listen or --connect, not both")
+    zcfg = _zenoh_file(a.zenoh_config)
+    listen = a.listen or (None if a.connect else "tcp/127.0.0.1:7447")
+
+    async def main(stop: Any) -> int:
+        import asyncio
+        import contextlib
+
+        from common.zenoh_bus import ZenohBus
+        from hsurf.recording import replay
+
+        if listen:
+            bus = await ZenohBus.open(mode="router", listen=[listen], config_json=zcfg)
+            where = f"its own router on {listen} (connect dashboards there)"
+        else:
+            bus = await ZenohBus.open(mode="client", connect=a.connect, config_json=zcfg)
+            where = f"the bus at {', '.join(a.connect)}"
+        try:
+            print(f"hsurf replay: {a.file} at x{a.speed:g} on {where}", flush=True)
+            if a.delay:
+                with contextlib.suppress(asyncio.TimeoutError):
+                    await asyncio.wait_for(stop.wait(), a.delay)
+            while not stop.is_set():
+                n = await replay(bus, a.file, speed=speed, all_keys=bool(listen) or a.all_keys,
+                                 stop=stop)
+                print(f"hsurf replay: put {n} samples", flush=True)
+                if not a.loop:
+                    break
+            return 0
+        finally:
+            await bus.close()
+
+    try:
+        return _run_until_signal(main)
+    except Exception as e:
+        print(f"hsurf replay: error: {e}", file=sys.stderr)
+        return 1
+
+
+def cmd_access(a: argparse.Namespace) -> int:
+    from hsurf.access import make_certificates, write_access
+
+    fleet = _fleet(a.fleet)
+    if a.agents < 0 or a.agents > 127:
+        raise ConfigError("--agents", a.agents, "allowed range 0..127")
+    users = {"floater": "floater", **{f"agent{i}": "agent" for i in range(1, a.agents + 1)}}
+    for role, names in (("operator", a.operator), ("viewer", a.viewer), ("service", a.service)):
+        for n in names:
+            if n in users:
+                raise ConfigError(f"--{role}", n, "user name given twice")
+            users[n] = role
+    out = Path(a.out)
+    listen = a.listen or ["tcp/0.0.0.0:7447" if a.no_tls else "tls/0.0.0.0:7447"]
+    tls = None
+    if not a.no_tls:
+        if not a.host:
+            raise ConfigError("--host", None, "name the Floater's address(es) on the WiFi for "
+                                              "its certificate, e.g. --host 192.168.4.1")
+        tls = make_certificates(out / "tls", a.host)
+    try:
+        files = write_access(out, fleet, users, listen=listen, tls=tls)
+    except ValueError as e:
+        raise ConfigError("users", sorted(users), str(e)) from None
+    print(f"wrote {files['router']} (hsurf router --zenoh-config) and a settings file per user: "
+          + ", ".join(f"{u} ({r})" for u, r in users.items())
+          + (f"; CA certificate {tls.ca_cert}" if tls else ""))
+    return 0
+
+
+def _operator_parsers(sub: Any) -> None:
+    ac = sub.add_parser("access", help="users, roles and TLS certificates for the Floater's router")
+    ac.add_argument("--out", required=True, metavar="DIR")
+    ac.add_argument("--fleet", default="sim")
+    ac.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                    help="where the router listens (default tls/0.0.0.0:7447)")
+    ac.add_argument("--host", action="append", default=[], metavar="ADDRESS",
+                    help="the Floater's address clients connect to, in its certificate")
+    ac.add_argument("--agents", type=int, default=3, metavar="N", help="users agent1..agentN")
+    ac.add_argument("--operator", action="append", default=[], metavar="NAME")
+    ac.add_argument("--viewer", action="append", default=[], metavar="NAME")
+    ac.add_argument("--service", action="append", default=[], metavar="NAME",
+                    help="a recorder or other service that never commands")
+    ac.add_argument("--no-tls", action="store_true", help="user/password over plain TCP")
+    ac.set_defaults(func=cmd_access)
+    def zenoh_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                       help="the Floater's router, e.g. tls/192.168.4.1:7447 (repeatable; "
+                            "default tcp/127.0.0.1:7447)")
+        p.add_argument("--zenoh-config", metavar="FILE.json",
+                       help="Zenoh settings: user/password, TLS certificates (docs/operators.md)")
+        p.add_argument("--fleet", default="sim", help="fleet name (default sim)")
+        p.add_argument("--datum", metavar="LAT,LON",
+                       help="latitude,longitude of local x/y = 0 for Foxglove's map")
+        p.add_argument("--foxglove", metavar="HOST:PORT",
+                       help="also serve every sample live to Foxglove (foxglove.sdk.v1)")
+
+    mo = sub.add_parser("monitor", help="the operators' web dashboard")
+    zenoh_args(mo)
+    mo.add_argument("--listen", default="127.0.0.1:8080", metavar="HOST:PORT",
+                    help="where the dashboard is served (default 127.0.0.1:8080)")
+    mo.add_argument("--role", choices=("operator", "viewer"), default="operator",
+                    help="viewer: the page only watches (the router's access control decides "
+                         "what the credentials may do)")
+    mo.add_argument("--record", metavar="FILE.mcap", help="record every sample meanwhile")
+    mo.set_defaults(func=cmd_monitor)
+    rc = sub.add_parser("record", help="record every bus sample of a fleet to MCAP")
+    zenoh_args(rc)
+    rc.add_argument("--out", required=True, metavar="FILE.mcap")
+    rc.add_argument("--duration", type=float, metavar="S", help="stop after S wall seconds")
+    rc.set_defaults(func=cmd_record)
+    rpl = sub.add_parser("replay", help="play a recorded MCAP file back on a bus")
+    rpl.add_argument("file", metavar="FILE.mcap")
+    rpl.add_argument("--listen", metavar="ENDPOINT",
+                     help="replay on a router of its own listening here (default "
+                          "tcp/127.0.0.1:7447); point hsurf monitor at it")
+    rpl.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                     help="replay onto an existing bus instead (acting keys are skipped)")
+    rpl.add_argument("--zenoh-config", metavar="FILE.json")
+    rpl.add_argument("--speed", type=float, default=1.0, metavar="X",
+                     help="times the recorded pace (default 1; 0: as fast as possible)")
+    rpl.add_argument("--loop", action="store_true", help="start again at the end")
+    rpl.add_argument("--delay", type=float, default=0.0, metavar="S",
+                     help="wait S seconds before playing (let dashboards connect)")
+    rpl.add_argument("--all-keys", action="store_true",
+                     help="with --connect, replay operator/command, modem tx and vehicle cmd too")
+    rpl.add_argument("--figure", metavar="PNG",
+                     help="do not replay: write the range and range-error figure per agent")
+    rpl.set_defaults(func=cmd_replay)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -206,6 +483,13 @@ def parser() -> argparse.ArgumentParser:
     sm.add_argument("--insecure", action="store_true",
                     help="no authentication and no access control on the router")
     sm.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    sm.add_argument("--record", metavar="FILE.mcap",
+                    help="record every bus sample of the run to an MCAP file")
+    sm.add_argument("--hil", action="store_true",
+                    help="hardware in the loop: the real serial modem, ESP32 and GPS drivers "
+                         "against emulated devices on ptys (docs/drivers.md)")
+    sm.add_argument("--hil-modem", choices=("s2c", "micromodem"), default="s2c",
+                    help="the modem the emulated devices speak with --hil (default s2c)")
     sm.set_defaults(func=cmd_sim)
     for kind, help_ in (("router", "a Zenoh router embedded in Python"),
                         ("emulator", "the acoustic channel emulator and simulated vehicles"),
@@ -214,6 +498,7 @@ def parser() -> argparse.ArgumentParser:
         np_ = sub.add_parser(kind, help=help_)
         _node_args(np_, kind)
         np_.set_defaults(func=cmd_node)
+    _operator_parsers(sub)
     rp = sub.add_parser("reproduce", help="reproduce the paper's simulation tables")
     rp.add_argument("what", choices=["paper"])
     rp.add_argument("--out", default="out/paper", metavar="DIR")

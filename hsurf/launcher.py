@@ -36,34 +36,79 @@ class LaunchError(RuntimeError):
 TRUTH_READERS = ("emulator", "recorder", "observer")
 
 
-def access_control(fleet: str, agents: list[str]) -> dict[str, Any]:
-    """Zenoh ACL of the simulation: agent processes can neither subscribe to nor receive the
-    ground truth (``hsurf/<fleet>/sim/**``); everything else is allowed. Subjects are matched by
-    the user name each process authenticates with (``transport/auth/usrpwd``)."""
-    return {
-        "enabled": True,
-        "default_permission": "allow",
-        "rules": [{
+OPERATOR_USERS = ("operator",)
+VIEWER_USERS = ("viewer",)
+
+
+def access_control(fleet: str, agents: list[str], *, operators: tuple[str, ...] | list[str] = (
+        OPERATOR_USERS), viewers: tuple[str, ...] | list[str] = VIEWER_USERS,
+        services: tuple[str, ...] | list[str] = ()) -> dict[str, Any]:
+    """Zenoh ACL of the simulation (and, with real user names, of the Floater's router).
+
+    * agent processes can neither subscribe to nor receive the ground truth
+      (``hsurf/<fleet>/sim/**``);
+    * the ``viewer`` role only watches: every put or delete it sends is dropped;
+    * the ``operator`` role watches and puts ``operator/command``, nothing else;
+    * agents and the other ``services`` (emulator, recorder) may not put under ``operator/``:
+      they neither command nor forge the Floater's ``operator/ack``;
+    * everything else is allowed (the Floater and the ``observer`` client are unrestricted).
+
+    Subjects are matched by the user name each process authenticates with
+    (``transport/auth/usrpwd``); a denied put is dropped by the router without a word, so the
+    sender learns it only from the missing ``operator/ack``.
+    """
+    p = f"hsurf/{fleet}"
+    rules: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    if agents:
+        rules.append({
             "id": "no-ground-truth",
             "messages": ["declare_subscriber", "put", "delete", "query", "reply"],
             "flows": ["ingress", "egress"],
             "permission": "deny",
-            "key_exprs": [f"hsurf/{fleet}/sim/**"],
-        }],
-        "subjects": [{"id": "agents", "usernames": agents}],
-        "policies": [{"id": "agents-see-no-truth", "rules": ["no-ground-truth"],
-                      "subjects": ["agents"]}],
-    }
+            "key_exprs": [f"{p}/sim/**"],
+        })
+        subjects.append({"id": "agents", "usernames": list(agents)})
+        policies.append({"id": "agents-see-no-truth", "rules": ["no-ground-truth"],
+                         "subjects": ["agents"]})
+    put = ["put", "delete"]
+    if viewers:
+        rules.append({"id": "watch-only", "messages": put, "flows": ["ingress"],
+                      "permission": "deny", "key_exprs": [f"{p}/**"]})
+        subjects.append({"id": "viewers", "usernames": list(viewers)})
+        policies.append({"id": "viewers-watch", "rules": ["watch-only"], "subjects": ["viewers"]})
+    if operators:
+        rules.append({"id": "command-only", "messages": put, "flows": ["ingress"],
+                      "permission": "deny",
+                      "key_exprs": [f"{p}/{s}/**" for s in ("modem", "vehicle", "sim",
+                                                             "telemetry", "alive")]
+                      + [f"{p}/operator/ack"]})
+        subjects.append({"id": "operators", "usernames": list(operators)})
+        policies.append({"id": "operators-command", "rules": ["command-only"],
+                         "subjects": ["operators"]})
+    if agents or services:
+        rules.append({"id": "no-commands", "messages": put, "flows": ["ingress"],
+                      "permission": "deny", "key_exprs": [f"{p}/operator/**"]})
+        subj = ["agents"] if agents else []
+        if services:
+            subjects.append({"id": "services", "usernames": list(services)})
+            subj.append("services")
+        policies.append({"id": "services-do-not-command", "rules": ["no-commands"],
+                         "subjects": subj})
+    return {"enabled": True, "default_permission": "allow", "rules": rules,
+            "subjects": subjects, "policies": policies}
 
 
 def write_credentials(zdir: Path, fleet: str, nodes: list[str]) -> dict[str, Path]:
     """One random password per user; the router's dictionary and each user's config file (0600).
 
-    Returns the config file of every user (the nodes, ``recorder`` for the launcher and
-    ``observer`` for an independent client). The router's file also carries the ACL.
+    Returns the config file of every user (the nodes, ``recorder`` for the launcher,
+    ``observer`` for an independent client, ``operator`` and ``viewer`` for dashboards, see
+    :func:`access_control`). The router's file also carries the ACL.
     """
     zdir.mkdir(parents=True, exist_ok=True)
-    users = [*nodes, "recorder", "observer"]
+    users = [*nodes, "recorder", "observer", *OPERATOR_USERS, *VIEWER_USERS]
     pw = {u: secrets.token_urlsafe(12) for u in users}
     dictionary = zdir / "credentials.txt"
     dictionary.write_text("".join(f"{u}:{pw[u]}\n" for u in users))
@@ -78,7 +123,10 @@ def write_credentials(zdir: Path, fleet: str, nodes: list[str]) -> dict[str, Pat
     router = zdir / "router.json"
     router.write_text(json.dumps({
         "transport/auth/usrpwd/dictionary_file": str(dictionary.resolve()),
-        "access_control": access_control(fleet, [n for n in nodes if n.startswith("agent")]),
+        "access_control": access_control(
+            fleet, [n for n in nodes if n.startswith("agent")],
+            services=[n for n in [*nodes, "recorder"]
+                      if not n.startswith("agent") and n != FLOATER]),
     }, indent=1) + "\n")
     router.chmod(0o600)
     files["router"] = router
@@ -114,6 +162,7 @@ class Launcher:
     extra_args: list[str] = field(default_factory=list)
     env: dict[str, str] = field(default_factory=dict)
     zenoh_files: dict[str, Path] = field(default_factory=dict)  # user -> config (secure runs)
+    node_args: dict[str, list[str]] = field(default_factory=dict)  # process -> extra (--hil)
 
     def _zargs(self, user: str) -> list[str]:
         f = self.zenoh_files.get(user)
@@ -155,13 +204,15 @@ class Launcher:
         common = ["--connect", connect_endpoint(self.listen), "--fleet", self.cfg.fleet,
                   "--epoch", f"{epoch:.6f}", "--time-scale", f"{self.time_scale:g}",
                   *self.extra_args]
+        na = self.node_args
         self._spawn("emulator", ["emulator", str(scenario_json), *common,
-                                 *self._zargs("emulator")])
-        self._spawn(FLOATER, ["floater", str(scenario_json), *common, *self._zargs(FLOATER)])
+                                 *self._zargs("emulator"), *na.get("emulator", [])])
+        self._spawn(FLOATER, ["floater", str(scenario_json), *common, *self._zargs(FLOATER),
+                              *na.get(FLOATER, [])])
         for i in range(1, self.cfg.agents + 1):
             n = agent_node(i)
             self._spawn(n, ["agent", str(scenario_json), "--id", str(i), *common,
-                            *self._zargs(n)])
+                            *self._zargs(n), *na.get(n, [])])
 
     def stop_all(self, timeout_s: float = 5.0) -> dict[str, int | None]:
         """SIGTERM in order (agents, floater, emulator, router); SIGKILL what outlives it."""
@@ -190,7 +241,7 @@ def _rank(name: str) -> int:
 
 
 async def _record(launcher: Launcher, epoch: float, progress: Any,
-                  ready: Any = None) -> tuple[Any, dict[str, Any]]:
+                  ready: Any = None, record: Any = None) -> tuple[Any, dict[str, Any]]:
     from common.zenoh_bus import ZenohBus
     from hsurf.simulation import TruthRecorder
 
@@ -202,7 +253,13 @@ async def _record(launcher: Launcher, epoch: float, progress: Any,
         zconf = json.loads(launcher.zenoh_files["recorder"].read_text())
     bus = await ZenohBus.open(mode="client", connect=[connect_endpoint(launcher.listen)],
                               config_json=zconf)
+    mcap = mcap_task = None
     try:
+        if record is not None:  # every bus sample of the run, from before t = 0
+            from hsurf.recording import McapRecorder
+
+            mcap = McapRecorder(bus, keys, record)
+            mcap_task = asyncio.create_task(mcap.run())
         alive = bus.subscribe_alive(keys.alive("**"))
         rec = TruthRecorder(bus, keys)
         rec_task = asyncio.create_task(rec.run())
@@ -247,6 +304,9 @@ async def _record(launcher: Launcher, epoch: float, progress: Any,
                 "schedule": schedule}
         return rec, info
     finally:
+        if mcap is not None:
+            mcap.close()
+            await asyncio.gather(mcap_task, return_exceptions=True)
         await bus.close()
 
 
@@ -254,13 +314,17 @@ def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None
                     time_scale: float = 10.0, start_delay_s: float = 8.0,
                     progress: Any = None, figure: bool | None = None,
                     extra_args: list[str] | None = None, secure: bool = True,
-                    ready: Any = None) -> dict[str, Any]:
+                    ready: Any = None, record: str | Path | None = None,
+                    hil: str | None = None) -> dict[str, Any]:
     """Run ``cfg`` as separate processes; write the same files as ``hsurf run``.
 
     ``secure``: every process authenticates with its own user and random password, and the
     router enforces :func:`access_control` (agents cannot see the ground truth); the files are in
     ``out/zenoh/`` (``observer.json`` is for an independent client). ``ready(launcher)`` is
-    called once every node is alive (tests use it to kill or inspect processes)."""
+    called once every node is alive (tests use it to kill or inspect processes). ``record``: an
+    MCAP file that receives every bus sample of the run (:mod:`hsurf.recording`). ``hil``: a
+    modem kind (``s2c``, ``micromodem``): hardware in the loop, the real serial drivers against
+    emulated devices on ptys (:mod:`hsurf.hil`)."""
     from hsurf.simulation import compute_metrics, trajectory_csv
 
     out.mkdir(parents=True, exist_ok=True)
@@ -270,6 +334,10 @@ def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None
     if secure:
         launcher.zenoh_files = write_credentials(out / "zenoh", cfg.fleet,
                                                  launcher.node_names())
+    if hil is not None:
+        from hsurf.hil import prepare
+
+        launcher.node_args = prepare(cfg, out, listen, hil)
     scenario_json = out / "scenario.json"
     scenario_json.write_text(json.dumps(cfg.to_dict(), indent=2, sort_keys=True) + "\n")
     print(f"hsurf sim: router listening on {listen} (connect clients to "
@@ -281,7 +349,7 @@ def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None
         launcher.start_router()
         epoch = time.time() + start_delay_s
         launcher.start_services(scenario_json, epoch)
-        rec, info = asyncio.run(_record(launcher, epoch, progress, ready))
+        rec, info = asyncio.run(_record(launcher, epoch, progress, ready, record))
     finally:
         codes = launcher.stop_all()
     metrics = compute_metrics(cfg, _trim(rec, cfg.duration_s))
@@ -289,6 +357,8 @@ def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None
         "time_scale": time_scale, "wall_s": round(time.time() - t_wall, 2),
         "exit_codes": codes, "listen": listen, **info,
     }
+    if hil is not None:
+        metrics["distributed"]["hil"] = hil
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
     (out / "trajectory.csv").write_text(trajectory_csv(rec))
     if cfg.output.figure if figure is None else figure:

@@ -42,6 +42,8 @@ class NodeOptions:
     user: str | None = None
     password: str | None = None
     zenoh_config: dict[str, Any] | None = None
+    devices: str | None = None  # emulator: serve emulated serial devices (hsurf.deploy, --hil)
+    hardware: Any = None  # floater/agent: hsurf.deploy.NodeConfig, the node's drivers
 
     @property
     def node(self) -> str:
@@ -90,6 +92,14 @@ def check(opts: NodeOptions, cfg: ScenarioConfig) -> None:
                 raise ConfigError(name, ep, "expected PROTO/ADDRESS, e.g. tcp/127.0.0.1:7447")
     if not opts.time_scale > 0:
         raise ConfigError("--time-scale", opts.time_scale, "must be > 0")
+    if opts.zenoh_config is not None:
+        from common.zenoh_bus import make_config
+
+        try:  # builds the config only: an unknown path fails here, not at start-up
+            make_config(mode="router" if opts.kind == "router" else "client",
+                        config_json=opts.zenoh_config)
+        except Exception as e:  # zenoh.ZError
+            raise ConfigError("--zenoh-config", opts.zenoh_config, f"refused by Zenoh: {e}") from e
 
 
 def _services(opts: NodeOptions, cfg: ScenarioConfig, bus: Any, clock: ScaledClock) -> list[Any]:
@@ -113,14 +123,25 @@ def _services(opts: NodeOptions, cfg: ScenarioConfig, bus: Any, clock: ScaledClo
         names = [agent_node(i) for i in range(1, cfg.agents + 1)]
         world = World(plant_params(cfg), names, x, y, psi, t0=max(0.0, clock.now()))
         rng = np.random.default_rng([cfg.seed, 1])
+        if opts.devices:
+            from acoustic_channel_emulator.devices import DeviceServer, device_spec
+
+            return [DeviceServer(bus, clock, keys, world, profile, rng, device_spec(opts.devices),
+                                 truth_dt_s=cfg.output.trajectory_dt_s)]
+        from common.drivers.gps import SimGps
+
         return [
+            SimGps(bus, clock, keys, world),
             EmulatorService(bus, clock, keys, world, profile, rng),
             VehicleSimService(bus, clock, keys, world, state_rate_hz=cfg.vehicle.state_rate_hz,
                               truth_dt_s=cfg.output.trajectory_dt_s,
                               depth_m=cfg.controller.depth_m),
         ]
     if opts.kind == "floater":
-        return [FloaterService(bus, clock, keys, TdmaScheduler(scheduler_config(cfg, profile)))]
+        from floater.commands import mission_of
+
+        return [FloaterService(bus, clock, keys, TdmaScheduler(scheduler_config(cfg, profile)),
+                               mission=mission_of(cfg))]
     assert opts.agent_id is not None
     timing = ModemTiming(profile.data_airtime_s, profile.data_airtime_per_byte_s,
                          profile.sound_speed_mps)
@@ -154,7 +175,9 @@ async def serve(opts: NodeOptions, cfg: ScenarioConfig, *, ready: Callable[[], N
             return 0
         finally:
             await bus.close()
-    clock = ScaledClock(epoch=opts.epoch or 0.0, scale=opts.time_scale if opts.epoch else 1.0)
+    simulated = opts.epoch is not None
+    clock = ScaledClock(epoch=opts.epoch if simulated else 0.0,
+                        scale=opts.time_scale if simulated else 1.0)
     bus = await ZenohBus.open(mode="client", connect=list(opts.connect), user=opts.user,
                               password=opts.password, config_json=opts.zenoh_config)
     services: list[Any] = []
@@ -163,6 +186,10 @@ async def serve(opts: NodeOptions, cfg: ScenarioConfig, *, ready: Callable[[], N
         bus.declare_alive(keys.alive(opts.node))
         # Built before t = 0 so that imports and set-up do not delay the start.
         services = _services(opts, cfg, bus, clock)
+        if opts.hardware is not None:  # the node's serial drivers (hsurf.deploy)
+            from hsurf.deploy import driver_services
+
+            services = [*driver_services(opts.hardware, bus, clock, keys), *services]
         if ready:
             ready()
         if opts.epoch is not None:

@@ -32,6 +32,7 @@ from common.keys import FLOATER, Keys, agent_node
 from common.metrics import fencing_metrics, milling_metrics
 from common.shapes import parse_shape
 from floater.scheduler import SchedulerConfig, TdmaScheduler
+from floater.commands import mission_of
 from floater.service import FloaterService
 
 
@@ -133,10 +134,12 @@ def behaviour_params(cfg: ScenarioConfig) -> BehaviourParams:
     return BehaviourParams(
         behaviour=cfg.behaviour, shape=cfg.shape, direction=c.direction,
         k_deg_per_m=c.k_deg_per_m, k_rate_deg_s=c.k_rate_deg_s, dpsi_deg=c.dpsi_deg,
-        window=c.window, max_correction_deg=c.max_correction_deg, inside=c.inside,
+        window=c.window if cfg.range_rate == "differenced" else c.doppler_window,
+        max_correction_deg=c.max_correction_deg, inside=c.inside,
         inside_period_s=c.inside_period_s, estimator_fallback=c.estimator_fallback,
         predict=c.predict, range_rate=cfg.range_rate, carry_range=c.carry_range,
         rate_noise=rate_noise(cfg),
+        max_theta_std_deg=None if cfg.range_rate == "differenced" else c.max_theta_std_deg,
     )
 
 
@@ -177,7 +180,8 @@ class Swarm:
                                      truth_dt_s=cfg.output.trajectory_dt_s,
                                      depth_m=cfg.controller.depth_m)
         recorder = TruthRecorder(bus, keys)
-        floater = FloaterService(bus, clock, keys, TdmaScheduler(scheduler_config(cfg, profile)))
+        floater = FloaterService(bus, clock, keys, TdmaScheduler(scheduler_config(cfg, profile)),
+                                 mission=mission_of(cfg))
         timing = ModemTiming(profile.data_airtime_s, profile.data_airtime_per_byte_s,
                              profile.sound_speed_mps)
         agents = [

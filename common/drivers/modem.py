@@ -110,6 +110,9 @@ class ModemSettings:
     airtime_s: float = 1.0  # data packet airtime: idle after it if the modem does not say so
     airtime_per_byte_s: float = 0.0
     command_timeout_s: float = 2.0  # longest wait for the modem's answer to a command
+    # Waited beyond a ping's listen window for the modem's report to cross the serial line
+    # (the S2C needs one more command, AT?T, after the acknowledgement).
+    ping_margin_s: float = 0.1
     doppler: bool = True  # publish the modem's Doppler speed (doppler_mps) where it gives one
     backoff: Backoff = field(default_factory=Backoff)
 
@@ -207,6 +210,7 @@ class SerialModemDriver:
             self.refuse("ping", dst, f"bad request: {e}")
             return None
         wait = self.settings.ping_timeout_s if timeout_s is None else max(0.0, timeout_s)
+        wait += self.settings.ping_margin_s
         p = _Ping(dst, addr)
         p.timer = self.later(wait, lambda: self.end_ping(p, None))
         self._ping = p
@@ -294,7 +298,7 @@ class SerialModemDriver:
             self.link.stop()
             try:
                 await asyncio.wait_for(link, 5.0)
-            except (asyncio.TimeoutError, asyncio.CancelledError):
+            except (TimeoutError, asyncio.CancelledError):
                 link.cancel()
             if self._ping is not None and self._ping.timer is not None:
                 self._ping.timer.cancel()

@@ -78,9 +78,13 @@ class S2CDriver(SerialModemDriver):
 
     def _on_connect(self) -> None:
         self._reset()
-        self.write(b"AT@ZX1\n")  # extended notifications (SENDEND); answered OK or ERROR
-        self.codec._pending.append("@ZX")  # noqa: SLF001 - the codec knows no AT@ZX command
-        self._pending.append(_Pending("@ZX"))
+        # Extended notifications (SENDEND), answered OK or ERROR; the codec has no command
+        # for it, so its answer is queued by hand.
+        self.codec._pending.append("@ZX")
+        p = _Pending("@ZX")
+        p.timer = self.later(self.settings.command_timeout_s, lambda: self._no_answer(p))
+        self._pending.append(p)
+        self.write(b"AT@ZX1\n")
         self._send(s2c.SetAddress(self.address), "!AL")
 
     # -- requests -----------------------------------------------------------------------------
@@ -187,6 +191,9 @@ class S2CDriver(SerialModemDriver):
             p = self._ping
             if p is not None and ev.dest == p.address and p.t_delivered is None:
                 p.t_delivered = self.now()
+                # Delivered: the range is coming; only the answer to AT?T can time out now.
+                if p.timer is not None:
+                    p.timer.cancel()
                 self._send(s2c.QueryPropagationTime(), "?T")
         elif isinstance(ev, s2c.FailedIm):
             p = self._ping
@@ -199,8 +206,8 @@ class S2CDriver(SerialModemDriver):
                 self.device_error("unexpected_answer", ev)
                 return
             one_way = ev.us * 1e-6
-            self.end_ping(p, s2c.ranging_from_propagation_time(ev.us, self.settings.sound_speed_mps),
-                          t=p.t_delivered - one_way, travel_time_s=2 * one_way)
+            r = s2c.ranging_from_propagation_time(ev.us, self.settings.sound_speed_mps)
+            self.end_ping(p, r, t=p.t_delivered - one_way, travel_time_s=2 * one_way)
         elif isinstance(ev, s2c.Address):
             self._pop()
         elif isinstance(ev, s2c.RecvIm):

@@ -130,7 +130,7 @@ class SerialLink:
         while not self._stopped.is_set():
             try:
                 reader, writer = await asyncio.wait_for(self._open(), 5.0)
-            except Exception as e:  # noqa: BLE001 - pyserial raises SerialException, OSError...
+            except Exception as e:
                 delay = self.backoff.next()
                 if first or self.backoff.attempts <= 3 or self.backoff.attempts % 20 == 0:
                     log.warning("%s: cannot open %s (%s); retry in %.2f s", self.name, self.url,
@@ -172,7 +172,7 @@ class SerialLink:
                     return "stopped"
                 try:
                     data = read.result()
-                except Exception as e:  # noqa: BLE001 - SerialException, OSError
+                except Exception as e:
                     return f"{type(e).__name__}: {e}"
                 if not data:
                     return "end of file"

@@ -58,16 +58,18 @@ def interpolate(text: str, env: Mapping[str, str]) -> str:
         name = mt.group("named") or mt.group("braced")
         op, arg = mt.group("op"), mt.group("arg") or ""
         value = env.get(name)
+        # With a colon, set-but-empty counts as unset, as in the shell.
         present = value is not None and (value != "" or not (op or "").startswith(":"))
+        text = value or ""
         if op in ("-", ":-"):
-            return value if present else arg  # type: ignore[return-value]
+            return text if present else arg
         if op in ("?", ":?"):
             if not present:
                 raise InterpolationError(f"required variable {name} is missing a value: {arg}")
-            return value  # type: ignore[return-value]
+            return text
         if op in ("+", ":+"):
             return arg if present else ""
-        return value or ""
+        return text
 
     return _VAR.sub(sub, text)
 

@@ -10,10 +10,14 @@ schedule telemetry, and reports them as JSON lines. One module-scoped mission dr
 1. router up, recorder up, then emulator, floater and agents with one ``--epoch`` a few seconds
    ahead and ``--time-scale 10``; all five liveliness tokens appear;
 2. ~60 simulated seconds: truth from every node, ranges to every agent in the schedule;
-3. agent3's veth is cut: its token disappears after the (shortened) Zenoh lease;
-4. every process gets SIGTERM and must exit 0 within 2 s.
+3. agent3's veth is cut: its token disappears after the (shortened) Zenoh lease, the others
+   stay; the Floater's view of agent3 is watched for a while;
+4. the link is restored: agent3's client reconnects and its token comes back;
+5. every process gets SIGTERM and must exit 0 within 2 s.
 
-The tests below assert on what the mission recorded. Needs root and ``ip netns``; skips otherwise.
+The tests below assert on what the mission recorded; two expectations the code does not meet are
+marked xfail with the reason. Needs root and ``ip netns``; skips otherwise. The namespaces are
+named after this process's pid and removed at the end, whatever happened.
 """
 
 from __future__ import annotations
@@ -36,6 +40,8 @@ from typing import Any
 
 import pytest
 
+from common.config import load
+
 yaml = pytest.importorskip("yaml", reason="PyYAML reads docker-compose.yml (the test extra)")
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -50,11 +56,18 @@ START_LEAD_S = 6.0  # wall seconds from spawning the services to simulated t = 0
 MISSION_S = 60.0  # simulated seconds with every link up
 LEASE_MS = 2000  # Zenoh lease (default 10 s): how long a cut link keeps a token alive
 TOKEN_WAIT_S = 3 * LEASE_MS / 1000 + 5
-ZENOH_CONFIG: dict[str, Any] = {"transport/link/tx/lease": LEASE_MS}  # --zenoh-config of all
+# --zenoh-config of every process. A dead link's full queue blocks the router on BLOCK samples
+# for wait_before_close (default 5 s, see test_one_dead_link_does_not_stall_the_rest); that must
+# stay below the lease, or every other session's lease runs out meanwhile and the router drops
+# them all. The defaults (10 s lease, 5 s) keep the same order.
+ZENOH_CONFIG: dict[str, Any] = {
+    "transport/link/tx/lease": LEASE_MS,
+    "transport/link/tx/queue/congestion_control/block/wait_before_close": 500_000,  # us
+}
 CUT = "agent3"
-INACTIVE_WAIT_S = 6.0  # wall seconds (60 simulated) for the Floater to give up on the cut agent
+INACTIVE_WAIT_S = 4.0  # wall seconds (40 simulated, > 3 misses) for the Floater to give up
 EXIT_WITHIN_S = 2.0
-TRUTH_DT_S = 0.5  # output.trajectory_dt_s of scenarios/compose.toml (the default)
+TRUTH_DT_S = load(ROOT / "scenarios" / "compose.toml").output.trajectory_dt_s
 
 # A client from one more namespace: liveliness with history, truth and schedule, as JSON lines.
 RECORDER = r'''
@@ -171,6 +184,9 @@ class Net:
     def cut(self, node: str) -> None:
         ip("-n", self.bridge_ns, "link", "set", f"v-{node}", "down")
 
+    def restore(self, node: str) -> None:
+        ip("-n", self.bridge_ns, "link", "set", f"v-{node}", "up")
+
     def destroy(self) -> list[str]:
         errors = []
         for ns in reversed(self.made):
@@ -284,7 +300,8 @@ class Mission:
     truth: dict[str, list[float]] = field(default_factory=dict)
     ranges: dict[str, list[float]] = field(default_factory=dict)
     cut_at: float | None = None  # Unix times, as the recorder's
-    stop_at: float | None = None
+    restored_at: float | None = None
+    stop_at: float | None = None  # the first SIGTERM
     exits: dict[str, tuple[int | None, float]] = field(default_factory=dict)
     wall_s: float = 0.0
 
@@ -293,14 +310,17 @@ class Mission:
         assert self.cut_at is not None and self.stop_at is not None
         return [e for e in self.seen.alive_log if self.cut_at < e[0] <= self.stop_at]
 
-    def token_gone_after_s(self) -> float | None:
-        gone = [w for w, n, up in self.after_cut() if n == CUT and not up]
-        return gone[0] - self.cut_at if gone and self.cut_at else None  # type: ignore[operator]
+    def token_change_after_s(self, up: bool, since: float) -> float | None:
+        """Seconds from ``since`` to the cut agent's token going (``up`` False) or coming back."""
+        ws = [w for w, n, u in self.after_cut() if n == CUT and u is up and w > since]
+        return ws[0] - since if ws else None
 
-    def schedule_of(self, agent_id: str, since: float) -> list[tuple[float, dict[str, Any]]]:
-        assert self.stop_at is not None
-        return [(w, a[agent_id]) for w, _, a in self.seen.schedules
-                if since < w <= self.stop_at and agent_id in a]
+    def cut_agent_slots(self) -> list[tuple[float, dict[str, Any]]]:
+        """The cut agent's schedule entries while its link was down."""
+        assert self.cut_at is not None and self.restored_at is not None
+        aid = CUT.removeprefix("agent")
+        return [(w, a[aid]) for w, _, a in self.seen.schedules
+                if self.cut_at < w <= self.restored_at and aid in a]
 
     def longest_truth_silence_s(self, t0: float, t1: float) -> float:
         """Longest wall-clock gap between truth samples at the recorder within [t0, t1]."""
@@ -338,6 +358,7 @@ def run_mission(m: Mission, net: Net, tmp: Path) -> None:
     zcfg = tmp / "zenoh.json"
     zcfg.write_text(json.dumps(ZENOH_CONFIG))
     extra = ["--zenoh-config", str(zcfg)]
+    # The router takes no epoch; the others get theirs once the router and the recorder are up.
     cmds = compose_commands({"HSURF_EPOCH": "0", "HSURF_TIME_SCALE": f"{TIME_SCALE:g}"})
     router = spawn(m, net, tmp, "router", "router", ["-m", "hsurf.cli", *cmds["router"], *extra])
     if not wait_for_log(router, "listening on", 20):
@@ -365,10 +386,11 @@ def run_mission(m: Mission, net: Net, tmp: Path) -> None:
         return
     m.alive_after_s = time.monotonic() - t_spawn
 
+    vehicles = [n for n in m.nodes if n != "emulator"]  # the emulator's world: truth of each
+
     def mission_done() -> bool:
         return seen.schedule_t() >= MISSION_S and all(
-            seen.truth.get(n) and seen.truth[n][-1] >= MISSION_S for n in ("floater", *m.nodes)
-            if n != "emulator")
+            seen.truth.get(n) and seen.truth[n][-1] >= MISSION_S for n in vehicles)
 
     run_wall = max(0.0, epoch - time.time()) + MISSION_S / TIME_SCALE
     if not seen.wait(mission_done, run_wall + 10):
@@ -381,12 +403,15 @@ def run_mission(m: Mission, net: Net, tmp: Path) -> None:
                 m.ranges.setdefault(f"agent{aid}", []).append(slot["range_m"])
 
     net.cut(CUT)
-    m.cut_at = time.time()
+    cut_at = m.cut_at = time.time()
     seen.wait(lambda: seen.alive.get(CUT) is False, TOKEN_WAIT_S)
+    # The Floater's verdict on the cut agent, while the rest of the fleet goes on.
     cut_id = CUT.removeprefix("agent")
-    # The Floater's verdict on the cut agent; watch the rest of the fleet meanwhile.
-    seen.wait(lambda: any(w > m.cut_at and a.get(cut_id, {}).get("active") is False  # type: ignore[operator]
+    seen.wait(lambda: any(w > cut_at and a.get(cut_id, {}).get("active") is False
                           for w, _, a in seen.schedules[-5:]), INACTIVE_WAIT_S)
+    m.restored_at = time.time()
+    net.restore(CUT)
+    seen.wait(lambda: seen.alive.get(CUT) is True, TOKEN_WAIT_S)
     m.stop_at = time.time()
 
 
@@ -469,29 +494,36 @@ def test_floater_ranges_every_agent(mission: Mission) -> None:
         assert all(0.0 < r < 200.0 for r in rs), f"{node}: ranges {rs[:5]}..."
 
 
-def cut_phase(mission: Mission) -> Mission:
-    if mission.cut_at is None or mission.stop_at is None:
-        pytest.fail(f"the mission did not get to cutting {CUT}'s link\n{mission.logs()}")
-    return mission
+def cut_phase(m: Mission) -> tuple[float, float]:
+    """When the link was cut and restored (Unix times); fails if the mission did not get there."""
+    if m.cut_at is None or m.restored_at is None or m.stop_at is None:
+        pytest.fail(f"the mission did not get to cutting {CUT}'s link\n{m.logs()}")
+    return m.cut_at, m.restored_at
 
 
 def test_cut_link_drops_the_agents_liveliness_within_the_lease(mission: Mission) -> None:
-    m = cut_phase(mission)
-    gone = m.token_gone_after_s()
+    cut_at, _ = cut_phase(mission)
+    gone = mission.token_change_after_s(False, cut_at)
     assert gone is not None, f"{CUT}'s token outlived its cut link by {TOKEN_WAIT_S:g} s"
     # The shortened lease is in force: the default lease alone would take 10 s.
     assert gone < 2 * LEASE_MS / 1000, gone
-    dropped = [(round(w - m.cut_at, 2), n) for w, n, up in m.after_cut()  # type: ignore[operator]
+    dropped = [(round(w - cut_at, 2), n) for w, n, up in mission.after_cut()
                if n != CUT and not up]
     assert not dropped, f"other tokens dropped after the cut (s after it, node): {dropped}"
+
+
+def test_restored_link_brings_the_agent_back(mission: Mission) -> None:
+    _, restored_at = cut_phase(mission)
+    back = mission.token_change_after_s(True, restored_at)
+    assert back is not None, f"{CUT} not back {TOKEN_WAIT_S:g} s after its link was restored"
 
 
 @pytest.mark.xfail(strict=True, reason=(
     "by design of the emulator: the cut agent's modem is simulated in the emulator's namespace "
     "and still answers the Floater's pings; only the agent's host lost its network"))
 def test_floater_marks_the_cut_agent_inactive(mission: Mission) -> None:
-    m = cut_phase(mission)
-    slots = m.schedule_of(CUT.removeprefix("agent"), m.cut_at)  # type: ignore[arg-type]
+    cut_phase(mission)
+    slots = mission.cut_agent_slots()
     assert any(s.get("active") is False for _, s in slots), \
         f"{CUT} still active {INACTIVE_WAIT_S * TIME_SCALE:g} simulated s after the cut: " \
         f"{slots[-1][1] if slots else None}"
@@ -499,24 +531,20 @@ def test_floater_marks_the_cut_agent_inactive(mission: Mission) -> None:
 
 def test_cut_agents_modem_keeps_answering(mission: Mission) -> None:
     """What the Floater sees instead: ranges to the cut agent go on (its modem is in the water)."""
-    m = cut_phase(mission)
-    slots = m.schedule_of(CUT.removeprefix("agent"), m.cut_at)  # type: ignore[arg-type]
-    assert slots, "no schedule telemetry after the cut"
+    cut_phase(mission)
+    slots = mission.cut_agent_slots()
+    assert slots, "no schedule telemetry while the link was cut"
     assert slots[-1][1]["active"], slots[-1]
     assert slots[-1][1]["successes"] > slots[0][1]["successes"], (slots[0], slots[-1])
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "head-of-line blocking: modem keys use CongestionControl.BLOCK, so the router stops "
-    "forwarding the emulator's samples while the dead link's queue is full, for up to "
-    "transport/link/tx/queue/congestion_control/block/wait_before_close"))
+# Not strict: whether the dead link's queue fills before its lease runs out is a matter of timing.
 def test_one_dead_link_does_not_stall_the_rest(mission: Mission) -> None:
-    m = cut_phase(mission)
-    assert m.cut_at is not None and m.stop_at is not None
-    before = m.longest_truth_silence_s(m.cut_at - MISSION_S / TIME_SCALE / 2, m.cut_at)
-    during = m.longest_truth_silence_s(m.cut_at, m.stop_at)
-    # Truth comes every 0.05 wall s; a 0.5 s silence is 5 simulated s without the emulator.
-    assert during < max(0.5, 3 * before), \
+    cut_at, restored_at = cut_phase(mission)
+    before = mission.longest_truth_silence_s(cut_at - MISSION_S / TIME_SCALE / 2, cut_at)
+    during = mission.longest_truth_silence_s(cut_at, restored_at)
+    # Truth comes every 0.05 wall s (0.5 simulated); 0.25 s is 2.5 simulated s of nothing.
+    assert during < max(0.25, 3 * before), \
         f"emulator silent for {during:.2f} s during the cut (at most {before:.2f} s before it)"
 
 

@@ -402,7 +402,7 @@ def test_qos_table() -> None:
         K.modem_rx("floater", "range"),
         K.modem_status("agent2"),
     ]:
-        assert qos_for(key) == (cc.BLOCK, prio.REAL_TIME, True)
+        assert qos_for(key) == (cc.DROP, prio.REAL_TIME, True)
     assert qos_for(K.operator_command()) == (cc.BLOCK, prio.INTERACTIVE_HIGH, True)
     assert qos_for(K.vehicle_cmd("agent1")) == (cc.BLOCK, prio.INTERACTIVE_HIGH, True)
     assert qos_for(K.vehicle_state("agent1")) == (cc.DROP, prio.DATA, False)

@@ -1,0 +1,874 @@
+"""Emulated devices on real serial ports: simulated modems, ESP32s and a GPS that speak the real
+protocols, for the driver tests and for hardware-in-the-loop simulation (``hsurf sim --hil``).
+
+Each device serves one simulated node on a serial endpoint: a pty (:class:`PtyEndpoint`: the
+driver opens a stable symlink, ``/dev/pts/N`` behind it can be replaced to emulate an unplugged
+and re-plugged adapter) or a TCP port (:class:`TcpEndpoint`, ``socket://HOST:PORT`` for drivers
+in containers). The devices use the device halves of the sans-I/O codecs of
+:mod:`common.protocols`, so the serial drivers are tested against the same protocol from the
+other side:
+
+* :class:`S2CModemDevice` (``S2CDevice``) and :class:`MicroModemModemDevice`
+  (``MicroModemDevice``): a node's modem, backed by :class:`DeviceHub`, the channel model
+  (:class:`~acoustic_channel_emulator.channel.Medium`) over the shared
+  :class:`~acoustic_channel_emulator.world.World` with every channel effect (propagation, airtime,
+  half duplex, collisions, loss, quantised and noisy ranging, Doppler). Requests that the medium
+  refuses come back as the modem's own refusals (S2C ``BUSY`` / ``ERROR``, Micro-Modem
+  ``$CAERR``); the S2C device sends ``SENDEND`` notifications after ``AT@ZX1``, the Micro-Modem
+  device ``$CATXF`` when a transmission ends.
+* :class:`Esp32Device` (``DeviceCodec``): the low-level controller of ``docs/esp32-protocol.md``
+  in front of the world's vehicle plant: BOOT, TELEMETRY at its period, CONFIG / ACK / NACK, and
+  the failsafe (thrust to zero and ``COMMAND_TIMEOUT`` after ``timeout_ms`` without a valid
+  COMMAND or HEARTBEAT).
+* :class:`GpsDevice`: NMEA 0183 ``RMC`` and ``GGA`` of the world's Floater position.
+
+:class:`DeviceServer` runs a whole swarm's devices from a JSON spec (:func:`device_spec`) and
+publishes the ground truth (``sim/truth/<node>``) on the bus, as the simulated vehicles do.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import os
+import time
+import tty
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+
+from acoustic_channel_emulator.channel import ChannelProfile, Medium, Output
+from acoustic_channel_emulator.world import World
+from common import messages as m
+from common.bus import Bus
+from common.clock import Clock
+from common.keys import FLOATER, Keys
+from common.protocols import esp32, s2c
+from common.protocols import micromodem as mm
+from common.protocols.nmea import encode_sentence
+from common.protocols.nmea_gps import KNOT_MPS, LocalTangentPlane
+from common.service import ErrorLog
+
+log = logging.getLogger("hsurf.devices")
+
+_EPS = 1e-9
+
+
+# -- endpoints: the device's end of a serial line ------------------------------------------------
+
+
+class PtyEndpoint:
+    """A pty whose slave is reachable at ``path`` (a symlink), the device holding the master.
+
+    The device also keeps the slave open, so that the master never sees a hang-up while no
+    driver has the port open; pyserial flushes stale input when it opens the port.
+    :meth:`unplug` closes the master (the driver's reads fail: the port is gone), :meth:`replug`
+    opens a new pty and re-points ``path`` at it.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._receiver: Callable[[bytes], None] = lambda _b: None
+        self._master: int | None = None
+        self._slave: int | None = None
+        self._pending = bytearray()
+        self._reading = False
+        self.dropped = 0
+
+    @property
+    def url(self) -> str:
+        return str(self.path)
+
+    def set_receiver(self, fn: Callable[[bytes], None]) -> None:
+        self._receiver = fn
+
+    def open(self) -> None:
+        master, slave = os.openpty()
+        tty.setraw(slave)
+        os.set_blocking(master, False)
+        self._master, self._slave = master, slave
+        target = os.ttyname(slave)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_name(self.path.name + ".new")
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        os.symlink(target, tmp)
+        os.replace(tmp, self.path)  # atomic re-point
+        self._reading = False
+        with contextlib.suppress(RuntimeError):  # no loop yet: start() registers the reader
+            asyncio.get_running_loop().add_reader(master, self._readable)
+            self._reading = True
+
+    async def start(self) -> None:
+        """Open the pty if not yet open, and read it from the running loop."""
+        if self._master is None:
+            self.open()
+        elif not self._reading:
+            asyncio.get_running_loop().add_reader(self._master, self._readable)
+            self._reading = True
+
+    def _readable(self) -> None:
+        if self._master is None:
+            return
+        try:
+            data = os.read(self._master, 4096)
+        except BlockingIOError:
+            return
+        except OSError:
+            return
+        if data:
+            self._receiver(data)
+
+    def write(self, data: bytes) -> None:
+        if self._master is None:
+            self.dropped += len(data)
+            return
+        buf = self._pending + data if self._pending else data
+        try:
+            n = os.write(self._master, buf)
+        except BlockingIOError:
+            n = 0
+        except OSError:
+            self.dropped += len(buf)
+            self._pending.clear()
+            return
+        rest = buf[n:]
+        # Nobody reads the port: keep at most a little, as a UART would overrun.
+        if len(rest) > 8192:
+            self.dropped += len(rest) - 8192
+            rest = rest[-8192:]
+        self._pending = bytearray(rest)
+
+    def unplug(self) -> None:
+        if self._master is not None:
+            if self._reading:
+                with contextlib.suppress(Exception):
+                    asyncio.get_running_loop().remove_reader(self._master)
+            self._reading = False
+            for fd in (self._master, self._slave):
+                with contextlib.suppress(OSError):
+                    os.close(fd)  # type: ignore[arg-type]
+        self._master = self._slave = None
+        self._pending.clear()
+
+    def replug(self) -> None:
+        self.unplug()
+        self.open()
+
+    def close(self) -> None:
+        self.unplug()
+        with contextlib.suppress(FileNotFoundError):
+            self.path.unlink()
+
+
+class TcpEndpoint:
+    """A TCP port standing in for a serial line (``socket://HOST:PORT``), one client at a time."""
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 0) -> None:
+        self.host, self.port = host, port
+        self._receiver: Callable[[bytes], None] = lambda _b: None
+        self._server: asyncio.AbstractServer | None = None
+        self._writer: asyncio.StreamWriter | None = None
+        self.dropped = 0
+
+    @property
+    def url(self) -> str:
+        host = "127.0.0.1" if self.host in ("0.0.0.0", "") else self.host
+        return f"socket://{host}:{self.port}"
+
+    def set_receiver(self, fn: Callable[[bytes], None]) -> None:
+        self._receiver = fn
+
+    async def start(self) -> None:
+        self._server = await asyncio.start_server(self._client, self.host, self.port)
+        self.port = self._server.sockets[0].getsockname()[1]
+
+    async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        if self._writer is not None:
+            self._writer.close()  # the newest client wins, as a re-opened port would
+        self._writer = writer
+        try:
+            while data := await reader.read(4096):
+                self._receiver(data)
+        except (ConnectionError, OSError):
+            pass
+        finally:
+            if self._writer is writer:
+                self._writer = None
+            writer.close()
+
+    def write(self, data: bytes) -> None:
+        if self._writer is None or self._writer.is_closing():
+            self.dropped += len(data)
+            return
+        self._writer.write(data)
+
+    def unplug(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+    def close(self) -> None:
+        self.unplug()
+        if self._server is not None:
+            self._server.close()
+
+
+Endpoint = PtyEndpoint | TcpEndpoint
+
+
+# -- the medium behind every emulated modem ------------------------------------------------------
+
+
+class DeviceHub:
+    """The channel model over the world, serving device objects instead of bus keys.
+
+    The same model as :class:`~acoustic_channel_emulator.service.EmulatorService`: a device's
+    :meth:`request` returns the medium's immediate answer (``status busy`` or ``error``) so that
+    the device can answer its command at once; every later output goes to the handler the node's
+    device :meth:`attach` ed, at the time the medium gives.
+    """
+
+    def __init__(self, clock: Clock, world: World, profile: ChannelProfile,
+                 rng: np.random.Generator) -> None:
+        self.clock, self.world, self.profile = clock, world, profile
+        self.medium = Medium(profile, world.nodes, rng, world.position, world.velocity)
+        self._handlers: dict[str, Callable[[Output], None]] = {}
+        self._wake: asyncio.Event | None = None
+        self._stopped = False
+        self.requests = 0
+        self.ping_data: dict[str, bytes] = {}
+
+    def attach(self, node: str, handler: Callable[[Output], None]) -> None:
+        if node not in self.world.nodes:
+            raise ValueError(f"node {node!r} is not in the simulation {self.world.nodes}")
+        self._handlers[node] = handler
+
+    def _dispatch(self, outputs: list[Output]) -> None:
+        for o in outputs:
+            h = self._handlers.get(o.node)
+            if h is not None:
+                h(o)
+
+    def _now(self) -> float:
+        now = max(self.clock.now(), self.medium.now)
+        self.world.advance_to(now)
+        return now
+
+    def request(self, node: str, kind: str, dst: str | None = None, payload: bytes = b"",
+                timeout_s: float | None = None) -> list[Output]:
+        now = self._now()
+        self._dispatch(self.medium.advance(now))
+        self.requests += 1
+        out = self.medium.request(now, node, kind, dst=dst, payload=payload, timeout_s=timeout_s)
+        if self._wake is not None:
+            self._wake.set()
+        return out
+
+    async def run(self) -> None:
+        self._wake = asyncio.Event()
+        while not self._stopped:
+            nt = self.medium.next_time()
+            timeout = None if nt is None else self.clock.loop_seconds(nt - self.clock.now())
+            self._wake.clear()
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(self._wake.wait(), timeout)
+            nt = self.medium.next_time()
+            if nt is not None and self.clock.now() >= nt - _EPS:
+                t = max(self.clock.now(), nt, self.medium.now)
+                self.world.advance_to(t)
+                self._dispatch(self.medium.advance(t))
+
+    def stop(self) -> None:
+        self._stopped = True
+        if self._wake is not None:
+            self._wake.set()
+
+
+def _hhmmss() -> str:
+    return time.strftime("%H%M%S", time.gmtime())
+
+
+class _ModemDevice:
+    """Shared by the emulated modems: one node, its endpoint, its address book."""
+
+    def __init__(self, hub: DeviceHub, node: str, addresses: dict[str, int],
+                 endpoint: Endpoint, *, ping_timeout_s: float | None = None) -> None:
+        self.hub, self.node, self.endpoint = hub, node, endpoint
+        self.addresses = dict(addresses)
+        self.nodes = {a: n for n, a in self.addresses.items()}
+        self.address = self.addresses[node]
+        self.ping_timeout_s = ping_timeout_s
+        self.errors = ErrorLog(f"device:{node}")
+        self._tx_kinds: deque[str] = deque()  # accepted transmissions, oldest first
+        self._answering = 0
+        endpoint.set_receiver(self.receive)
+        hub.attach(node, self._output)
+
+    def inject(self, data: bytes) -> None:
+        """Raw bytes to the host (tests: garbled lines)."""
+        self.endpoint.write(data)
+
+    def receive(self, data: bytes) -> None:
+        raise NotImplementedError
+
+    def _output(self, o: Output) -> None:
+        if o.kind == "status":
+            st = o.message
+            assert isinstance(st, m.ModemStatus)
+            if st.state == "busy" and st.reason == "answering ping":
+                self._answering += 1
+            elif st.state == "idle":
+                if self._answering:
+                    self._answering -= 1
+                elif self._tx_kinds:
+                    self._tx_ended(self._tx_kinds.popleft())
+            return
+        self._event(o)
+
+    def _tx_ended(self, kind: str) -> None:
+        pass
+
+    def _event(self, o: Output) -> None:
+        raise NotImplementedError
+
+
+class S2CModemDevice(_ModemDevice):
+    """An EvoLogics S2C in command mode, for one simulated node."""
+
+    def __init__(self, *a: Any, **kw: Any) -> None:
+        super().__init__(*a, **kw)
+        self.codec = s2c.S2CDevice()
+        self.extended = False
+        self.last_us = 0
+        self._ping_dest: int | None = None
+
+    def _send(self, ev: s2c.Event) -> None:
+        self.endpoint.write(self.codec.send(ev))
+
+    def receive(self, data: bytes) -> None:
+        self.codec.receive_data(data)
+        for ev in self.codec.events():
+            self._command(ev)
+
+    def _command(self, ev: s2c.DeviceEvent) -> None:
+        if isinstance(ev, s2c.SendIm):
+            self._sendim(ev)
+        elif isinstance(ev, s2c.QueryPropagationTime):
+            self._send(s2c.PropagationTime(self.last_us))
+        elif isinstance(ev, s2c.QueryAddress):
+            self._send(s2c.Address(self.address))
+        elif isinstance(ev, s2c.SetAddress):
+            if ev.address != self.address:
+                self.errors.record("address_mismatch", self.node, ev.address)
+            self._send(s2c.Ok())
+        elif isinstance(ev, s2c.UnknownLine):
+            if ev.line == b"AT@ZX1":
+                self.extended = True
+                self._send(s2c.Ok())
+            else:
+                self._send(s2c.Error("UNKNOWN COMMAND"))
+        elif isinstance(ev, s2c.ErrorEvent):
+            self.errors.record(f"host_{ev.kind}", self.node, ev.detail)
+            self._send(s2c.Error("WRONG FORMAT"))
+
+    def _sendim(self, ev: s2c.SendIm) -> None:
+        if ev.dest == s2c.BROADCAST:
+            kind, dst = "broadcast", None
+        else:
+            dst = self.nodes.get(ev.dest)
+            if dst is None or dst == self.node:
+                self._send(s2c.Error("WRONG ADDRESS"))
+                return
+            kind = "ping" if ev.ack else "unicast"
+        if kind == "ping":
+            self.hub.ping_data[self.node] = ev.data
+            out = self.hub.request(self.node, "ping", dst, timeout_s=self.ping_timeout_s)
+        else:
+            out = self.hub.request(self.node, kind, dst, ev.data)
+        st = next((o.message for o in out if o.node == self.node and o.kind == "status"), None)
+        if isinstance(st, m.ModemStatus) and st.state == "error":
+            reason = st.reason.split(":", 1)[-1].strip()
+            self._send(s2c.Busy(reason) if st.reason.startswith("busy") else s2c.Error(reason))
+            return
+        if kind == "ping":
+            self._ping_dest = ev.dest
+        self._tx_kinds.append(kind)
+        self._send(s2c.Ok())
+
+    def _tx_ended(self, kind: str) -> None:
+        if self.extended:
+            airtime = (self.hub.profile.ping_airtime_s if kind == "ping"
+                       else self.hub.profile.data_airtime_s)
+            self.endpoint.write(b"SENDEND,%d,im,%d,0\r\n" % (self.address, int(airtime * 1e6)))
+
+    def _event(self, o: Output) -> None:
+        msg = o.message
+        if o.kind == "range":
+            assert isinstance(msg, m.RangeEvent)
+            dest = self.addresses.get(msg.peer, self._ping_dest or 0)
+            if msg.timeout:
+                self._send(s2c.FailedIm(dest))
+            else:
+                assert msg.travel_time_s is not None
+                self.last_us = round(msg.travel_time_s / 2 * 1e6)
+                self._send(s2c.DeliveredIm(dest))
+        elif o.kind == "ping":
+            assert isinstance(msg, m.PingEvent)
+            data = self.hub.ping_data.get(msg.src, b"R") or b"R"
+            self._recvim(msg.src, self.address, True, data, 0.0)
+        elif o.kind in ("unicast", "broadcast"):
+            assert isinstance(msg, m.UnicastEvent | m.BroadcastEvent)
+            dst = self.address if o.kind == "unicast" else s2c.BROADCAST
+            self._recvim(msg.src, dst, False, msg.payload, msg.doppler_mps or 0.0)
+
+    def _recvim(self, src: str, dst: int, ack: bool, data: bytes, velocity: float) -> None:
+        if not 1 <= len(data) <= s2c.MAX_IM_BYTES or src not in self.addresses:
+            return
+        dur = int(self.hub.profile.data_airtime(len(data)) * 1e6)
+        self._send(s2c.RecvIm(self.addresses[src], dst, ack, dur, -50, 200, velocity, data))
+
+
+class MicroModemModemDevice(_ModemDevice):
+    """A WHOI Micro-Modem (NMEA interface), for one simulated node."""
+
+    FRAME_BYTES: ClassVar[dict[int, int]] = {0: 32, 1: 64, 2: 64, 3: 256, 4: 256, 5: 256, 6: 32}
+
+    def __init__(self, *a: Any, **kw: Any) -> None:
+        super().__init__(*a, **kw)
+        self.codec = mm.MicroModemDevice()
+        self._cycles: deque[mm.CycleInit] = deque()
+
+    def _send(self, ev: mm.Event) -> None:
+        self.endpoint.write(self.codec.send(ev))
+
+    def _err(self, module: str, reason: str) -> None:
+        self._send(mm.ModemError(_hhmmss(), module, f"1,{reason}"))
+
+    def reboot(self) -> None:
+        """The modem restarts: everything in flight is forgotten, ``$CAREV ... INIT``."""
+        self._cycles.clear()
+        self.codec = mm.MicroModemDevice()
+        self._send(mm.Revision(_hhmmss(), "INIT", "0.93.0.52"))
+
+    def receive(self, data: bytes) -> None:
+        self.codec.receive_data(data)
+        for ev in self.codec.events():
+            self._command(ev)
+
+    def _status_of(self, out: list[Output]) -> m.ModemStatus | None:
+        st = next((o.message for o in out if o.node == self.node and o.kind == "status"), None)
+        return st if isinstance(st, m.ModemStatus) else None
+
+    def _command(self, ev: mm.DeviceEvent) -> None:
+        if isinstance(ev, mm.Ping):
+            dst = self.nodes.get(ev.dest)
+            if dst is None or ev.src != self.address:
+                self._err("CCMPC", "bad address")
+                return
+            st = self._status_of(self.hub.request(self.node, "ping", dst,
+                                                  timeout_s=self.ping_timeout_s))
+            if st is not None and st.state == "error":
+                self._err("CCMPC", st.reason)
+                return
+            self._tx_kinds.append("ping")
+            self._send(mm.Echo("CAMPC", (str(ev.src), str(ev.dest))))
+        elif isinstance(ev, mm.CycleInit):
+            if ev.src != self.address or (ev.dest != mm.BROADCAST and ev.dest not in self.nodes):
+                self._err("CCCYC", "bad address")
+                return
+            self._cycles.append(ev)
+            self._send(ev)  # $CACYC
+            nbytes = self.FRAME_BYTES.get(ev.rate, 32)
+            self._send(mm.DataRequest(_hhmmss(), ev.src, ev.dest, ev.ack, nbytes, 1))
+        elif isinstance(ev, mm.TxData):
+            cyc = next((c for c in self._cycles if c.dest == ev.dest), None)
+            if cyc is None:
+                self._err("CCTXD", "no cycle for this data")
+                return
+            self._cycles.remove(cyc)
+            if ev.dest == mm.BROADCAST:
+                kind, dst = "broadcast", None
+            else:
+                kind, dst = "unicast", self.nodes[ev.dest]
+            st = self._status_of(self.hub.request(self.node, kind, dst, ev.data))
+            if st is not None and st.state == "error":
+                self._err("CCTXD", st.reason)
+                return
+            self._tx_kinds.append(kind)
+            self._send(mm.Echo("CATXD", (str(ev.src), str(ev.dest), "0", ev.data.hex().upper())))
+        elif isinstance(ev, mm.MiniPacket):
+            self._err("CCMUC", "mini-packets are not emulated")
+        elif isinstance(ev, mm.UnknownSentence):
+            self._err(ev.address, "unknown sentence")
+        elif isinstance(ev, mm.ErrorEvent):
+            self.errors.record(f"host_{ev.kind}", self.node, ev.detail)
+
+    def _tx_ended(self, kind: str) -> None:
+        if kind != "ping":
+            self.endpoint.write(encode_sentence("CATXF", ("1",)))
+
+    def _event(self, o: Output) -> None:
+        msg = o.message
+        if o.kind == "range":
+            assert isinstance(msg, m.RangeEvent)
+            if not msg.timeout and msg.peer in self.addresses:
+                assert msg.travel_time_s is not None
+                self._send(mm.PingReply(self.address, self.addresses[msg.peer],
+                                        msg.travel_time_s / 2))
+        elif o.kind == "ping":
+            assert isinstance(msg, m.PingEvent)
+            if msg.src in self.addresses:
+                self._send(mm.PingReceived(self.addresses[msg.src], self.address))
+        elif o.kind in ("unicast", "broadcast"):
+            assert isinstance(msg, m.UnicastEvent | m.BroadcastEvent)
+            if msg.src not in self.addresses or not msg.payload:
+                return
+            src = self.addresses[msg.src]
+            dest = self.address if o.kind == "unicast" else mm.BROADCAST
+            self._send(mm.CycleInit(src, dest, 1, False, 1))
+            self._send(mm.ReceivedData(src, dest, False, 1, msg.payload))
+
+
+# -- the ESP32 low-level controller -------------------------------------------------------------
+
+
+class Esp32Device:
+    """The ESP32 of ``docs/esp32-protocol.md`` in front of one agent's plant in the world."""
+
+    def __init__(self, world: World, node: str, clock: Clock, endpoint: Endpoint, *,
+                 battery_v: float = 15.5, fw: tuple[int, int, int] = (1, 0, 0)) -> None:
+        self.world, self.node, self.clock, self.endpoint = world, node, clock, endpoint
+        self.battery_v = battery_v
+        self.fw = fw
+        self.codec = esp32.DeviceCodec()
+        self.timeout_ms = esp32.DEFAULT_TIMEOUT_MS
+        self.period_ms = esp32.DEFAULT_TELEMETRY_PERIOD_MS
+        self.low_battery_mv = esp32.DEFAULT_LOW_BATTERY_MV
+        self.timed_out = True  # from reset until the first COMMAND
+        self.last_valid: float | None = None
+        self.depth_cmd = 0.0
+        self.last_cmd_seq = 0
+        self.rx_enabled = True
+        self.commands = 0
+        self.heartbeats = 0
+        self.failsafes = 0
+        self._stopped = asyncio.Event()
+        endpoint.set_receiver(self.receive)
+
+    def cut(self, cut: bool = True) -> None:
+        """A broken wire from the host: nothing the host sends arrives (tests)."""
+        self.rx_enabled = not cut
+
+    def _send(self, msg: esp32.DeviceMessage) -> None:
+        self.endpoint.write(self.codec.send(msg))
+
+    def boot(self) -> None:
+        self.codec = esp32.DeviceCodec()
+        self.timeout_ms = esp32.DEFAULT_TIMEOUT_MS
+        self.period_ms = esp32.DEFAULT_TELEMETRY_PERIOD_MS
+        self.timed_out = True
+        self._zero()
+        self._send(esp32.Boot(esp32.PROTOCOL_VERSION, *self.fw, 1, self.timeout_ms,
+                              self.period_ms, self.low_battery_mv))
+
+    def _zero(self) -> None:
+        i = self.world.index[self.node]
+        self.world.advance_to(self.clock.now())
+        self.world.plant.set_command(i, 0.0, float(self.world.plant.heading_cmd[i]))
+
+    def receive(self, data: bytes) -> None:
+        if not self.rx_enabled:
+            return
+        self.codec.receive_data(data)
+        for ev in self.codec.events():
+            self._frame(ev)
+
+    def _frame(self, ev: esp32.HostMessage | esp32.ErrorEvent) -> None:
+        now = self.clock.now()
+        if isinstance(ev, esp32.Command):
+            assert ev.seq is not None
+            if esp32.command_problem(ev) is not None:
+                self._send(esp32.Nack(esp32.MsgType.COMMAND, ev.seq, esp32.NackReason.BAD_VALUE))
+                return
+            self.commands += 1
+            self.last_valid = now
+            self.timed_out = False
+            self.last_cmd_seq = ev.seq
+            self.depth_cmd = ev.depth_m
+            self.world.advance_to(now)
+            self.world.set_command(self.node, ev.surge_n, ev.heading_rad % (2 * math.pi))
+        elif isinstance(ev, esp32.Heartbeat):
+            self.heartbeats += 1
+            self.last_valid = now
+        elif isinstance(ev, esp32.Config):
+            assert ev.seq is not None
+            if esp32.config_problem(ev) is not None:
+                self._send(esp32.Nack(esp32.MsgType.CONFIG, ev.seq,
+                                      esp32.NackReason.OUT_OF_RANGE))
+                return
+            self.last_valid = now
+            self.timeout_ms = ev.timeout_ms or self.timeout_ms
+            self.period_ms = ev.telemetry_period_ms or self.period_ms
+            self.low_battery_mv = ev.low_battery_mv or self.low_battery_mv
+            self._send(esp32.Ack(ev.seq, self.timeout_ms, self.period_ms, self.low_battery_mv))
+        elif isinstance(ev, esp32.ErrorEvent) and ev.msg_type is not None and ev.seq is not None:
+            if ev.kind == "unknown_type":
+                self._send(esp32.Nack(ev.msg_type, ev.seq, esp32.NackReason.UNKNOWN_TYPE))
+            elif ev.kind == "bad_length":
+                self._send(esp32.Nack(ev.msg_type, ev.seq, esp32.NackReason.BAD_LENGTH))
+
+    def _check_failsafe(self, now: float) -> None:
+        if self.timed_out:
+            return
+        if self.last_valid is None or now - self.last_valid > self.timeout_ms / 1000.0:
+            self.timed_out = True
+            self.failsafes += 1
+            self._zero()
+
+    def telemetry(self) -> esp32.Telemetry:
+        now = self.clock.now()
+        self.world.advance_to(now)
+        i = self.world.index[self.node]
+        half = float(self.world.plant.surge_n[i]) / 2.0
+        faults = esp32.Fault.COMMAND_TIMEOUT if self.timed_out else 0
+        if self.battery_v * 1000 < self.low_battery_mv:
+            faults |= esp32.Fault.LOW_BATTERY
+        return esp32.Telemetry(int(now * 1000) & 0xFFFFFFFF, self.world.heading(self.node),
+                               self.depth_cmd, half, half, 0.0, self.battery_v, int(faults),
+                               self.last_cmd_seq)
+
+    async def run(self) -> None:
+        self.boot()
+        next_tel = self.clock.now()
+        while not self._stopped.is_set():
+            now = self.clock.now()
+            self._check_failsafe(now)
+            if now >= next_tel - _EPS:
+                self._send(self.telemetry())
+                next_tel += self.period_ms / 1000.0
+                if next_tel < now:
+                    next_tel = now + self.period_ms / 1000.0
+            # Wake for the next telemetry frame or the instant the failsafe would fire.
+            wake = next_tel
+            if not self.timed_out and self.last_valid is not None:
+                wake = min(wake, self.last_valid + self.timeout_ms / 1000.0 + 1e-3)
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(self._stopped.wait(),
+                                       self.clock.loop_seconds(wake - self.clock.now()))
+
+    def stop(self) -> None:
+        self._stopped.set()
+
+
+# -- GPS -----------------------------------------------------------------------------------------
+
+GPS_EPOCH_UNIX = 1_704_067_200.0  # 2024-01-01T00:00:00Z: simulated t = 0 on the GPS's clock
+
+
+def nmea_position(lat: float, lon: float) -> tuple[str, str, str, str]:
+    """Degrees -> (``ddmm.mmmmmm``, N|S, ``dddmm.mmmmmm``, E|W)."""
+    def split(v: float, width: int) -> str:
+        a = abs(v)
+        d = int(a)
+        minutes = (a - d) * 60.0
+        if round(minutes, 6) >= 60.0:
+            d, minutes = d + 1, 0.0
+        return f"{d:0{width}d}{minutes:09.6f}"
+    return split(lat, 2), "N" if lat >= 0 else "S", split(lon, 3), "E" if lon >= 0 else "W"
+
+
+def gps_sentences(t_unix: float, lat: float, lon: float, speed_mps: float,
+                  course_rad: float) -> bytes:
+    """An ``RMC`` and a ``GGA`` sentence for one fix."""
+    tm = time.gmtime(t_unix)
+    hms = f"{tm.tm_hour:02d}{tm.tm_min:02d}{tm.tm_sec:02d}.{int((t_unix % 1) * 100):02d}"
+    date = f"{tm.tm_mday:02d}{tm.tm_mon:02d}{tm.tm_year % 100:02d}"
+    la, ns, lo, ew = nmea_position(lat, lon)
+    course = math.degrees(course_rad) % 360.0
+    rmc = encode_sentence("GPRMC", (hms, "A", la, ns, lo, ew, f"{speed_mps / KNOT_MPS:.2f}",
+                                    f"{course:.1f}", date, "", "", "A"))
+    gga = encode_sentence("GPGGA", (hms, la, ns, lo, ew, 1, 10, "0.8", "0.0", "M", "0.0", "M",
+                                    "", ""))
+    return rmc + gga
+
+
+class GpsDevice:
+    """A GPS receiver on the Floater: ``RMC`` + ``GGA`` of the world's Floater at ``rate_hz``."""
+
+    def __init__(self, world: World, clock: Clock, endpoint: Endpoint, datum: tuple[float, float],
+                 *, rate_hz: float = 1.0) -> None:
+        self.world, self.clock, self.endpoint = world, clock, endpoint
+        self.plane = LocalTangentPlane(*datum)
+        self.period_s = 1.0 / rate_hz
+        self._stopped = asyncio.Event()
+        endpoint.set_receiver(lambda _b: None)
+
+    def fix(self) -> bytes:
+        now = self.clock.now()
+        self.world.advance_to(now)
+        x, y = self.world.floater_position()
+        vx, vy = self.world.floater_ground_velocity()
+        lat, lon = self.plane.to_latlon(x, y)
+        return gps_sentences(GPS_EPOCH_UNIX + now, lat, lon, math.hypot(vx, vy),
+                             math.atan2(vy, vx))
+
+    async def run(self) -> None:
+        k = math.ceil(max(0.0, self.clock.now()) / self.period_s)
+        while not self._stopped.is_set():
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(self._stopped.wait(), self.clock.loop_seconds(
+                    k * self.period_s - self.clock.now()))
+            if self._stopped.is_set():
+                return
+            self.endpoint.write(self.fix())
+            k += 1
+
+    def stop(self) -> None:
+        self._stopped.set()
+
+
+# -- a whole swarm's devices -------------------------------------------------------------------
+
+
+MODEM_DEVICES: dict[str, type[_ModemDevice]] = {
+    "s2c": S2CModemDevice,
+    "micromodem": MicroModemModemDevice,
+}
+
+
+@dataclass(frozen=True)
+class DeviceEntry:
+    """One emulated device: ``kind`` (``s2c``, ``micromodem``, ``esp32``, ``gps``) of ``node``,
+    served on a pty at ``path`` or on TCP at ``tcp`` (``HOST:PORT``)."""
+
+    node: str
+    kind: str
+    path: str | None = None
+    tcp: str | None = None
+
+    def endpoint(self) -> Endpoint:
+        if self.path is not None:
+            return PtyEndpoint(self.path)
+        assert self.tcp is not None
+        host, _, port = self.tcp.rpartition(":")
+        return TcpEndpoint(host or "127.0.0.1", int(port))
+
+
+def device_spec(path: str | Path) -> dict[str, Any]:
+    """Read a device spec: ``{"addresses": {node: address}, "devices": [{node, kind, path |
+    tcp}], "gps_datum": [lat, lon], "gps_rate_hz": 1}``."""
+    spec = json.loads(Path(path).read_text())
+    if not isinstance(spec, dict) or not isinstance(spec.get("devices"), list):
+        raise ValueError(f"{path}: a device spec is a map with a 'devices' list")
+    return spec
+
+
+class DeviceServer:
+    """Every emulated device of one simulation, plus the ground truth on the bus."""
+
+    def __init__(self, bus: Bus, clock: Clock, keys: Keys, world: World, profile: ChannelProfile,
+                 rng: np.random.Generator, spec: dict[str, Any], *,
+                 truth_dt_s: float = 0.5) -> None:
+        self.bus, self.clock, self.keys, self.world = bus, clock, keys, world
+        self.hub = DeviceHub(clock, world, profile, rng)
+        self.truth_dt_s = truth_dt_s
+        self.spec = spec
+        self.entries = [DeviceEntry(**d) for d in spec["devices"]]
+        self.addresses: dict[str, int] = {str(k): int(v) for k, v in
+                                          spec.get("addresses", {}).items()}
+        datum = spec.get("gps_datum", (43.7, 10.4))
+        self.datum = (float(datum[0]), float(datum[1]))
+        self.gps_rate_hz = float(spec.get("gps_rate_hz", 1.0))
+        self.devices: dict[tuple[str, str], Any] = {}
+        self.endpoints: list[Endpoint] = []
+        self._stopped = asyncio.Event()
+        for e in self.entries:
+            if e.node not in world.nodes:
+                raise ValueError(f"device {e.kind} of {e.node!r}: no such node in the simulation")
+            if e.kind not in (*MODEM_DEVICES, "esp32", "gps"):
+                raise ValueError(f"device kind {e.kind!r} unknown: allowed "
+                                 f"{', '.join((*MODEM_DEVICES, 'esp32', 'gps'))}")
+        # The ptys exist from now on (before simulated t = 0), so drivers can open them early.
+        for e in self.entries:
+            ep = e.endpoint()
+            if isinstance(ep, PtyEndpoint):
+                ep.open()
+            self.endpoints.append(ep)
+
+    async def start(self) -> None:
+        """Start every endpoint and build its device (from the event loop)."""
+        for e, ep in zip(self.entries, self.endpoints, strict=True):
+            await ep.start()
+            dev: Any
+            if e.kind in MODEM_DEVICES:
+                dev = MODEM_DEVICES[e.kind](self.hub, e.node, self.addresses, ep)
+            elif e.kind == "esp32":
+                dev = Esp32Device(self.world, e.node, self.clock, ep)
+            else:
+                dev = GpsDevice(self.world, self.clock, ep, self.datum, rate_hz=self.gps_rate_hz)
+            self.devices[(e.node, e.kind)] = dev
+            log.info("device %s of %s on %s", e.kind, e.node, ep.url)
+
+    def _publish_truth(self, t: float) -> None:
+        for n in self.world.nodes:
+            x, y, psi, u, v = self.world.truth(n)
+            self.bus.put(self.keys.sim_truth(n), m.Truth(t=t, x=x, y=y, psi=psi, u=u, v=v).encode())
+
+    async def _truth(self) -> None:
+        k = math.ceil(max(0.0, self.clock.now()) / self.truth_dt_s - 1e-9)
+        while not self._stopped.is_set():
+            t = k * self.truth_dt_s
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(self._stopped.wait(),
+                                       self.clock.loop_seconds(t - self.clock.now()))
+            if self._stopped.is_set():
+                return
+            self.world.advance_to(max(t, self.world.t))
+            self._publish_truth(t)
+            k += 1
+
+    async def run(self) -> None:
+        if not self.devices:
+            await self.start()
+        tasks = [asyncio.create_task(self.hub.run(), name="device-hub"),
+                 asyncio.create_task(self._truth(), name="truth")]
+        for (node, kind), dev in self.devices.items():
+            if hasattr(dev, "run"):
+                tasks.append(asyncio.create_task(dev.run(), name=f"{kind}-{node}"))
+        try:
+            await self._stopped.wait()
+        finally:
+            self.hub.stop()
+            for dev in self.devices.values():
+                if hasattr(dev, "stop"):
+                    dev.stop()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            for ep in self.endpoints:
+                ep.close()
+
+    def stop(self) -> None:
+        self._stopped.set()
+
+
+__all__ = [
+    "FLOATER",
+    "DeviceEntry",
+    "DeviceHub",
+    "DeviceServer",
+    "Esp32Device",
+    "GpsDevice",
+    "MicroModemModemDevice",
+    "PtyEndpoint",
+    "S2CModemDevice",
+    "TcpEndpoint",
+    "device_spec",
+    "gps_sentences",
+]

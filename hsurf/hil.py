@@ -1,0 +1,82 @@
+"""``hsurf sim --hil``: the whole swarm with the real serial drivers against emulated devices.
+
+The processes are those of ``hsurf sim`` with two changes:
+
+* the emulator runs ``--devices SPEC.json``: instead of serving the modem and vehicle keys it
+  serves every node's modem as an emulated S2C or Micro-Modem device, every agent's ESP32 and the
+  Floater's GPS, each on a pty (``OUT/dev/<node>-modem``, ``<node>-esp32``, ``floater-gps``),
+  backed by the same channel model and World
+  (:class:`acoustic_channel_emulator.devices.DeviceServer`);
+* the Floater and every agent run ``--config OUT/hil/<node>.toml``, the deployment configuration
+  of a real node (``docs/deploy.md``) whose ports are those ptys: their modem, vehicle-link and
+  GPS drivers are the real serial drivers, exactly as on hardware.
+
+Everything else (the clock, the router, the credentials, the recorded truth and the metrics) is
+``hsurf sim``'s, so the two runs of one scenario can be compared (``docs/benchmarks.md``).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from acoustic_channel_emulator.channel import get_profile
+from common.config import ScenarioConfig
+from common.keys import FLOATER, agent_node
+from hsurf.deploy import MODEM_BROADCAST, to_toml
+
+HIL_MODEMS = tuple(MODEM_BROADCAST)
+GPS_DATUM = (43.7, 10.4)
+
+
+def addresses(cfg: ScenarioConfig) -> dict[str, int]:
+    """Modem addresses of the simulated swarm: the Floater 1, agent N N + 1."""
+    return {FLOATER: 1, **{agent_node(i): i + 1 for i in range(1, cfg.agents + 1)}}
+
+
+def prepare(cfg: ScenarioConfig, out: Path, listen: str, modem: str) -> dict[str, list[str]]:
+    """Write the device spec and every node's config; return the extra arguments per process."""
+    if modem not in HIL_MODEMS:
+        raise ValueError(f"--hil-modem {modem!r}: allowed {', '.join(HIL_MODEMS)}")
+    from hsurf.launcher import connect_endpoint
+
+    profile = get_profile(cfg.profile, **cfg.channel)
+    dev, conf = out / "dev", out / "hil"
+    dev.mkdir(parents=True, exist_ok=True)
+    conf.mkdir(parents=True, exist_ok=True)
+    book = addresses(cfg)
+    nodes = list(book)
+    devices: list[dict[str, Any]] = []
+    for n in nodes:
+        devices.append({"node": n, "kind": modem, "path": str(dev / f"{n}-modem")})
+        devices.append({"node": n, "kind": "gps" if n == FLOATER else "esp32",
+                        "path": str(dev / (f"{n}-gps" if n == FLOATER else f"{n}-esp32"))})
+    spec = {"addresses": book, "devices": devices, "gps_datum": list(GPS_DATUM),
+            "gps_rate_hz": 1.0}
+    (conf / "devices.json").write_text(json.dumps(spec, indent=1) + "\n")
+    args: dict[str, list[str]] = {"emulator": ["--devices", str(conf / "devices.json")]}
+    for n in nodes:
+        agent = n != FLOATER
+        d: dict[str, Any] = {
+            "node": {"kind": "agent" if agent else "floater", "fleet": cfg.fleet,
+                     "agents": cfg.agents, **({"id": int(n[5:])} if agent else {})},
+            "router": {"connect": [connect_endpoint(listen)]},
+            "modem": {"driver": modem, "port": str(dev / f"{n}-modem"),
+                      "baudrate": 19200, "sound_speed_mps": profile.sound_speed_mps,
+                      "ping_timeout_s": profile.ping_timeout_s,
+                      "airtime_s": profile.data_airtime_s,
+                      "airtime_per_byte_s": profile.data_airtime_per_byte_s,
+                      "doppler": profile.doppler, "addresses": book},
+            "reconnect": {"initial_s": 0.05, "max_s": 1.0},
+        }
+        if agent:
+            d["vehicle"] = {"driver": "serial", "port": str(dev / f"{n}-esp32"),
+                            "baudrate": 115200, "state_rate_hz": cfg.vehicle.state_rate_hz}
+        else:
+            d["gps"] = {"driver": "serial", "port": str(dev / f"{n}-gps"), "baudrate": 9600,
+                        "datum": list(GPS_DATUM)}
+        path = conf / f"{n}.toml"
+        path.write_text(f"# hsurf sim --hil: {n} on emulated devices\n" + to_toml(d))
+        args[n] = ["--config", str(path)]
+    return args

@@ -1,0 +1,1 @@
+"""The operators' web dashboard: the view model (``view``) and its aiohttp server (``server``)."""
