@@ -18,11 +18,11 @@ seconds from the start, reached in order along straight legs at constant speed (
 
 from __future__ import annotations
 
+import itertools
 import math
+from collections.abc import Sequence
 
 import numpy as np
-
-from collections.abc import Sequence
 
 from agent.plant import Plant, PlantParams
 from common.keys import FLOATER
@@ -70,7 +70,7 @@ class World:
     def _leg(self, dt: float) -> tuple[tuple[float, float], tuple[float, float]]:
         """Position and velocity along the waypoints ``dt`` seconds after the start."""
         assert self._waypoints is not None
-        for (ta, xa, ya), (tb, xb, yb) in zip(self._waypoints, self._waypoints[1:], strict=False):
+        for (ta, xa, ya), (tb, xb, yb) in itertools.pairwise(self._waypoints):
             if dt < tb:
                 vx, vy = (xb - xa) / (tb - ta), (yb - ya) / (tb - ta)
                 h = max(0.0, dt - ta)

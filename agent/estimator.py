@@ -41,6 +41,15 @@ minimum-variance linear unbiased estimate of ``K`` (Gauss-Markov) when the ``w_i
 inverse variances. The conditioning test stays on the unweighted headings (it is a question of
 geometry). With every weight equal (the default 1) the computation is exactly the paper's.
 
+Noise-aware conditioning (``max_theta_std_deg``, used with the Doppler and fused range rates):
+when the weights are true inverse variances the fit's covariance is ``(A^T W A)^-1`` and the
+standard error of ``theta`` is that of ``K`` across its own direction divided by ``|K|``; the fit
+counts as well conditioned when that is at most ``max_theta_std_deg`` (instead of the geometric
+10 deg spread test). This accepts a narrow window when the agent moves across the bearing
+(where ``u_r`` is most sensitive to ``theta``) and refuses a wider one when it moves nearly
+radially with noisy rates, where the geometric test lets a fit through whose bearing noise
+alone moves by tens of degrees.
+
 "Nearly the same": singular values of the design matrix below ``rcond`` times the largest are
 treated as zero. For two headings ``delta`` apart the ratio is ``tan(delta / 2)``, so the default
 ``rcond = 1e-3`` treats headings within about 0.1 deg of each other as one direction; the slow

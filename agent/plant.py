@@ -25,7 +25,9 @@ wave_velocity_mps`` is the amplitude at depth (``a omega exp(-k z)`` for a wave 
 ``a``: 0.1 m at 3 s and 1 m depth gives about 0.13 m/s). Like the current it is a ground-frame
 drift: it moves the vehicle back and forth by ``U_w / omega`` and makes the instantaneous radial
 speed (and every Doppler sample) oscillate, which is what breaks Eq. 5's constant-speed
-assumption. Off by default (``U_w = 0``).
+assumption; because the phase follows the vehicle, a passive vehicle also creeps along with the
+waves (below the Stokes drift ``U_w^2 k / omega``, 4 mm/s in the example). Off by default (``U_w =
+0``).
 
 This is simulation ground truth: it goes to the acoustic channel emulator only, never to an
 agent's controller.

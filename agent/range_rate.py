@@ -62,6 +62,7 @@ integral from the previous anchor to ``t_m`` has variance ``P = P_a + var_D * h 
 from __future__ import annotations
 
 import bisect
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -174,7 +175,7 @@ class RangeTrack:
         hi = bisect.bisect_left(ts, t1)
         knots = [t0, *ts[lo:hi], t1]
         total = 0.0
-        for a, b in zip(knots, knots[1:], strict=False):
+        for a, b in itertools.pairwise(knots):
             if b > a:
                 total += 0.5 * (self._u_at(a) + self._u_at(b)) * (b - a)  # exact: linear pieces
         return total

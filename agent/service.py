@@ -14,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -60,7 +60,7 @@ class BehaviourParams:
     predict: bool = False
     range_rate: str = "differenced"  # differenced | doppler | fused (agent/range_rate.py)
     carry_range: bool = True  # doppler/fused: carry the own range forward by the Doppler
-    rate_noise: RateNoise = RateNoise()  # the modem's noise figures, for the fused weights
+    rate_noise: RateNoise = field(default_factory=RateNoise)  # modem noise, for fused weights
     max_theta_std_deg: float | None = None  # HEB: noise-aware conditioning test (estimator)
 
 
@@ -137,6 +137,7 @@ class AgentService:
         self.stopper = Stopper()
         self.updates = 0
         self.doppler_updates = 0
+        self.undated = 0
         self.track = RangeTrack(params.rate_noise, kalman=params.range_rate == "fused",
                                 carry=params.carry_range)
         self._last_seq: int | None = None
@@ -251,7 +252,16 @@ class AgentService:
     def _new_own(self, ev: m.BroadcastEvent,
                  mine: acoustic.BroadcastEntry) -> tuple[float, float | None] | None:
         """Date the own entry; None if it is not a new measurement. Returns ``(t_measured,
-        t_previous)``, ``t_previous`` only when the entry's rate spans two consecutive ones."""
+        t_previous)``, ``t_previous`` only when the entry's rate spans two consecutive ones.
+
+        An entry whose age saturated (12.7 s or more, a swarm whose cycle is longer than that)
+        cannot be dated: it is a repeat of a measurement this agent already had from the fresh
+        broadcast after its ping, or, if that one was lost, unusable (counted in ``undated``).
+        """
+        if mine.age_s >= acoustic.AGE_SATURATED_S - 1e-9:
+            if mine.seq != self._last_seq:
+                self.undated += 1
+            return None
         tm = (ev.t - self.timing.airtime(len(ev.payload))
               - mine.range_m / self.timing.sound_speed_mps - mine.age_s)
         if self._last_tm is not None:

@@ -64,7 +64,7 @@ def _plan(cls: type) -> list[tuple[str, Any, bool]]:
 _SCALARS = {float: (int, float), int: (int,), bool: (bool,), str: (str,), bytes: (bytes,)}
 
 
-def _check(cls: type, name: str, hint: Any, v: Any, where: str) -> Any:
+def _check(cls: type[Message], name: str, hint: Any, v: Any, where: str) -> Any:
     # Fast path: the value already has the declared scalar type.
     ok = _SCALARS.get(hint)
     if ok is not None and type(v) in ok and (hint is bool or type(v) is not bool):

@@ -1,4 +1,4 @@
-"""Who may connect to the Floater's router and what each may do: users, roles, TLS (``hsurf access``).
+"""Who may connect to the Floater's router and what each may do (``hsurf access``).
 
 On the real Floater the Zenoh router listens on the WiFi interface with TLS, every client
 authenticates with a user name and password (``transport/auth/usrpwd``), and the router's access

@@ -25,6 +25,8 @@ from typing import Any
 
 from common.config import BEHAVIOURS, RANGE_RATE_SOURCES, ConfigError, load
 
+HIL_TIME_SCALE = 5.0  # hsurf sim --hil: the pty round trips stay small in simulated time
+
 
 def _value(text: str) -> Any:
     """``--set`` values: numbers, booleans, lists as Python/TOML literals, else the string."""
@@ -182,6 +184,8 @@ def cmd_sim(a: argparse.Namespace) -> int:
     from hsurf.launcher import LaunchError, run_distributed
 
     cfg = load(a.scenario, _overrides(a))
+    if a.time_scale is None:  # serial latency counts in simulated time: HIL runs slower
+        a.time_scale = HIL_TIME_SCALE if a.hil else 10.0
     if not a.time_scale > 0:
         raise ConfigError("--time-scale", a.time_scale, "must be > 0")
     from tqdm import tqdm
@@ -225,7 +229,8 @@ def _datum(text: str | None) -> tuple[float, float] | None:
     try:
         lat, lon = (float(v) for v in text.split(","))
     except ValueError:
-        raise ConfigError("--datum", text, "expected LAT,LON in degrees, e.g. 43.70,10.30") from None
+        raise ConfigError("--datum", text,
+                          "expected LAT,LON in degrees, e.g. 43.70,10.30") from None
     if not (-89 <= lat <= 89 and -180 <= lon <= 180):
         raise ConfigError("--datum", text, "latitude within +-89, longitude within +-180")
     return lat, lon
@@ -475,8 +480,9 @@ def parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_run)
     sm = sub.add_parser("sim", help="the scenario as separate processes over Zenoh")
     _scenario_args(sm)
-    sm.add_argument("--time-scale", type=float, default=10.0, metavar="X",
-                    help="simulated seconds per wall second (default 10)")
+    sm.add_argument("--time-scale", type=float, default=None, metavar="X",
+                    help=f"simulated seconds per wall second (default 10, with --hil "
+                         f"{HIL_TIME_SCALE:g})")
     sm.add_argument("--listen", metavar="ENDPOINT",
                     help="where the router listens (default tcp/127.0.0.1:<free port>)")
     sm.add_argument("--out", default="out/sim", metavar="DIR")

@@ -30,6 +30,10 @@ def run_figure(cfg: Any, rec: Any, metrics: dict[str, Any], path: Path) -> None:
     # North up: east (y) on the horizontal axis, north (x) on the vertical one.
     ax_map.plot(oy + fy0, ox + fx0, color="purple", lw=1.5, label=f"boundary {cfg.shape}")
     if len(fl["x"]):
+        fx1, fy1 = float(fl["x"][-1]), float(fl["y"][-1])
+        if math.hypot(fx1 - fx0, fy1 - fy0) > 1.0:  # a moving Floater: the boundary moved too
+            ax_map.plot(oy + fy1, ox + fx1, color="purple", lw=1.0, ls="--",
+                        label="boundary at the end")
         ax_map.plot(fl["y"], fl["x"], color="k", lw=1)
         ax_map.plot([fl["y"][-1]], [fl["x"][-1]], "k^", ms=8, label="Floater")
     names = sorted((n for n in rec.rows if n != FLOATER), key=lambda n: (len(n), n))

@@ -304,14 +304,14 @@ async def _record(launcher: Launcher, epoch: float, progress: Any,
                 "schedule": schedule}
         return rec, info
     finally:
-        if mcap is not None:
+        if mcap is not None and mcap_task is not None:
             mcap.close()
             await asyncio.gather(mcap_task, return_exceptions=True)
         await bus.close()
 
 
 def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None,
-                    time_scale: float = 10.0, start_delay_s: float = 8.0,
+                    time_scale: float = 10.0, start_delay_s: float | None = None,
                     progress: Any = None, figure: bool | None = None,
                     extra_args: list[str] | None = None, secure: bool = True,
                     ready: Any = None, record: str | Path | None = None,
@@ -329,6 +329,10 @@ def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None
 
     out.mkdir(parents=True, exist_ok=True)
     listen = listen or f"tcp/127.0.0.1:{free_tcp_port()}"
+    if start_delay_s is None:
+        # Every process imports numpy and opens a Zenoh session: on two cores that is about half
+        # a second each, so the allowance grows with the swarm.
+        start_delay_s = 6.0 + 0.6 * (cfg.agents + 2)
     launcher = Launcher(cfg, out, listen, time_scale, start_delay_s,
                         extra_args=list(extra_args or []))
     if secure:

@@ -118,6 +118,14 @@ def _services(opts: NodeOptions, cfg: ScenarioConfig, bus: Any, clock: ScaledClo
 
     keys = Keys(opts.fleet or cfg.fleet)
     profile = get_profile(cfg.profile, **cfg.channel)
+    hw = getattr(opts.hardware, "modem", None)
+    if hw is not None and hw.driver != "sim":
+        # A real modem: its airtime and sound speed (the node's config), not the profile's.
+        import dataclasses
+
+        profile = dataclasses.replace(profile, data_airtime_s=hw.airtime_s,
+                                      data_airtime_per_byte_s=hw.airtime_per_byte_s,
+                                      sound_speed_mps=hw.sound_speed_mps)
     if opts.kind == "emulator":
         x, y, psi = initial_states(cfg)
         names = [agent_node(i) for i in range(1, cfg.agents + 1)]
@@ -175,9 +183,8 @@ async def serve(opts: NodeOptions, cfg: ScenarioConfig, *, ready: Callable[[], N
             return 0
         finally:
             await bus.close()
-    simulated = opts.epoch is not None
-    clock = ScaledClock(epoch=opts.epoch if simulated else 0.0,
-                        scale=opts.time_scale if simulated else 1.0)
+    clock = (ScaledClock(epoch=opts.epoch, scale=opts.time_scale) if opts.epoch is not None
+             else ScaledClock(epoch=0.0, scale=1.0))
     bus = await ZenohBus.open(mode="client", connect=list(opts.connect), user=opts.user,
                               password=opts.password, config_json=opts.zenoh_config)
     services: list[Any] = []

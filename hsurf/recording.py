@@ -37,6 +37,7 @@ import dataclasses
 import json
 import logging
 import math
+import struct
 import time
 import typing
 from collections.abc import Callable, Iterator
@@ -158,7 +159,7 @@ def to_json(key: str, payload: bytes) -> tuple[str, dict[str, Any]]:
 
 def from_json(key: str, schema: str, d: dict[str, Any]) -> bytes:
     """The MessagePack payload a recorded sample had."""
-    if schema == "hsurf.Raw" or "msgpack" in d and len(d) == 1:
+    if schema == "hsurf.Raw" or ("msgpack" in d and len(d) == 1):
         return base64.b64decode(d["msgpack"])
     cls = message_class(key)
     out = dict(d)
@@ -178,7 +179,7 @@ class McapRecorder:
 
     def __init__(self, bus: Any, keys: Keys, path: str | Path | None, *,
                  foxglove: str | None = None, datum: tuple[float, float] | None = None,
-                 scene_hz: float = 2.0) -> None:
+                 scene_hz: float = 2.0, chunk_bytes: int = 256 * 1024) -> None:
         import foxglove as fg
 
         from common.protocols.nmea_gps import LocalTangentPlane
@@ -190,7 +191,10 @@ class McapRecorder:
         self.writer = None
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self.writer = fg.open_mcap(str(self.path), allow_overwrite=True, context=self.ctx)
+            # Small chunks: a recorder that loses power keeps all but its last chunk.
+            opts = fg.mcap.MCAPWriteOptions(chunk_size=chunk_bytes, compression_threads=0)
+            self.writer = fg.open_mcap(str(self.path), allow_overwrite=True, context=self.ctx,
+                                       writer_options=opts)
         self.server = None
         self.foxglove_url = ""
         if foxglove:
@@ -394,18 +398,40 @@ class Recorded:
 
 
 def read_mcap(path: str | Path, topics: Callable[[str], bool] | None = None) -> Iterator[Recorded]:
-    """Every JSON message of a recording in log-time order (``mcap`` package)."""
-    from mcap.reader import make_reader
+    """Every JSON message of a recording in log-time order (``mcap`` package).
+
+    A file whose recorder died before finishing it (no summary) is read front to back, in file
+    order, up to its last complete chunk."""
+    from mcap.exceptions import McapError
+    from mcap.reader import NonSeekingReader, make_reader
+
+    def keep(schema: Any, channel: Any, msg: Any) -> Recorded | None:
+        if channel.message_encoding != "json":
+            return None
+        if topics is not None and not topics(channel.topic):
+            return None
+        return Recorded(channel.topic, schema.name if schema else "", msg.log_time,
+                        json.loads(msg.data))
 
     with open(path, "rb") as f:
-        reader = make_reader(f)
-        for schema, channel, msg in reader.iter_messages(log_time_order=True):
-            if channel.message_encoding != "json":
-                continue
-            if topics is not None and not topics(channel.topic):
-                continue
-            yield Recorded(channel.topic, schema.name if schema else "", msg.log_time,
-                           json.loads(msg.data))
+        try:
+            reader = make_reader(f)
+            finished = reader.get_summary() is not None
+        except (McapError, EOFError, struct.error, ValueError):
+            finished = False
+        if finished:
+            for schema, channel, msg in reader.iter_messages(log_time_order=True):
+                if (r := keep(schema, channel, msg)) is not None:
+                    yield r
+            return
+        f.seek(0)
+        try:
+            for schema, channel, msg in NonSeekingReader(f).iter_messages(log_time_order=False):
+                if (r := keep(schema, channel, msg)) is not None:
+                    yield r
+        except (McapError, EOFError, struct.error, ValueError) as e:
+            log.warning("%s: unfinished recording, read up to its last complete record (%s)",
+                        path, e)
 
 
 def mcap_topics(path: str | Path) -> dict[str, tuple[str, str, int]]:
@@ -530,7 +556,7 @@ def range_error_figure(path: str | Path, out: str | Path) -> Path:
                 ax_e.axhline(0.0, color="k", lw=0.5)
         ax_r.set_ylabel(f"{node}\nrange (m)")
         ax_e.set_ylabel("r - R_d(theta) (m)")
-        ax_r.legend(loc="upper right", fontsize=7)
+        ax_r.legend(loc="lower right", fontsize=7)
         ax_r.grid(alpha=0.3)
         ax_e.grid(alpha=0.3)
     axes[-1][0].set_xlabel("t (s)")
@@ -545,5 +571,5 @@ def range_error_figure(path: str | Path, out: str | Path) -> Path:
     return outp
 
 
-__all__ = ["ACTING_KEYS", "KEY_MESSAGES", "McapRecorder", "Recorded", "from_json", "json_schema", "mcap_topics", "message_class", "range_error_figure",
-           "read_mcap", "replay", "to_json"]
+__all__ = ["ACTING_KEYS", "KEY_MESSAGES", "McapRecorder", "Recorded", "from_json", "json_schema",
+           "mcap_topics", "message_class", "range_error_figure", "read_mcap", "replay", "to_json"]

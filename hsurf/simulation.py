@@ -31,8 +31,8 @@ from common.config import ScenarioConfig
 from common.keys import FLOATER, Keys, agent_node
 from common.metrics import fencing_metrics, milling_metrics
 from common.shapes import parse_shape
-from floater.scheduler import SchedulerConfig, TdmaScheduler
 from floater.commands import mission_of
+from floater.scheduler import SchedulerConfig, TdmaScheduler
 from floater.service import FloaterService
 
 
@@ -268,7 +268,7 @@ def trajectory_csv(rec: TruthRecorder) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["t", "node", "x", "y", "psi", "u", "v"])
-    merged: list[tuple[float, int, str, tuple[float, ...]]] = []
+    merged: list[tuple[float, int, str, tuple[float, float, float, float, float, float]]] = []
     order = sorted(rec.rows, key=lambda n: (n != FLOATER, len(n), n))
     for rank, node in enumerate(order):
         for row in rec.rows[node]:
@@ -308,6 +308,7 @@ def run_scenario(cfg: ScenarioConfig, out_dir: str | Path | None = None,
         "channel": dict(sorted(swarm.emulator.medium.counters.items())),
         "range_updates_per_agent": {a.node: a.updates for a in swarm.agents},
         "doppler_updates_per_agent": {a.node: a.doppler_updates for a in swarm.agents},
+        "undated_entries_per_agent": {a.node: a.undated for a in swarm.agents},
         "bus_messages": getattr(swarm.bus, "published", None),
         "schedule": swarm.floater.scheduler.snapshot(cfg.duration_s),
         "errors": swarm.error_counts(),

@@ -53,6 +53,10 @@ class MicroModemDriver(SerialModemDriver):
                 c.timer.cancel()
         self._cycles: deque[_Cycle] = deque()
         self._ping_busy = False
+        # CATXFs still due for cycles the airtime timer already ended (once the modem has
+        # shown it sends them), so that a late CATXF never ends a later cycle.
+        self._txf_seen = getattr(self, "_txf_seen", False)
+        self._stale_txf = 0
 
     def _on_connect(self) -> None:
         self._reset()
@@ -103,8 +107,10 @@ class MicroModemDriver(SerialModemDriver):
             self._ping_busy = False
             self.status("idle", "tx ping done")
 
-    def _finish(self, c: _Cycle) -> None:
+    def _finish(self, c: _Cycle, *, by_timer: bool = False) -> None:
         if c in self._cycles:
+            if by_timer and self._txf_seen:
+                self._stale_txf += 1
             self._cycles.remove(c)
             if c.timer is not None:
                 c.timer.cancel()
@@ -142,7 +148,7 @@ class MicroModemDriver(SerialModemDriver):
                     if c.timer is not None:
                         c.timer.cancel()
                     c.timer = self.later(self.settings.airtime(len(c.payload)),
-                                         lambda: self._finish(c))
+                                         lambda: self._finish(c, by_timer=True))
                     self.status("busy", f"tx {c.kind}")
             elif ev.address == "CAMPC" and self._ping is not None:
                 self._ping_busy = True
@@ -158,6 +164,10 @@ class MicroModemDriver(SerialModemDriver):
             self._modem_error(ev)
         elif isinstance(ev, mm.UnknownSentence):
             if ev.address == "CATXF":
+                self._txf_seen = True
+                if self._stale_txf:
+                    self._stale_txf -= 1
+                    return
                 c = next((c for c in self._cycles if c.sent), None)
                 if c is not None:
                     self._finish(c)

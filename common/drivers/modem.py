@@ -24,7 +24,8 @@ Status reports (``ModemStatus``): ``busy`` while the modem transmits, ``idle`` a
 ``not connected``) or a modem failure; for the serial port itself ``error`` ``port lost: ...``,
 ``error`` ``reconnecting`` at each failed attempt to reopen it, then ``idle`` ``connected``.
 A refused or failed ping is also reported as ``rx/range {peer, timeout: true}``, so that the
-scheduler always learns its fate.
+scheduler always learns its fate; a new ping while one is pending supersedes it (the host has
+given up the old one: it gets its timeout, and the modem refuses the new one if still busy).
 """
 
 from __future__ import annotations
@@ -152,6 +153,7 @@ class SerialModemDriver:
         self._tx_keys = {keys.modem_tx(node, k): k for k in _REQUESTS}
         self.published: dict[str, int] = dict.fromkeys((*self._rx_keys, "status"), 0)
         self.last_status: m.ModemStatus | None = None
+        self._closed = False
         self._reset()
 
     # -- hooks for the codec side ------------------------------------------------------------
@@ -179,12 +181,16 @@ class SerialModemDriver:
         return asyncio.get_running_loop().call_later(self.clock.loop_seconds(dt_s), fn)
 
     def status(self, state: str, reason: str = "") -> None:
+        if self._closed:
+            return  # a late timer after stop: the bus may be gone
         st = m.ModemStatus(state=state, t=self.now(), reason=reason)
         self.last_status = st
         self.published["status"] += 1
         self.bus.put(self._status_key, st.encode())
 
     def publish(self, kind: str, msg: m.Message) -> None:
+        if self._closed:
+            return
         self.published[kind] += 1
         self.bus.put(self._rx_keys[kind], msg.encode())
 
@@ -201,9 +207,9 @@ class SerialModemDriver:
     def start_ping(self, dst: str, timeout_s: float | None) -> _Ping | None:
         """Register a ping to ``dst``; None (and a timeout published) if it cannot start."""
         if self._ping is not None:
-            self.status("error", "busy: ping pending")
-            self.publish("range", m.RangeEvent(peer=dst, t=self.now(), timeout=True))
-            return None
+            # The host has given up the previous ping (its own deadline passed first): so does
+            # the driver. If the modem is still busy with it, the modem refuses the new one.
+            self.end_ping(self._ping, None, why="superseded by a new ping")
         try:
             addr = self.book.address(dst)
         except AddressError as e:
@@ -212,15 +218,17 @@ class SerialModemDriver:
         wait = self.settings.ping_timeout_s if timeout_s is None else max(0.0, timeout_s)
         wait += self.settings.ping_margin_s
         p = _Ping(dst, addr)
-        p.timer = self.later(wait, lambda: self.end_ping(p, None))
+        p.timer = self.later(wait, lambda: self.end_ping(p, None, why="no answer in its window"))
         self._ping = p
         return p
 
     def end_ping(self, p: _Ping, range_m: float | None, *, t: float | None = None,
-                 travel_time_s: float | None = None) -> None:
-        """Resolve ping ``p``: a range, or a timeout (``range_m`` None)."""
+                 travel_time_s: float | None = None, why: str = "failed") -> None:
+        """Resolve ping ``p``: a range, or a timeout (``range_m`` None, counted by ``why``)."""
         if self._ping is not p:
             return
+        if range_m is None and not self._closed:
+            self.errors.record("ping_timeout", p.dst, why)
         self._ping = None
         if p.timer is not None:
             p.timer.cancel()
@@ -300,8 +308,8 @@ class SerialModemDriver:
                 await asyncio.wait_for(link, 5.0)
             except (TimeoutError, asyncio.CancelledError):
                 link.cancel()
-            if self._ping is not None and self._ping.timer is not None:
-                self._ping.timer.cancel()
+            self._closed = True
+            self._lost()  # cancels what is in flight
 
     def stop(self) -> None:
         self.link.stop()

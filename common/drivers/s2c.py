@@ -52,6 +52,8 @@ class _Pending:
     what: str  # "tx" | "?T" | "!AL" | "@ZX"
     tx: _Tx | None = None
     timer: asyncio.TimerHandle | None = None
+    expired: bool = False  # its request already failed (no answer in time)
+    ping: _Ping | None = None  # the ping this command serves (its SENDIM, its AT?T)
 
 
 class S2CDriver(SerialModemDriver):
@@ -66,12 +68,17 @@ class S2CDriver(SerialModemDriver):
             if tx.timer is not None:
                 tx.timer.cancel()
         self._pending: deque[_Pending] = deque()
+        # Transmissions the modem accepted, oldest first. With extended notifications each
+        # stays here until its own SENDEND (even if already reported idle by its ping's end or
+        # the airtime timer), so that a SENDEND is never taken for a later transmission's.
         self._inflight: deque[_Tx] = deque()
+        self._sendend = False
         self._ping_tx: _Tx | None = None
 
-    def _send(self, cmd: Any, what: str, tx: _Tx | None = None) -> None:
+    def _send(self, cmd: Any, what: str, tx: _Tx | None = None,
+              ping: _Ping | None = None) -> None:
         data = self.codec.send(cmd)
-        p = _Pending(what, tx)
+        p = _Pending(what, tx, ping=ping)
         p.timer = self.later(self.settings.command_timeout_s, lambda: self._no_answer(p))
         self._pending.append(p)
         self.write(data)
@@ -98,7 +105,7 @@ class S2CDriver(SerialModemDriver):
                 return
             tx = _Tx("ping", msg.dst, len(PROBE))
             self._ping_tx = tx
-            self._send(s2c.SendIm(p.address, PROBE, ack=True), "tx", tx)
+            self._send(s2c.SendIm(p.address, PROBE, ack=True), "tx", tx, ping=p)
             return
         dst = msg.dst if kind == "unicast" else None
         if not self.check_payload(kind, msg.payload, dst):
@@ -121,20 +128,31 @@ class S2CDriver(SerialModemDriver):
         return p
 
     def _no_answer(self, p: _Pending) -> None:
+        """A command unanswered for ``command_timeout_s``: its request fails now.
+
+        The entry stays queued, expired, so that a late answer still pops it and the answers
+        that follow stay matched to their commands (the S2C answers every command, in order);
+        only if no answer comes for three times as long is it taken as lost and dropped.
+        """
         if p not in self._pending:
             return
-        self.errors.record("no_answer", self.settings.url, p.what)
-        pend = list(self._pending)
-        self._pending.clear()
-        self.codec.clear_pending()
-        for q in pend:
+        if not p.expired:
+            p.expired = True
+            self.errors.record("no_answer", self.settings.url, p.what)
+            self.status("error", "no answer from modem")
+            if p.ping is not None:
+                self.end_ping(p.ping, None, why="no answer from modem")
+            p.timer = self.later(2 * self.settings.command_timeout_s, lambda: self._no_answer(p))
+            return
+        # Lost: drop it and everything queued before it, in both FIFOs.
+        while self._pending:
+            q = self._pending.popleft()
+            if self.codec._pending:
+                self.codec._pending.popleft()
             if q.timer is not None:
                 q.timer.cancel()
-        self.status("error", "no answer from modem")
-        if self._ping is not None and any(q.what in ("tx", "?T") and (q.tx is None or
-                                                                         q.tx.kind == "ping")
-                                          for q in pend):
-            self.end_ping(self._ping, None)
+            if q is p:
+                break
 
     def _finish(self, tx: _Tx) -> None:
         if tx.done:
@@ -142,7 +160,7 @@ class S2CDriver(SerialModemDriver):
         tx.done = True
         if tx.timer is not None:
             tx.timer.cancel()
-        if tx in self._inflight:
+        if not self._sendend and tx in self._inflight:
             self._inflight.remove(tx)
         self.status("idle", f"tx {tx.kind} done")
 
@@ -156,10 +174,20 @@ class S2CDriver(SerialModemDriver):
         if p is None:
             self.device_error("unexpected_answer", ev)
             return
+        if p.expired:
+            self.errors.counts["late_answer"] += 1
+            if not (isinstance(ev, s2c.Ok) and p.what == "tx" and p.tx is not None
+                    and p.tx.kind != "ping"):
+                return
+            # A late OK: the modem does send the packet; report it busy, then idle.
         if isinstance(ev, s2c.Ok):
+            if p.what == "@ZX":
+                self._sendend = True
             if p.what == "tx" and p.tx is not None:
                 tx = p.tx
                 self._inflight.append(tx)
+                while len(self._inflight) > 16:  # SENDENDs lost on the line: do not grow
+                    self._inflight.popleft()
                 self.status("busy", f"tx {tx.kind}")
                 if tx.kind != "ping":
                     tx.timer = self.later(self.settings.airtime(tx.nbytes),
@@ -170,14 +198,11 @@ class S2CDriver(SerialModemDriver):
             return  # a modem without extended notifications: idle after the airtime instead
         if p.what == "tx" and p.tx is not None:
             p.tx.done = True
-            if p.tx.kind == "ping" and self._ping is not None:
+            if p.tx is self._ping_tx:
                 self._ping_tx = None
-                self.status("error", reason)
-                self.end_ping(self._ping, None)
-                return
-        elif p.what == "?T" and self._ping is not None:
-            self.end_ping(self._ping, None)
         self.status("error", reason)
+        if p.ping is not None:
+            self.end_ping(p.ping, None, why=reason)
 
     def _on_bytes(self, data: bytes) -> None:
         self.codec.receive_data(data)
@@ -194,15 +219,18 @@ class S2CDriver(SerialModemDriver):
                 # Delivered: the range is coming; only the answer to AT?T can time out now.
                 if p.timer is not None:
                     p.timer.cancel()
-                self._send(s2c.QueryPropagationTime(), "?T")
+                self._send(s2c.QueryPropagationTime(), "?T", ping=p)
         elif isinstance(ev, s2c.FailedIm):
             p = self._ping
             if p is not None and ev.dest == p.address:
-                self.end_ping(p, None)
+                self.end_ping(p, None, why="FAILEDIM")
         elif isinstance(ev, s2c.PropagationTime):
-            self._pop()
-            p = self._ping
-            if p is None or p.t_delivered is None:
+            q = self._pop()
+            if q is not None and q.expired:
+                self.errors.counts["late_answer"] += 1
+                return
+            p = None if q is None else q.ping
+            if p is None or p is not self._ping or p.t_delivered is None:
                 self.device_error("unexpected_answer", ev)
                 return
             one_way = ev.us * 1e-6
@@ -215,7 +243,7 @@ class S2CDriver(SerialModemDriver):
         elif isinstance(ev, s2c.UnknownLine):
             if ev.line.startswith(b"SENDEND"):
                 if self._inflight:
-                    self._finish(self._inflight[0])
+                    self._finish(self._inflight.popleft())
             else:
                 self.errors.counts["unknown_line"] += 1
         elif isinstance(ev, s2c.ErrorEvent):

@@ -168,10 +168,10 @@ class Monitor:
     async def _push(self) -> None:
         while True:
             await asyncio.sleep(1.0 / self.push_hz)  # the push rate, not a synchronisation
-            if not self.clients:
-                self.view.expire(time.monotonic())
-                continue
+            # Every tick, watched or not: link marks and expired commands go to the event log.
             state = self.view.snapshot(time.monotonic())
+            if not self.clients:
+                continue
             for ws, seq in list(self.clients.items()):
                 series = self.view.series_since(seq)
                 self.clients[ws] = series["seq"]
@@ -179,7 +179,7 @@ class Monitor:
                     await asyncio.wait_for(
                         ws.send_str(_dumps({"type": "update", "state": state, "series": series})),
                         5.0)
-                except (ConnectionError, RuntimeError, asyncio.TimeoutError):
+                except (TimeoutError, ConnectionError, RuntimeError):
                     self.clients.pop(ws, None)
 
     def command(self, d: Any) -> dict[str, Any]:

@@ -131,6 +131,7 @@ class FleetView:
         self.now: float | None = None  # newest fleet time seen
         self.last_wall: float | None = None
         self.cycle_s: float | None = None
+        self._cycles: collections.deque[float] = collections.deque(maxlen=8)
         self.floater_alive: bool | None = None
         self.floater_xy: tuple[float, float] | None = None
         self.floater_src = ""
@@ -183,7 +184,8 @@ class FleetView:
         for a in self.agents.values():
             a.last_track_t = -math.inf
             a.rate_hist.clear()
-            a.sched, a.sched_t, a.tel, a.tel_t, a.status, a.status_t = {}, None, None, None, None, None
+            a.sched, a.sched_t, a.tel, a.tel_t = {}, None, None, None
+            a.status, a.status_t = None, None
         self.now = None
         self.event("the fleet's time went back: a new run or a replay started", "warn")
 
@@ -232,6 +234,7 @@ class FleetView:
         self._time(s.t, wall)
         if s.cycle_s > 0:
             self.cycle_s = s.cycle_s
+            self._cycles.append(s.cycle_s)
         if s.errors > self.floater_errors:
             self.event(f"Floater counted {s.errors - self.floater_errors} bad input(s)", "warn")
         self.floater_errors = s.errors
@@ -381,7 +384,8 @@ class FleetView:
 
     # -- output --------------------------------------------------------------------------------
     def _link(self, a: AgentView) -> tuple[str, str]:
-        cyc = self.cycle_s or 0.0
+        # A cycle is as long as its slowest recent one: a timeout or a far agent lengthens it.
+        cyc = max(self._cycles, default=0.0)
         now = self.now
         if a.sched.get("active") is False:
             return "lost", f"LINK LOST ({a.sched.get('misses')} missed pings)"
@@ -398,6 +402,8 @@ class FleetView:
                     return "stale", f"STALE ({what} {age / cyc:.1f} cycles old)"
         if a.sched_t is None and a.tel_t is None:
             return "unknown", "no data"
+        if a.sched_t is not None and a.sched.get("range_m") is None:
+            return "unknown", "no range yet"
         return "ok", "ok"
 
     def _rate_hz(self, a: AgentView) -> float | None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
-from conftest import ADDRESSES, Rig, status, until, wait_for
+from driver_rig import ADDRESSES, Rig, status, until, wait_for
 
 from common import messages as m
 from common.drivers.serial_link import Backoff
@@ -120,7 +120,8 @@ async def test_micromodem_reboot(rig_factory) -> None:
         "reconfigured"
     assert fl.errors.counts["modem_reboots"] == 1
     # The driver goes on: the next ping ranges (once the medium has given up the old one).
-    await until(lambda: rig.hub.medium.next_time() is None, timeout_s=5.0)
+    await until(lambda: rig.hub.requests == 1 and rig.hub.medium.next_time() is None,
+                timeout_s=5.0)
     _req(rig, "floater", "ping", m.PingRequest(dst="agent1", timeout_s=2.0))
     ev = m.decode(m.RangeEvent, (await wait_for(rng)).payload)
     assert ev.range_m == pytest.approx(50.0, abs=0.05)
@@ -212,3 +213,29 @@ def test_backoff_is_exponential_capped_and_jittered() -> None:
     b.reset()
     assert b.next() <= 0.125
     assert not math.isnan(delays[0]) and ADDRESSES["floater"] == 1
+
+
+async def test_s2c_late_answers_stay_matched_to_their_commands(rig_factory) -> None:
+    rig: Rig = await rig_factory()
+    dev, fl = await rig.modem("floater")
+    _, a1 = await rig.modem("agent1")
+    st = rig.bus.subscribe(rig.keys.modem_status("floater"))
+    rng = rig.bus.subscribe(rig.keys.modem_rx("floater", "range"))
+    await _connected(rig, fl, a1)
+    held: list[bytes] = []
+    dev.endpoint.set_receiver(held.append)  # the modem stalls: commands pile up unanswered
+    _req(rig, "floater", "broadcast", m.BroadcastRequest(payload=b"late"))
+    err = status(await wait_for(st, lambda s: status(s).state == "error"))
+    assert err.reason == "no answer from modem"  # after command_timeout_s (2 s)
+    _req(rig, "floater", "ping", m.PingRequest(dst="agent1", timeout_s=5.0))
+    await until(lambda: len(held) >= 2)
+    dev.endpoint.set_receiver(dev.receive)
+    for chunk in held:  # the modem wakes up: OK for the broadcast, BUSY for the ping
+        dev.receive(chunk)
+    assert m.decode(m.RangeEvent, (await wait_for(rng)).payload).timeout
+    await wait_for(st, lambda s: status(s).state == "idle" and "broadcast" in status(s).reason)
+    assert fl.errors.counts["late_answer"] == 1
+    _req(rig, "floater", "ping", m.PingRequest(dst="agent1", timeout_s=2.0))
+    ev = m.decode(m.RangeEvent, (await wait_for(rng)).payload)
+    assert ev.range_m == pytest.approx(50.0, abs=0.05)  # answers still matched
+    assert "device_unexpected_answer" not in fl.errors.counts

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
-from conftest import Rig, until, wait_for
+from driver_rig import Rig, until, wait_for
 
 from common import messages as m
 from common.protocols import esp32
@@ -126,9 +126,12 @@ async def test_garbled_frames_are_counted_and_survived(rig_factory) -> None:
 async def test_serial_gps_gives_local_xy_of_the_floater(rig_factory) -> None:
     rig: Rig = await rig_factory(floater_velocity=(0.3, -0.4))
     datum = (43.7, 10.4)
-    _, drv = await rig.gps(datum)
+    dev, drv = await rig.gps(datum)
     gps = rig.bus.subscribe(rig.keys.floater_gps())
+    await until(lambda: drv.link.connected)
+    dev.endpoint.write(b"$GPRMC,120000.00,A,4342.0000,N*00\r\n\xff\xfe junk\n$GPGSV,1,1,00*79\r\n")
     fixes = [m.decode(m.GpsFix, (await wait_for(gps)).payload) for _ in range(3)]
+    assert drv.errors.counts["device_bad_checksum"] == 1  # counted, and the fixes go on
     for f in fixes:
         t = f.t_fix - 1_704_067_200.0  # the emulated receiver's clock starts at t = 0
         assert f.x == pytest.approx(0.3 * t, abs=0.01)
@@ -137,4 +140,3 @@ async def test_serial_gps_gives_local_xy_of_the_floater(rig_factory) -> None:
         assert f.source == "serial"
     assert fixes[2].sats == 10 and fixes[2].hdop == pytest.approx(0.8)  # of the latest GGA
     assert fixes[1].t_fix - fixes[0].t_fix == pytest.approx(0.5, abs=0.02)  # one per epoch
-    assert drv.errors.total == 0

@@ -86,7 +86,7 @@ def test_a_wrong_field_is_named(tmp_path: Path, section: str, fields: dict, name
 def test_micromodem_addresses_stop_at_127(tmp_path: Path) -> None:
     d = _with("modem", driver="micromodem",
               addresses={"floater": 1, "agent1": 2, "agent2": 3, "agent3": 200})
-    with pytest.raises(ConfigError, match="1..127"):
+    with pytest.raises(ConfigError, match=r"1\.\.127"):
         load_node_config(_write(tmp_path, d), "agent")
 
 

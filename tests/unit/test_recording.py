@@ -39,7 +39,7 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, 
     bus = InProcessBus()
     swarm = Swarm.build(cfg, bus, clock)
     keys = Keys(cfg.fleet)
-    rec = McapRecorder(bus, keys, path)
+    rec = McapRecorder(bus, keys, path, chunk_bytes=16 * 1024)
     seen = bus.subscribe(keys.fleet_all())
     carried: dict[str, list[bytes]] = defaultdict(list)
 
@@ -146,3 +146,35 @@ def test_range_and_error_figure_from_a_recording(
     out = range_error_figure(recorded[0], tmp_path / "fig.png")
     assert out.stat().st_size > 10_000
     assert [r.topic for r in read_mcap(recorded[0], lambda t: t.endswith("/mission"))]
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["monitor", "--listen", "nowhere"], "--listen"),
+    (["monitor", "--datum", "95,10"], "--datum"),
+    (["monitor", "--fleet", "no/slash"], "--fleet"),
+    (["replay", "/nonexistent.mcap"], "no such recording"),
+    (["record", "--out", "x.mcap", "--duration", "-1"], "--duration"),
+])
+def test_operator_commands_refuse_bad_options_with_exit_code_2(
+        argv: list[str], message: str, capsys: pytest.CaptureFixture[str]) -> None:
+    from hsurf.cli import main
+
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_replay_refuses_a_bad_speed(recorded: tuple[Path, dict[str, list[bytes]]],
+                                    capsys: pytest.CaptureFixture[str]) -> None:
+    from hsurf.cli import main
+
+    assert main(["replay", str(recorded[0]), "--speed", "-2"]) == 2
+    assert "--speed" in capsys.readouterr().err
+
+
+def test_an_unfinished_recording_reads_up_to_its_last_complete_chunk(
+        recorded: tuple[Path, dict[str, list[bytes]]], tmp_path: Path) -> None:
+    data = recorded[0].read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])  # the recorder lost power half way
+    n = sum(1 for _ in read_mcap(cut))
+    assert 0 < n < sum(1 for _ in read_mcap(recorded[0]))

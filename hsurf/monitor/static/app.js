@@ -87,7 +87,7 @@ function render() {
   const f = s.floater;
   $("floater").textContent = (f.alive === false ? "GONE" : f.alive ? "up" : "?")
     + (f.x !== null ? ` (${fmt(f.x, 1)} N, ${fmt(f.y, 1)} E${f.source ? ", " + f.source : ""})` : "")
-    + (f.lat !== null && f.lat !== undefined ? ` ${fmt(f.lat, 5)}°, ${fmt(f.lon, 5)}°` : "")
+    + (f.lat !== null && f.lat !== undefined ? ` ${fmt(f.lat, 5)}° N ${fmt(f.lon, 5)}° E` : "")
     + (f.errors ? `, ${f.errors} bad inputs` : "");
   const mi = s.mission;
   $("mission").textContent = mi ? `${mi.behaviour} on ${mi.shape}, ${mi.state}` : "—";
@@ -104,6 +104,14 @@ function render() {
   drawPlot($("plot-error"), store.errors, "m", true);
 }
 
+function esc(t) {
+  return String(t).replace(/[&<>"]/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" }[c]));
+}
+function linkCell(a) {
+  // The mark in capitals, the reason in small type under it ("STALE" / "range 2.8 cycles old").
+  const m = /^([^(]*)\((.*)\)$/.exec(a.link_text);
+  return m ? `${esc(m[1].trim())}<small>${esc(m[2])}</small>` : esc(a.link_text);
+}
 function renderAgents(s) {
   const tbody = document.querySelector("#agents tbody");
   const rows = new Map([...tbody.children].map((r) => [r.dataset.node, r]));
@@ -119,7 +127,7 @@ function renderAgents(s) {
     tr.className = a.stale ? "stale" : "";
     const cells = [
       [`<span class="swatch" style="background:${a.color}"></span>${a.node}`, "txt", true],
-      [a.link_text, "link " + (a.link === "ok" ? "ok" : a.stale ? "bad" : ""), false],
+      [linkCell(a), "link " + (a.link === "ok" ? "ok" : a.stale ? "bad" : ""), true],
       [fmt(a.range_m, 2)], [fmt(a.range_rate_mps, 3)], [fmt(a.age_s, 1)],
       [pct(a.success_rate)], [fmt(a.update_rate_hz, 3)],
       [a.behaviour || "—", "txt"], [a.state || "—", "txt"],
@@ -315,7 +323,8 @@ function drawPlot(cv, data, unit, zeroLine) {
     ctx.fillText(`${+v.toFixed(2)} ${unit}`, 2, Y(v) + 4);
   }
   const ts = niceStep((t1 - t0) * 1.2);
-  for (let t = Math.ceil(t0 / ts) * ts; t <= t1; t += ts) ctx.fillText(`${t.toFixed(0)} s`, X(t) - 10, H - 6);
+  const tnd = ts < 1 ? 1 : 0;
+  for (let t = Math.ceil(t0 / ts) * ts; t <= t1; t += ts) ctx.fillText(`${t.toFixed(tnd)} s`, X(t) - 10, H - 6);
   if (zeroLine) { ctx.strokeStyle = "#12263a"; ctx.beginPath(); ctx.moveTo(L, Y(0)); ctx.lineTo(W - R, Y(0)); ctx.stroke(); }
   for (const [node, pts] of Object.entries(data)) {
     if (pts.length < 1) continue;
@@ -323,6 +332,10 @@ function drawPlot(cv, data, unit, zeroLine) {
     ctx.beginPath();
     pts.forEach(([t, v], i) => (i ? ctx.lineTo(X(t), Y(v)) : ctx.moveTo(X(t), Y(v))));
     ctx.stroke();
+    if (pts.length < 60) {  // few points: mark each one
+      ctx.fillStyle = colors[node] || "#333";
+      for (const [t, v] of pts) ctx.fillRect(X(t) - 1.5, Y(v) - 1.5, 3, 3);
+    }
   }
 }
 
