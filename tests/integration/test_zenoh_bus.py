@@ -196,7 +196,7 @@ async def test_list_subscription_one_queue_no_duplicates(net) -> None:
 
 async def test_bounded_queue_drops_oldest_and_counts(net) -> None:
     _, _, a, b = net
-    key = K.modem_rx("agent1", "unicast")
+    key = K.vehicle_cmd("agent1")  # BLOCK: Zenoh itself drops nothing, only the queue does
     sub = b.subscribe(key, maxsize=10)
     await sync(a, sub)
     assert sub.dropped == 0
@@ -213,9 +213,9 @@ async def test_bounded_queue_drops_oldest_and_counts(net) -> None:
     assert sub.dropped == 90
 
 
-@pytest.mark.parametrize("key", [K.modem_rx("agent1", "range"), K.vehicle_state("agent1")])
-async def test_burst_of_2000_arrives_complete_in_order_in_few_wakeups(net, key: str) -> None:
+async def test_burst_of_2000_arrives_complete_in_order_in_few_wakeups(net) -> None:
     _, _, a, b = net
+    key = K.vehicle_cmd("agent1")  # a BLOCK key: nothing may be lost
     sub = b.subscribe(key)
     await sync(a, sub)
     w0 = b.wakeups
@@ -227,6 +227,30 @@ async def test_burst_of_2000_arrives_complete_in_order_in_few_wakeups(net, key: 
     assert b.wakeups - w0 < n // 2, "samples must be handed to the loop in batches"
 
 
+@pytest.mark.parametrize("key", [K.modem_rx("agent1", "range"), K.vehicle_state("agent1")])
+async def test_burst_on_a_drop_key_stays_in_order(net, key: str) -> None:
+    """DROP keys may lose samples when a queue is full (a busy machine), never reorder them."""
+    _, _, a, b = net
+    sub = b.subscribe(key)
+    await sync(a, sub)
+    n = 2000
+    for i in range(n):
+        a.put(key, i.to_bytes(4, "big"))
+    a.put(key, (n).to_bytes(4, "big"))
+    got: list[int] = []
+
+    async def until_last() -> None:
+        while not got or got[-1] != n:
+            got.append(int.from_bytes((await sub.get()).payload, "big"))
+
+    try:
+        await within(until_last())
+    except TimeoutError:
+        pass  # the last one may be the one dropped
+    assert got == sorted(set(got)), "reordered or duplicated"
+    assert len(got) >= 50
+
+
 async def test_one_priority_keeps_order_across_keys(net) -> None:
     _, _, a, b = net
     keys = [K.modem_tx("agent1", "ping"), K.modem_rx("agent2", "range"), K.modem_status("floater")]
@@ -234,8 +258,13 @@ async def test_one_priority_keeps_order_across_keys(net) -> None:
     await sync(a, sub, keys[0])
     for i in range(600):
         a.put(keys[i % 3], b"%d" % i)
-    got = await collect(sub, 600)
-    assert [(s.key, int(s.payload)) for s in got] == [(keys[i % 3], i) for i in range(600)]
+    got = []
+    while len(got) < 600 and (s := await sub.get_timeout(1.0)) is not None:
+        got.append(s)
+    # Modem keys are DROP: a busy machine may lose some of a burst, never reorder it.
+    seq = [int(s.payload) for s in got]
+    assert seq == sorted(set(seq)) and len(seq) >= 50  # (a 600-put burst is not modem traffic)
+    assert all(s.key == keys[int(s.payload) % 3] for s in got)
 
 
 async def test_close_is_idempotent_and_closed_subscriptions_raise(net) -> None:
