@@ -44,7 +44,8 @@ class FloaterService:
         self.limits = limits or CommandLimits()
         self.tracker = CommandTracker()
         self._mission_t = -math.inf
-        self.errors = ErrorLog("floater")
+        self.errors = ErrorLog("floater")  # bad input: counted, dropped
+        self.warnings = ErrorLog("floater")  # not input errors: a modem that missed a deadline
         self.stopper = Stopper()
         self._cmd_seq = 0
         self.broadcasts = 0
@@ -188,7 +189,7 @@ class FloaterService:
                         if isinstance(action, SendPing):
                             nxt = sched.on_ping_timeout(now)
                         else:
-                            self.errors.record("broadcast_not_confirmed", self._k_status, now)
+                            self.warnings.record("broadcast_not_confirmed", self._k_status, now)
                             nxt = sched.on_broadcast_done(now)
                         continue
                     if sample.key == self._k_operator:
