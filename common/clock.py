@@ -128,9 +128,9 @@ class VirtualClock:
             await asyncio.sleep(dt)
 
 
-def run_virtual(main: Coroutine[Any, Any, T], *, start: float = 0.0) -> T:
-    """Run ``main(clock)`` on a fresh virtual-time loop and close it."""
-    loop = VirtualTimeLoop(start)
+def run_on(loop: VirtualTimeLoop, main: Coroutine[Any, Any, T]) -> T:
+    """Run ``main`` to completion on ``loop`` (made beforehand, so that services can be built
+    with a :class:`VirtualClock` of it), then close the loop."""
     try:
         asyncio.set_event_loop(loop)
         return loop.run_until_complete(main)
@@ -140,3 +140,8 @@ def run_virtual(main: Coroutine[Any, Any, T], *, start: float = 0.0) -> T:
         finally:
             asyncio.set_event_loop(None)
             loop.close()
+
+
+def run_virtual(main: Coroutine[Any, Any, T], *, start: float = 0.0) -> T:
+    """Run ``main`` on a fresh virtual-time loop and close it."""
+    return run_on(VirtualTimeLoop(start), main)

@@ -26,7 +26,7 @@ from agent.range_rate import RateNoise
 from agent.service import AgentService, BehaviourParams, ModemTiming
 from common import messages as m
 from common.bus import Bus, BusClosed, InProcessBus
-from common.clock import Clock, VirtualClock, VirtualTimeLoop
+from common.clock import Clock, VirtualClock, VirtualTimeLoop, run_on
 from common.config import ScenarioConfig
 from common.keys import FLOATER, Keys, agent_node
 from common.metrics import fencing_metrics, milling_metrics
@@ -294,12 +294,7 @@ def run_scenario(cfg: ScenarioConfig, out_dir: str | Path | None = None,
     clock = VirtualClock(loop)
     bus = InProcessBus()
     swarm = Swarm.build(cfg, bus, clock)
-    try:
-        asyncio.set_event_loop(loop)
-        loop.run_until_complete(swarm.run(cfg.duration_s, progress))
-    finally:
-        asyncio.set_event_loop(None)
-        loop.close()
+    run_on(loop, swarm.run(cfg.duration_s, progress))
     metrics = compute_metrics(cfg, swarm.recorder)
     metrics["counters"] = {
         "broadcasts": swarm.floater.broadcasts,

@@ -13,7 +13,7 @@ import pytest
 
 from common import messages as m
 from common.bus import InProcessBus
-from common.clock import VirtualClock, VirtualTimeLoop
+from common.clock import VirtualClock, VirtualTimeLoop, run_on
 from common.config import load
 from common.keys import Keys
 from hsurf.simulation import Swarm, compute_metrics, run_scenario
@@ -98,12 +98,7 @@ def test_malformed_packets_are_counted_and_dropped() -> None:
         await swarm.run(cfg.duration_s)
         await task
 
-    asyncio.set_event_loop(loop)
-    try:
-        loop.run_until_complete(main())
-    finally:
-        asyncio.set_event_loop(None)
-        loop.close()
+    run_on(loop, main())
     errs = swarm.error_counts()
     assert errs["agent1"] == {"bad_broadcast": 2}
     assert errs["emulator"] == {"bad_request": 1}
@@ -134,12 +129,7 @@ def test_runtime_behaviour_switch_by_operator_command() -> None:
         await swarm.run(cfg.duration_s)
         await task
 
-    asyncio.set_event_loop(loop)
-    try:
-        loop.run_until_complete(main())
-    finally:
-        asyncio.set_event_loop(None)
-        loop.close()
+    run_on(loop, main())
     for a in swarm.agents:
         assert a.params.behaviour == "heb-milling" and a.params.direction == -1
         assert a.cmd_seq == 1
