@@ -371,6 +371,7 @@ class Medium:
         rng: np.random.Generator,
         position: Callable[[str], tuple[float, float]],
         velocity: Callable[[str], tuple[float, float]],
+        faults: Any = None,
     ) -> None:
         profile.validate()
         if not nodes:
@@ -388,6 +389,8 @@ class Medium:
         self._now = -math.inf
         self._max_airtime = max(profile.ping_airtime_s, profile.data_airtime(MAX_PAYLOAD_BYTES))
         self.counters: dict[str, int] = dict.fromkeys(_COUNTERS, 0)
+        # Injected faults (acoustic_channel_emulator/faults.py FaultPlan), None: none.
+        self.faults = faults
 
     # -- public API ----------------------------------------------------------------------------
 
@@ -569,7 +572,16 @@ class Medium:
         for other in m.rxs:
             if other.tx is not rx.tx and _overlap(rx.start, rx.end, other.start, other.end):
                 return "collisions"
-        if draw < self.profile.loss_probability(rx.distance_m):
+        p_loss = self.profile.loss_probability(rx.distance_m)
+        if self.faults is not None:
+            if self.faults.muted(self._now, rx.node) or self.faults.muted(self._now, rx.tx.src):
+                self.faults.counters["fault_muted"] += 1
+                return "lost_random"
+            p_fault = self.faults.loss_probability(self._now, rx.tx.src, rx.node, p_loss)
+            if p_loss <= draw < p_fault:
+                self.faults.counters["fault_lost"] += 1
+            p_loss = p_fault
+        if draw < p_loss:
             return "lost_random"
         return None
 
@@ -610,6 +622,8 @@ class Medium:
             r = c * travel / 2
             if p.range_noise_std_m > 0:
                 r += float(self._rng.normal(0.0, p.range_noise_std_m))
+            if self.faults is not None:
+                r += self.faults.range_offset(self._now, ex.dst)
             r = max(0.0, _quantise(r, p.range_quantum_m))
             ex.resolved = True
             m.exchange = None

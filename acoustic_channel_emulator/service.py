@@ -13,12 +13,15 @@ Both share one :class:`~acoustic_channel_emulator.world.World`, in one process.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 
+import msgpack
 import numpy as np
 
 from acoustic_channel_emulator.channel import ChannelProfile, Medium
+from acoustic_channel_emulator.faults import FaultPlan
 from acoustic_channel_emulator.world import World
 from common import messages as m
 from common.bus import Bus, BusClosed
@@ -46,22 +49,42 @@ class EmulatorService:
         world: World,
         profile: ChannelProfile,
         rng: np.random.Generator,
+        faults: FaultPlan | None = None,
     ) -> None:
         self.bus, self.clock, self.keys, self.world = bus, clock, keys, world
-        self.medium = Medium(profile, world.nodes, rng, world.position, world.velocity)
+        self.faults = faults if faults is not None else FaultPlan()
+        self.medium = Medium(profile, world.nodes, rng, world.position, world.velocity,
+                             faults=self.faults)
+        self._k_fault = keys.sim_fault()
         self.errors = ErrorLog("emulator")
         self.stopper = Stopper()
         self.requests = 0
 
     def _publish(self, outputs: list) -> None:
         for o in outputs:
+            jump = self.faults.clock_offset(self.medium.now, o.node) if self.faults.faults else 0.0
+            if jump and getattr(o.message, "t", None) is not None:
+                o = dataclasses.replace(o, message=dataclasses.replace(
+                    o.message, t=o.message.t + jump))
             if o.kind == "status":
                 key = self.keys.modem_status(o.node)
             else:
                 key = self.keys.modem_rx(o.node, o.kind)
             self.bus.put(key, o.message.encode())
 
+    def _on_fault(self, payload: bytes) -> None:
+        try:
+            d = msgpack.unpackb(payload, raw=False)
+            f = self.faults.add(d)
+        except Exception as e:  # msgpack raises several unrelated types; FaultError
+            self.errors.record("bad_fault", self._k_fault, e)
+            return
+        log.warning("emulator: fault injected at run time: %s", f)
+
     def _handle(self, key: str, payload: bytes) -> None:
+        if key == self._k_fault:
+            self._on_fault(payload)
+            return
         try:
             _fleet, node, _direction, kind = parse_modem_key(key)
             if node not in self.medium_nodes:
@@ -86,7 +109,7 @@ class EmulatorService:
         return self.world.nodes
 
     async def run(self) -> None:
-        sub = self.stopper.track(self.bus.subscribe(self.keys.modem_tx_all()))
+        sub = self.stopper.track(self.bus.subscribe([self.keys.modem_tx_all(), self._k_fault]))
         try:
             while True:
                 nt = self.medium.next_time()

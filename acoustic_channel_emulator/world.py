@@ -50,10 +50,10 @@ class World:
         self._floater0 = floater_xy
         self.floater_velocity = floater_velocity
         wps = [(0.0, float(floater_xy[0]), float(floater_xy[1]))]
-        for t, x, y in floater_waypoints:
-            if not t > wps[-1][0]:
-                raise ValueError(f"floater waypoint times must increase from 0, got {t!r}")
-            wps.append((float(t), float(x), float(y)))
+        for tw, xw, yw in floater_waypoints:
+            if not tw > wps[-1][0]:
+                raise ValueError(f"floater waypoint times must increase from 0, got {tw!r}")
+            wps.append((float(tw), float(xw), float(yw)))
         self._waypoints = wps if len(wps) > 1 else None
         self.last_cmd_t = np.full(len(self.agents), -math.inf)
 

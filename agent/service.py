@@ -31,7 +31,7 @@ from agent.controllers import (
 )
 from agent.heading_history import HeadingHistory
 from agent.range_rate import RangeTrack, RateNoise
-from common import acoustic
+from common import acoustic, auth
 from common import messages as m
 from common.bus import Bus, BusClosed
 from common.clock import Clock
@@ -41,7 +41,8 @@ from common.shapes import Circle, Shape, ShapeError, parse_shape
 
 log = logging.getLogger("hsurf.agent")
 
-STATES = ("idle", "running", "stopped", "aborted")
+STATES = ("idle", "running", "stopped", "aborted", "failsafe")
+FAILSAFE_ACTIONS = ("surface", "stop")  # thrust off and surface / thrust off, hold depth
 
 
 @dataclass(frozen=True)
@@ -62,6 +63,11 @@ class BehaviourParams:
     carry_range: bool = True  # doppler/fused: carry the own range forward by the Doppler
     rate_noise: RateNoise = field(default_factory=RateNoise)  # modem noise, for fused weights
     max_theta_std_deg: float | None = None  # HEB: noise-aware conditioning test (estimator)
+    # Failsafes (docs/reliability.md): no valid own range for this long -> state "failsafe"
+    # (None: off); a range beyond abort_radius_m -> "failsafe" latched until an operator start.
+    failsafe_timeout_s: float | None = 30.0
+    failsafe_action: str = "surface"
+    abort_radius_m: float | None = None
 
 
 @dataclass(frozen=True)
@@ -117,8 +123,16 @@ class AgentService:
         tick_s: float = 1.0,
         autostart: bool = True,
         seed: int = 0,
+        auth_mode: str = "off",
+        auth_key: bytes | None = None,
     ) -> None:
         self.bus, self.clock, self.keys = bus, clock, keys
+        # Authenticated broadcasts (common/auth.py): with a key, commands are obeyed only from
+        # authenticated broadcasts; with mode "all", plain broadcasts are not used at all.
+        self.auth_mode = auth_mode if auth_key else "off"
+        self.auth_key = auth_key
+        self.auth_counter: int | None = None
+        self.auth_rejected: dict[str, int] = {}
         self.agent_id = agent_id
         self.node = agent_node(agent_id)
         self.params = params
@@ -144,6 +158,10 @@ class AgentService:
         self._last_tm: float | None = None
         self._last_out: bool | None = None
         self._last_theta: float | None = None
+        self.failsafe: str | None = None  # why the agent is in "failsafe": no_range | abort_radius
+        self.failsafe_entries: dict[str, int] = {"no_range": 0, "abort_radius": 0}
+        self.failsafe_log: list[tuple[float, str, str | None]] = []  # (t, new state, reason)
+        self._last_valid_t: float | None = None  # clock time of the last valid own range
         self._k_bcast = keys.modem_rx(self.node, "broadcast")
         self._k_state = keys.vehicle_state(self.node)
         self._k_cmd = keys.vehicle_cmd(self.node)
@@ -156,7 +174,10 @@ class AgentService:
 
     def _send_vehicle(self) -> None:
         heading = self.heading_cmd if self.heading_cmd is not None else (self.heading or 0.0)
-        depth = 0.0 if self.state == "aborted" else self.depth_m
+        surface = self.state == "aborted" or (
+            self.state == "failsafe" and (self.params.failsafe_action == "surface"
+                                          or self.failsafe == "abort_radius"))
+        depth = 0.0 if surface else self.depth_m
         cmd = m.VehicleCommand(t=self.clock.now(), surge_n=self._thrust(),
                                heading_rad=heading % (2 * math.pi), depth_m=depth)
         self.bus.put(self._k_cmd, cmd.encode())
@@ -187,10 +208,14 @@ class AgentService:
             return  # repeated in later broadcasts
         if cmd.op == "start":
             self.state = "running"
+            self.failsafe = None
+            self._last_valid_t = self.clock.now()  # a fresh failsafe timeout from the start
         elif cmd.op == "stop":
             self.state = "stopped"
+            self.failsafe = None
         elif cmd.op == "abort":
             self.state = "aborted"
+            self.failsafe = None
         elif cmd.op in ("set_behaviour", "set_shape"):
             p = self.params
             if cmd.op == "set_behaviour" and cmd.behaviour is not None:
@@ -214,13 +239,23 @@ class AgentService:
     def _on_broadcast(self, payload: bytes) -> None:
         try:
             ev = m.decode(m.BroadcastEvent, payload, self._k_bcast)
-            pkt = acoustic.decode(ev.payload)
+            sealed = auth.is_authenticated(ev.payload)
+            pkt = self._open(ev.payload) if sealed else acoustic.decode(ev.payload)
         except (m.MessageError, acoustic.AcousticCodecError) as e:
             self.errors.record("bad_broadcast", self._k_bcast, e)
             return
+        if pkt is None:
+            return  # rejected by authentication, counted
         if not isinstance(pkt, acoustic.Broadcast):
             self.errors.record("unexpected_packet", self._k_bcast, type(pkt).__name__)
             return
+        if self.auth_mode != "off" and not sealed:
+            if self.auth_mode == "all":
+                self._reject("unauthenticated")
+                return
+            if pkt.command is not None:
+                self._reject("unauthenticated_command")  # the ranges are still used
+                pkt = dataclasses.replace(pkt, command=None)
         if pkt.command is not None and pkt.command.target in (0, self.agent_id):
             self.apply_command(pkt.command)
         mine = next((e for e in pkt.entries if e.agent_id == self.agent_id), None)
@@ -245,6 +280,23 @@ class AgentService:
             heading_rad=paired, current_heading_rad=self._current(), t_now=self.clock.now(),
             rate_interval_s=interval,
         ), tm)
+
+    def _reject(self, reason: str) -> None:
+        self.auth_rejected[reason] = self.auth_rejected.get(reason, 0) + 1
+        self.errors.record("auth_rejected", self._k_bcast, reason)
+
+    def _open(self, payload: bytes) -> acoustic.Broadcast | None:
+        if self.auth_key is None:
+            self._reject("no_key")
+            return None
+        try:
+            pkt, counter = auth.open_packet(payload, self.auth_key, self.keys.fleet,
+                                            self.auth_counter)
+        except auth.AuthError as e:
+            self._reject(e.reason)
+            return None
+        self.auth_counter = counter
+        return pkt
 
     def _current(self) -> float:
         return self.heading if self.heading is not None else 0.0
@@ -276,6 +328,7 @@ class AgentService:
         t_prev = self._last_tm if consecutive and mine.range_rate_mps is not None else None
         self._last_seq, self._last_tm = mine.seq, tm
         self.updates += 1
+        self._on_valid_range(mine.range_m)
         return tm, t_prev
 
     def _on_broadcast_doppler(self, ev: m.BroadcastEvent,
@@ -325,11 +378,58 @@ class AgentService:
             range_rate_mps=upd.range_rate_mps, range_age_s=now - t_range,
             theta_rad=out.theta_rad, heading_cmd_rad=self.heading_cmd, heading_rad=self.heading,
             outside=out.outside, cmd_seq=self.cmd_seq, errors=self.errors.total,
+            failsafe=self.failsafe,
         )
         self.bus.put(self._k_tel, tel.encode())
         self._send_status()
 
+    # -- failsafes ----------------------------------------------------------------------------
+    def _enter_failsafe(self, reason: str) -> None:
+        if self.state == "failsafe" and self.failsafe == reason:
+            return
+        log.warning("%s: failsafe (%s), action %s", self.node, reason,
+                    "surface" if reason == "abort_radius" else self.params.failsafe_action)
+        self.state, self.failsafe = "failsafe", reason
+        self.failsafe_entries[reason] += 1
+        self.failsafe_log.append((self.clock.now(), "failsafe", reason))
+        self._send_vehicle()
+        self._send_status()
+        self._send_failsafe_telemetry()
+
+    def _on_valid_range(self, range_m: float) -> None:
+        self._last_valid_t = self.clock.now()
+        r_abort = self.params.abort_radius_m
+        if r_abort is not None and range_m > r_abort and self.state in ("running", "failsafe"):
+            self._enter_failsafe("abort_radius")  # latched: only an operator start resumes
+        elif self.state == "failsafe" and self.failsafe == "no_range":
+            log.info("%s: ranging back, resuming", self.node)
+            self.state, self.failsafe = "running", None
+            self.failsafe_log.append((self.clock.now(), "running", None))
+            self._send_vehicle()
+            self._send_status()
+
+    def _check_failsafe(self) -> None:
+        timeout = self.params.failsafe_timeout_s
+        now = self.clock.now()
+        if self._last_valid_t is None:
+            self._last_valid_t = now
+        if timeout is not None and self.state == "running" and now - self._last_valid_t > timeout:
+            self._enter_failsafe("no_range")
+        elif self.state == "failsafe":
+            self._send_failsafe_telemetry()
+
+    def _send_failsafe_telemetry(self) -> None:
+        now = self.clock.now()
+        age = None if self._last_valid_t is None else now - self._last_valid_t
+        tel = m.AgentTelemetry(
+            t=now, behaviour=self.params.behaviour, state=self.state, range_age_s=age,
+            heading_cmd_rad=self.heading_cmd, heading_rad=self.heading, cmd_seq=self.cmd_seq,
+            errors=self.errors.total, failsafe=self.failsafe,
+        )
+        self.bus.put(self._k_tel, tel.encode())
+
     def _on_tick(self) -> None:
+        self._check_failsafe()
         if self.state == "running" and self.heading is not None:
             new = self.controller.on_tick(self.clock.now(), self.heading)
             if new is not None:

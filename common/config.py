@@ -24,6 +24,7 @@ ESTIMATOR_FALLBACKS = ("speed-prior", "min-norm", "speed-prior-mean")
 RANGE_DELAYS = ("protocol", "paper-sim")
 LAYOUTS = ("random", "explicit")
 RANGE_RATE_SOURCES = ("differenced", "doppler", "fused")  # see agent/range_rate.py
+FAILSAFE_ACTIONS = ("surface", "stop")  # see agent/service.py and docs/reliability.md
 
 
 class ConfigError(ValueError):
@@ -55,6 +56,9 @@ class ControllerConfig:
     inside_period_s: float = 10.0  # random-turns: time between new headings (calibrated)
     tick_s: float = 1.0  # RVB milling heading loop period (Alg. 2)
     depth_m: float = 1.0
+    failsafe_timeout_s: float = 30.0  # no valid own range this long -> failsafe (0: off)
+    failsafe_action: str = "surface"  # surface (thrust off, depth 0) | stop (thrust off)
+    abort_radius_m: float = 0.0  # own range beyond this -> failsafe, surfaced, latched (0: off)
 
 
 @dataclass(frozen=True)
@@ -97,6 +101,14 @@ class FloaterConfig:
 
 
 @dataclass(frozen=True)
+class SecurityConfig:
+    """Authenticated acoustic broadcasts (common/auth.py, docs/reliability.md)."""
+
+    auth: str = "off"  # off | commands (broadcasts that carry a command) | all
+    key_hex: str = ""  # the fleet key, at least 16 bytes in hex
+
+
+@dataclass(frozen=True)
 class OutputConfig:
     trajectory_dt_s: float = 0.5
     figure: bool = True
@@ -120,6 +132,8 @@ class ScenarioConfig:
     floater: FloaterConfig = field(default_factory=FloaterConfig)
     channel: dict[str, Any] = field(default_factory=dict)  # overrides of the profile's fields
     output: OutputConfig = field(default_factory=OutputConfig)
+    security: SecurityConfig = field(default_factory=SecurityConfig)
+    faults: tuple[Any, ...] = ()  # [[faults]] tables (acoustic_channel_emulator/faults.py)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -132,6 +146,7 @@ _SECTIONS: dict[str, type] = {
     "scheduler": SchedulerSection,
     "floater": FloaterConfig,
     "output": OutputConfig,
+    "security": SecurityConfig,
 }
 
 
@@ -232,6 +247,9 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
     _num("controller.inside_period_s", c.inside_period_s, lo=0.0, lo_open=True)
     _num("controller.tick_s", c.tick_s, lo=0.0, lo_open=True)
     _num("controller.depth_m", c.depth_m, lo=0.0, hi=100.0)
+    _num("controller.failsafe_timeout_s", c.failsafe_timeout_s, lo=0.0, hi=3600.0)
+    _choice("controller.failsafe_action", c.failsafe_action, FAILSAFE_ACTIONS)
+    _num("controller.abort_radius_m", c.abort_radius_m, lo=0.0, hi=100000.0)
     v = cfg.vehicle
     _num("vehicle.mass_kg", v.mass_kg, lo=0.0, lo_open=True)
     _num("vehicle.heading_rate_deg_s", v.heading_rate_deg_s, lo=0.0, lo_open=True, hi=360.0)
@@ -264,9 +282,24 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
     if not isinstance(s.rate_across_gaps, bool):
         raise ConfigError("scheduler.rate_across_gaps", s.rate_across_gaps, "true or false")
     _num("output.trajectory_dt_s", cfg.output.trajectory_dt_s, lo=0.0, lo_open=True, hi=0.5)
+    from common.auth import MODES, parse_key
+
+    _choice("security.auth", cfg.security.auth, MODES)
+    if cfg.security.auth != "off":
+        try:
+            parse_key(cfg.security.key_hex)
+        except (ValueError, TypeError) as e:
+            raise ConfigError("security.key_hex", "<hidden>", f"a fleet key of at least 16 "
+                              f"bytes in hex is required ({e})") from None
+    from acoustic_channel_emulator.faults import FaultError, parse_faults
+
+    try:
+        faults = tuple(dataclasses.asdict(f) for f in parse_faults(cfg.faults))
+    except FaultError as e:
+        raise ConfigError(e.field, e.value, e.allowed) from e
     return dataclasses.replace(
-        cfg, shape=shape.spec(), initial=dataclasses.replace(i, positions=tuple(positions)),
-        floater=_floater(cfg.floater),
+        cfg, shape=shape.spec(), faults=faults,
+        initial=dataclasses.replace(i, positions=tuple(positions)), floater=_floater(cfg.floater),
     )
 
 

@@ -103,6 +103,10 @@ class Keys:
     def sim_truth_all(self) -> str:
         return f"{self.prefix}/sim/truth/*"
 
+    def sim_fault(self) -> str:
+        """Run-time fault injection into the emulator (acoustic_channel_emulator/faults.py)."""
+        return f"{self.prefix}/sim/fault"
+
     # -- telemetry and operator ----------------------------------------------------------------
     def agent_telemetry(self, node: str) -> str:
         return f"{self.prefix}/telemetry/{check_node(node)}/controller"

@@ -300,6 +300,7 @@ class AgentTelemetry(Message):
     outside: bool | None = None
     cmd_seq: int | None = None
     errors: int = 0
+    failsafe: str | None = None  # in state "failsafe": why (no_range | abort_radius)
 
 
 @dataclass(frozen=True, slots=True)

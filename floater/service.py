@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 import math
 
-from common import acoustic
+from common import acoustic, auth
 from common import messages as m
 from common.bus import Bus, BusClosed
 from common.clock import Clock
@@ -38,8 +38,13 @@ class FloaterService:
 
     def __init__(self, bus: Bus, clock: Clock, keys: Keys, scheduler: TdmaScheduler,
                  *, mission: MissionView | None = None,
-                 limits: CommandLimits | None = None) -> None:
+                 limits: CommandLimits | None = None, auth_mode: str = "off",
+                 auth_key: bytes | None = None) -> None:
         self.bus, self.clock, self.keys, self.scheduler = bus, clock, keys, scheduler
+        # Authenticated broadcasts (common/auth.py): which ones, the fleet key, replay counter.
+        self.auth_mode = auth_mode if auth_key else "off"
+        self.auth_key = auth_key
+        self.auth_counter = 0
         self.mission = mission or MissionView()
         self.limits = limits or CommandLimits()
         self.tracker = CommandTracker()
@@ -123,7 +128,14 @@ class FloaterService:
             req = m.PingRequest(dst=agent_node(action.agent_id), t=now, timeout_s=action.window_s)
             self.bus.put(self._k_ping, req.encode())
         else:
-            payload = acoustic.encode_broadcast(action.packet)
+            pkt = action.packet
+            if self.auth_mode == "all" or (self.auth_mode == "commands"
+                                           and pkt.command is not None):
+                assert self.auth_key is not None
+                self.auth_counter = max(self.auth_counter + 1, int(now))
+                payload = auth.seal(pkt, self.auth_key, self.keys.fleet, self.auth_counter)
+            else:
+                payload = acoustic.encode_broadcast(pkt)
             self.bus.put(self._k_bcast, m.BroadcastRequest(payload=payload, t=now).encode())
             self.broadcasts += 1
             if action.packet.command is not None:

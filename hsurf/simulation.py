@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import csv
+import functools
 import io
 import json
 import math
@@ -19,11 +20,13 @@ from typing import Any
 import numpy as np
 
 from acoustic_channel_emulator.channel import ChannelProfile, get_profile
+from acoustic_channel_emulator.faults import FaultPlan
 from acoustic_channel_emulator.service import EmulatorService, VehicleSimService
 from acoustic_channel_emulator.world import World
 from agent.plant import PlantParams
 from agent.range_rate import RateNoise
 from agent.service import AgentService, BehaviourParams, ModemTiming
+from common import auth
 from common import messages as m
 from common.bus import Bus, BusClosed, InProcessBus
 from common.clock import Clock, VirtualClock, VirtualTimeLoop, run_on
@@ -140,7 +143,21 @@ def behaviour_params(cfg: ScenarioConfig) -> BehaviourParams:
         predict=c.predict, range_rate=cfg.range_rate, carry_range=c.carry_range,
         rate_noise=rate_noise(cfg),
         max_theta_std_deg=None if cfg.range_rate == "differenced" else c.max_theta_std_deg,
+        failsafe_timeout_s=c.failsafe_timeout_s or None, failsafe_action=c.failsafe_action,
+        abort_radius_m=c.abort_radius_m or None,
     )
+
+
+def auth_options(cfg: ScenarioConfig) -> dict[str, Any]:
+    """The Floater's and the agents' ``auth_mode`` and ``auth_key`` (``[security]``)."""
+    s = cfg.security
+    key = auth.parse_key(s.key_hex) if s.auth != "off" else None
+    return {"auth_mode": s.auth, "auth_key": key}
+
+
+def auth_capacity(cfg: ScenarioConfig) -> Any:
+    """Entries per broadcast, given what ``[security]`` authenticates (8 bytes each)."""
+    return functools.partial(auth.capacity, mode=cfg.security.auth)
 
 
 def plant_params(cfg: ScenarioConfig) -> PlantParams:
@@ -174,20 +191,22 @@ class Swarm:
         world = World(plant_params(cfg), names, x, y, psi, t0=clock.now(),
                       **floater_motion(cfg))
         rng = np.random.default_rng([cfg.seed, 1])
-        emulator = EmulatorService(bus, clock, keys, world, profile, rng)
+        emulator = EmulatorService(bus, clock, keys, world, profile, rng,
+                                   faults=FaultPlan(list(cfg.faults), seed=cfg.seed))
         vehicles = VehicleSimService(bus, clock, keys, world,
                                      state_rate_hz=cfg.vehicle.state_rate_hz,
                                      truth_dt_s=cfg.output.trajectory_dt_s,
                                      depth_m=cfg.controller.depth_m)
         recorder = TruthRecorder(bus, keys)
-        floater = FloaterService(bus, clock, keys, TdmaScheduler(scheduler_config(cfg, profile)),
-                                 mission=mission_of(cfg))
+        floater = FloaterService(bus, clock, keys, TdmaScheduler(scheduler_config(cfg, profile),
+                                                               capacity=auth_capacity(cfg)),
+                                 mission=mission_of(cfg), **auth_options(cfg))
         timing = ModemTiming(profile.data_airtime_s, profile.data_airtime_per_byte_s,
                              profile.sound_speed_mps)
         agents = [
             AgentService(bus, clock, keys, i, behaviour_params(cfg), surge_n=cfg.controller.surge_n,
                          depth_m=cfg.controller.depth_m, timing=timing,
-                         tick_s=cfg.controller.tick_s, seed=cfg.seed)
+                         tick_s=cfg.controller.tick_s, seed=cfg.seed, **auth_options(cfg))
             for i in range(1, cfg.agents + 1)
         ]
         return cls(cfg, bus, clock, world, emulator, vehicles, floater, agents, recorder)
@@ -307,6 +326,8 @@ def run_scenario(cfg: ScenarioConfig, out_dir: str | Path | None = None,
         "bus_messages": getattr(swarm.bus, "published", None),
         "schedule": swarm.floater.scheduler.snapshot(cfg.duration_s),
         "errors": swarm.error_counts(),
+        "faults": dict(sorted(swarm.emulator.faults.counters.items())),
+        "failsafe_entries_per_agent": {a.node: dict(a.failsafe_entries) for a in swarm.agents},
     }
     out = None
     if out_dir is not None:

@@ -191,7 +191,7 @@ class MicroModemDriver(SerialModemDriver):
         self.errors.counts["modem_reboots"] += 1
         self.status("error", "modem rebooted")
         if self._ping is not None:
-            self.end_ping(self._ping, None)
+            self.end_ping(self._ping, None, why="modem rebooted")
         self._reset()
         self.status("idle", "reconfigured")
 
@@ -202,7 +202,7 @@ class MicroModemDriver(SerialModemDriver):
         if "MPC" in module and self._ping is not None:
             self._ping_busy = False
             self.status("error", reason)
-            self.end_ping(self._ping, None)
+            self.end_ping(self._ping, None, why=reason)
             return
         c = None
         if "TXD" in module:

@@ -436,6 +436,7 @@ class FleetView:
             "update_rate_hz": _r(self._rate_hz(a), 3),
             "behaviour": st.behaviour if st else (tel.behaviour if tel else None),
             "state": st.state if st else (tel.state if tel else None),
+            "failsafe": tel.failsafe if tel is not None and tel.state == "failsafe" else None,
             "cmd_seq": st.cmd_seq if st else (tel.cmd_seq if tel else None),
             "heading_deg": _deg(heading),
             "heading_cmd_deg": _deg(tel.heading_cmd_rad) if tel else None,

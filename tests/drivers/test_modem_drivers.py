@@ -239,3 +239,32 @@ async def test_s2c_late_answers_stay_matched_to_their_commands(rig_factory) -> N
     ev = m.decode(m.RangeEvent, (await wait_for(rng)).payload)
     assert ev.range_m == pytest.approx(50.0, abs=0.05)  # answers still matched
     assert "device_unexpected_answer" not in fl.errors.counts
+
+
+async def test_s2c_late_sendend_is_not_the_next_transmissions(rig_factory) -> None:
+    rig: Rig = await rig_factory()
+    dev, fl = await rig.modem("floater")
+    _, a1 = await rig.modem("agent1")
+    st = rig.bus.subscribe(rig.keys.modem_status("floater"))
+    rng = rig.bus.subscribe(rig.keys.modem_rx("floater", "range"))
+    await _connected(rig, fl, a1)
+    await until(lambda: fl._sendend)  # AT@ZX1 acknowledged
+    ended = dev._tx_ended
+    late: list[str] = []
+
+    def hold_the_pings_sendend(kind: str) -> None:
+        if kind == "ping" and not late:
+            late.append(kind)
+        else:
+            ended(kind)
+
+    dev._tx_ended = hold_the_pings_sendend  # type: ignore[method-assign]
+    _req(rig, "floater", "ping", m.PingRequest(dst="agent1", timeout_s=2.0))
+    assert not m.decode(m.RangeEvent, (await wait_for(rng)).payload).timeout
+    _req(rig, "floater", "broadcast", m.BroadcastRequest(payload=b"one second on air"))
+    busy = status(await wait_for(st, lambda s: status(s).reason == "tx broadcast"))
+    ended(late.pop())  # the ping's SENDEND, late: it must not end the broadcast
+    idle = status(await wait_for(st, lambda s: status(s).state == "idle"
+                                 and status(s).t > busy.t))
+    assert idle.reason == "tx broadcast done"
+    assert idle.t - busy.t >= 0.9  # its own SENDEND, after its 1 s of airtime

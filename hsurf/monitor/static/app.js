@@ -130,7 +130,7 @@ function renderAgents(s) {
       [linkCell(a), "link " + (a.link === "ok" ? "ok" : a.stale ? "bad" : ""), true],
       [fmt(a.range_m, 2)], [fmt(a.range_rate_mps, 3)], [fmt(a.age_s, 1)],
       [pct(a.success_rate)], [fmt(a.update_rate_hz, 3)],
-      [a.behaviour || "—", "txt"], [a.state || "—", "txt"],
+      [a.behaviour || "—", "txt"], [a.state ? (a.failsafe ? `${a.state} (${a.failsafe})` : a.state) : "—", "txt"],
       [fmt(a.heading_deg, 0)], [fmt(a.heading_cmd_deg, 0)], [fmt(a.depth_m, 1)],
       [a.cmd_seq === null ? "—" : String(a.cmd_seq)],
     ];
