@@ -114,6 +114,7 @@ def _services(opts: NodeOptions, cfg: ScenarioConfig, bus: Any, clock: ScaledClo
         auth_capacity,
         auth_options,
         behaviour_params,
+        floater_motion,
         initial_states,
         plant_params,
         scheduler_config,
