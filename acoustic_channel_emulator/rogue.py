@@ -18,6 +18,8 @@ airtime or collisions: the attacker's best case). Every ``period_s`` it sends, t
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 
 from common import acoustic, auth
@@ -80,10 +82,8 @@ class RogueService:
                     self.attack()
                     next_attack += self.period_s
                     continue
-                try:
+                with contextlib.suppress(m.MessageError):
                     self.recorded.append(m.decode(m.BroadcastEvent, s.payload).payload)
-                except m.MessageError:
-                    pass
         finally:
             sub.close()
 

@@ -43,6 +43,7 @@ log = logging.getLogger("hsurf.agent")
 
 STATES = ("idle", "running", "stopped", "aborted", "failsafe")
 FAILSAFE_ACTIONS = ("surface", "stop")  # thrust off and surface / thrust off, hold depth
+ABORT_CONSECUTIVE = 2  # ranges in a row beyond abort_radius_m: one outlier does not surface it
 
 
 @dataclass(frozen=True)
@@ -162,6 +163,7 @@ class AgentService:
         self.failsafe_entries: dict[str, int] = {"no_range": 0, "abort_radius": 0}
         self.failsafe_log: list[tuple[float, str, str | None]] = []  # (t, new state, reason)
         self._last_valid_t: float | None = None  # clock time of the last valid own range
+        self._beyond = 0  # consecutive own ranges beyond abort_radius_m
         self._k_bcast = keys.modem_rx(self.node, "broadcast")
         self._k_state = keys.vehicle_state(self.node)
         self._k_cmd = keys.vehicle_cmd(self.node)
@@ -399,7 +401,8 @@ class AgentService:
     def _on_valid_range(self, range_m: float) -> None:
         self._last_valid_t = self.clock.now()
         r_abort = self.params.abort_radius_m
-        if r_abort is not None and range_m > r_abort and self.state in ("running", "failsafe"):
+        self._beyond = self._beyond + 1 if r_abort is not None and range_m > r_abort else 0
+        if self._beyond >= ABORT_CONSECUTIVE and self.state in ("running", "failsafe"):
             self._enter_failsafe("abort_radius")  # latched: only an operator start resumes
         elif self.state == "failsafe" and self.failsafe == "no_range":
             log.info("%s: ranging back, resuming", self.node)

@@ -37,7 +37,8 @@ def test_cost_in_entries_per_broadcast(op: str | None, plain: int, sealed: int) 
     b = acoustic.Broadcast(seq=7, entries=_entries(sealed), command=cmd)
     data = auth.seal(b, KEY, "sim", 5)
     assert len(data) == len(acoustic.encode_broadcast(b)) + auth.OVERHEAD_BYTES <= 64
-    assert auth.open_packet(data, KEY, "sim", 4) == (acoustic.decode(acoustic.encode_broadcast(b)), 5)
+    plain = acoustic.decode(acoustic.encode_broadcast(b))
+    assert auth.open_packet(data, KEY, "sim", 4) == (plain, 5)
     with pytest.raises(acoustic.AcousticCodecError):
         auth.seal(acoustic.Broadcast(seq=7, entries=_entries(sealed + 1), command=cmd),
                   KEY, "sim", 5)
@@ -111,7 +112,7 @@ def _rogue_run(mode: str, duration: float = 150.0) -> tuple[Swarm, RogueService,
 
 
 def test_rogue_modem_is_obeyed_without_authentication() -> None:
-    swarm, rogue, seen = _rogue_run("off", duration=60.0)
+    _swarm, rogue, seen = _rogue_run("off", duration=60.0)
     assert rogue.sent["forged_plain"] > 0
     assert seen["states"] == ["aborted"] * 3  # the threat is real
 

@@ -164,3 +164,21 @@ def test_clock_jump_of_the_agent_modem_is_survived() -> None:
     assert sum(a1.errors.counts.values()) == 0
     assert a1.failsafe_log == []
     assert a1.updates > 100  # kept ranging (a new measurement dated 20 s late is still new)
+
+
+def test_single_range_outliers_do_not_trip_the_abort_radius() -> None:
+    # One range of agent1 is 60 m too long (multipath), beyond the 45 m abort radius: ignored.
+    # The agent surfaces only on two such ranges in a row (ABORT_CONSECUTIVE).
+    faults = [{"kind": "outlier", "nodes": ["agent1"], "offset_m": 60.0, "p": 1.0,
+               "start_s": 100.0, "end_s": 101.5}]
+    cfg = load(None, {"agents": 1, "duration_s": 200, "output.figure": False, "faults": faults,
+                      "controller.abort_radius_m": 45.0})
+    swarm, _ = _run(cfg)
+    assert swarm.emulator.faults.counters["fault_outliers"] == 1
+    assert swarm.agents[0].failsafe_log == []
+    faults[0]["end_s"] = 104.0  # two outliers in a row (one-agent cycle ~1 s)
+    cfg2 = load(None, {"agents": 1, "duration_s": 200, "output.figure": False, "faults": faults,
+                       "controller.abort_radius_m": 45.0})
+    swarm2, _ = _run(cfg2)
+    assert swarm2.emulator.faults.counters["fault_outliers"] >= 2
+    assert [e[1:] for e in swarm2.agents[0].failsafe_log] == [("failsafe", "abort_radius")]

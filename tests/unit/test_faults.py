@@ -1,4 +1,5 @@
-"""Fault injection in the channel model (acoustic_channel_emulator/faults.py), pure, explicit time."""
+"""Fault injection in the channel model (acoustic_channel_emulator/faults.py): pure, explicit
+time."""
 
 from __future__ import annotations
 
@@ -7,11 +8,10 @@ import math
 import numpy as np
 import pytest
 
-from acoustic_channel_emulator.channel import Medium
+from acoustic_channel_emulator.channel import ChannelProfile, Medium
 from acoustic_channel_emulator.faults import FaultError, FaultPlan, parse_fault, parse_faults
 from common.config import ConfigError, load
 from common.messages import RangeEvent
-from acoustic_channel_emulator.channel import ChannelProfile
 
 
 def ideal() -> ChannelProfile:

@@ -12,6 +12,7 @@ any payload on any key it subscribes to counts it and goes on: no exception esca
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import os
 from typing import Any
@@ -66,7 +67,7 @@ def message_payload(cls: type[m.Message]) -> st.SearchStrategy[bytes]:
     """Raw bytes, any MessagePack value, or a map of the class's own fields with wild values."""
     names = _fields(cls)
     value = st.one_of(VALUES, ACOUSTIC)
-    near = st.dictionaries(st.sampled_from(names + ["zz"]), value, max_size=len(names) + 1)
+    near = st.dictionaries(st.sampled_from([*names, "zz"]), value, max_size=len(names) + 1)
     return st.one_of(st.binary(max_size=100), VALUES.map(msgpack.packb),
                      near.map(msgpack.packb))
 
@@ -96,10 +97,8 @@ def test_acoustic_codec_raises_only_its_error(data: bytes) -> None:
 def test_every_bus_message_raises_only_message_error(cls: type[m.Message], data: Any) -> None:
     _tried("messages.decode")
     payload = data.draw(message_payload(cls))
-    try:
+    with contextlib.suppress(m.MessageError):
         m.decode(cls, payload, "fuzz")
-    except m.MessageError:
-        pass
 
 
 CHUNKS = st.lists(st.one_of(
@@ -140,20 +139,16 @@ def test_stream_codecs_never_raise(chunks: list[bytes]) -> None:
 @given(st.binary(max_size=120))
 def test_frame_and_sentence_decoders_raise_only_their_errors(line: bytes) -> None:
     _tried("esp32.decode_frame")
-    try:
+    with contextlib.suppress(esp32.RemoteProtocolError):
         esp32.decode_frame(line)
-    except esp32.RemoteProtocolError:
-        pass
     _tried("nmea.decode_sentence")
     try:
         s = nmea.decode_sentence(line, require_checksum=False)
     except nmea.RemoteProtocolError:
         return
     for parse in (nmea_gps.parse_rmc, nmea_gps.parse_gga):
-        try:
+        with contextlib.suppress(ValueError):  # nmea.RemoteProtocolError and its kin
             parse(s)
-        except ValueError:  # nmea.RemoteProtocolError and its kin
-            pass
 
 
 # -- services ------------------------------------------------------------------------------------
