@@ -518,19 +518,10 @@ def test_restored_link_brings_the_agent_back(mission: Mission) -> None:
     assert back is not None, f"{CUT} not back {TOKEN_WAIT_S:g} s after its link was restored"
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "by design of the emulator: the cut agent's modem is simulated in the emulator's namespace "
-    "and still answers the Floater's pings; only the agent's host lost its network"))
-def test_floater_marks_the_cut_agent_inactive(mission: Mission) -> None:
-    cut_phase(mission)
-    slots = mission.cut_agent_slots()
-    assert any(s.get("active") is False for _, s in slots), \
-        f"{CUT} still active {INACTIVE_WAIT_S * TIME_SCALE:g} simulated s after the cut: " \
-        f"{slots[-1][1] if slots else None}"
-
-
 def test_cut_agents_modem_keeps_answering(mission: Mission) -> None:
-    """What the Floater sees instead: ranges to the cut agent go on (its modem is in the water)."""
+    """A cut host link is not a lost agent: the agent's modem is simulated in the emulator's
+    namespace and still answers, so the Floater keeps ranging it (it is not marked inactive);
+    only the agent's controller is gone."""
     cut_phase(mission)
     slots = mission.cut_agent_slots()
     assert slots, "no schedule telemetry while the link was cut"

@@ -114,3 +114,12 @@ def test_scenario_faults_round_trip() -> None:
     f = parse_fault(cfg.faults[0])
     assert (f.kind, f.start_s, f.end_s, f.p) == ("blackout", 1.0, 2.0, 1.0)
     assert load(None, {}).faults == ()
+
+
+def test_example_scenario_with_faults_loads() -> None:
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "scenarios" / "faults-blackout-rogue-proof.toml"
+    cfg = load(path)
+    assert [f["kind"] for f in cfg.faults] == ["blackout", "mute", "outlier"]
+    assert cfg.security.auth == "all" and cfg.controller.abort_radius_m == 60.0
