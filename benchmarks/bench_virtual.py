@@ -36,7 +36,8 @@ def main() -> None:
             assert res.metrics["counters"]["ranges"] > 0
     print(f"# {platform.processor() or platform.machine()}, Python {platform.python_version()}, "
           f"{a.repeats} repeats, median")
-    print("| agents | wall time (s), median | min-max | CPU time (s), median | x real time (wall) |")
+    print("| agents | wall time (s), median | min-max | CPU time (s), median "
+          "| x real time (wall) |")
     print("|---|---|---|---|---|")
     for n in sizes:
         med = statistics.median(times[n])

@@ -147,8 +147,9 @@ class MicroModemDriver(SerialModemDriver):
                     c.sent = True
                     if c.timer is not None:
                         c.timer.cancel()
+                    cycle = c  # bound now: the lambda runs after ``c`` is rebound
                     c.timer = self.later(self.settings.airtime(len(c.payload)),
-                                         lambda: self._finish(c, by_timer=True))
+                                         lambda: self._finish(cycle, by_timer=True))
                     self.status("busy", f"tx {c.kind}")
             elif ev.address == "CAMPC" and self._ping is not None:
                 self._ping_busy = True

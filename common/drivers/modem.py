@@ -96,7 +96,7 @@ class AddressBook:
                                ) from None
 
     def node(self, address: int) -> str | None:
-        return self._nodes.get(address)  # type: ignore[attr-defined, no-any-return]
+        return self._nodes.get(address)  # type: ignore[attr-defined]
 
 
 @dataclass(frozen=True)

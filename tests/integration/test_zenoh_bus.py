@@ -8,6 +8,7 @@ Subscriptions need a moment to reach the router: :func:`sync` publishes probes u
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import socket
 import subprocess
@@ -243,10 +244,8 @@ async def test_burst_on_a_drop_key_stays_in_order(net, key: str) -> None:
         while not got or got[-1] != n:
             got.append(int.from_bytes((await sub.get()).payload, "big"))
 
-    try:
+    with contextlib.suppress(TimeoutError):  # the last one may be the one dropped
         await within(until_last())
-    except TimeoutError:
-        pass  # the last one may be the one dropped
     assert got == sorted(set(got)), "reordered or duplicated"
     assert len(got) >= 50
 
