@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import tomllib
 from pathlib import Path
 
@@ -11,12 +12,14 @@ from common.config import load
 from hsurf.launcher import run_distributed
 
 
-@pytest.mark.parametrize(("modem", "agents", "duration"), [("s2c", 2, 60), ("micromodem", 1, 40)])
+@pytest.mark.parametrize(("modem", "agents", "duration"), [("s2c", 2, 40), ("micromodem", 1, 30)])
 def test_hil_swarm_runs_on_the_serial_drivers(tmp_path: Path, modem: str, agents: int,
                                               duration: float) -> None:
     cfg = load(None, {"agents": agents, "duration_s": duration, "fleet": "h",
                       "output.figure": False})
-    met = run_distributed(cfg, tmp_path, time_scale=5.0, start_delay_s=5.0, hil=modem)
+    # Scale 2: pty and process wake-up latency count in simulated time, and CI's two cores also
+    # run the rest of the suite's processes; at 5 a loaded machine lost most pings.
+    met = run_distributed(cfg, tmp_path, time_scale=2.0, start_delay_s=5.0, hil=modem)
     d = met["distributed"]
     assert d["hil"] == modem
     assert set(d["exit_codes"].values()) == {0}, d["exit_codes"]
@@ -33,6 +36,8 @@ def test_hil_swarm_runs_on_the_serial_drivers(tmp_path: Path, modem: str, agents
         assert slot["attempts"] >= 8 / agents and slot["success_rate"] > 0.8, (aid, slot)
     rows = (tmp_path / "trajectory.csv").read_text().splitlines()
     a = [r.split(",") for r in rows[1:] if ",agent1," in r]
-    moved = ((float(a[-1][2]) - float(a[0][2])) ** 2
-             + (float(a[-1][3]) - float(a[0][3])) ** 2) ** 0.5
-    assert moved > 2.0
+    # Path length, not net displacement: random in-boundary turns can bring it back near its start.
+    xy = [(float(r[2]), float(r[3])) for r in a]
+    path = sum(((x1 - x0) ** 2 + (y1 - y0) ** 2) ** 0.5
+               for (x0, y0), (x1, y1) in itertools.pairwise(xy))
+    assert path > 5.0  # thrust on through the ESP32 link: ~0.34 m/s once up to speed
