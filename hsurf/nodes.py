@@ -104,21 +104,7 @@ def check(opts: NodeOptions, cfg: ScenarioConfig) -> None:
 
 def _services(opts: NodeOptions, cfg: ScenarioConfig, bus: Any, clock: ScaledClock) -> list[Any]:
     from acoustic_channel_emulator.channel import get_profile
-    from acoustic_channel_emulator.faults import FaultPlan
-    from acoustic_channel_emulator.service import EmulatorService, VehicleSimService
-    from acoustic_channel_emulator.world import World
-    from agent.service import AgentService, ModemTiming
-    from floater.scheduler import TdmaScheduler
-    from floater.service import FloaterService
-    from hsurf.simulation import (
-        auth_capacity,
-        auth_options,
-        behaviour_params,
-        floater_motion,
-        initial_states,
-        plant_params,
-        scheduler_config,
-    )
+    from hsurf.simulation import agent_service, build_world, emulator_services, floater_service
 
     keys = Keys(opts.fleet or cfg.fleet)
     profile = get_profile(cfg.profile, **cfg.channel)
@@ -131,39 +117,21 @@ def _services(opts: NodeOptions, cfg: ScenarioConfig, bus: Any, clock: ScaledClo
                                       data_airtime_per_byte_s=hw.airtime_per_byte_s,
                                       sound_speed_mps=hw.sound_speed_mps)
     if opts.kind == "emulator":
-        x, y, psi = initial_states(cfg)
-        names = [agent_node(i) for i in range(1, cfg.agents + 1)]
-        world = World(plant_params(cfg), names, x, y, psi, t0=max(0.0, clock.now()),
-                      **floater_motion(cfg))
-        rng = np.random.default_rng([cfg.seed, 1])
+        world = build_world(cfg, max(0.0, clock.now()))
         if opts.devices:
             from acoustic_channel_emulator.devices import DeviceServer, device_spec
 
+            rng = np.random.default_rng([cfg.seed, 1])
             return [DeviceServer(bus, clock, keys, world, profile, rng, device_spec(opts.devices),
                                  truth_dt_s=cfg.output.trajectory_dt_s)]
         from common.drivers.gps import SimGps
 
-        return [
-            SimGps(bus, clock, keys, world),
-            EmulatorService(bus, clock, keys, world, profile, rng,
-                            faults=FaultPlan(list(cfg.faults), seed=cfg.seed)),
-            VehicleSimService(bus, clock, keys, world, state_rate_hz=cfg.vehicle.state_rate_hz,
-                              truth_dt_s=cfg.output.trajectory_dt_s,
-                              depth_m=cfg.controller.depth_m),
-        ]
+        return [SimGps(bus, clock, keys, world),
+                *emulator_services(cfg, bus, clock, keys, world, profile)]
     if opts.kind == "floater":
-        from floater.commands import mission_of
-
-        return [FloaterService(bus, clock, keys, TdmaScheduler(scheduler_config(cfg, profile),
-                                                             capacity=auth_capacity(cfg)),
-                               mission=mission_of(cfg), **auth_options(cfg))]
+        return [floater_service(cfg, bus, clock, keys, profile)]
     assert opts.agent_id is not None
-    timing = ModemTiming(profile.data_airtime_s, profile.data_airtime_per_byte_s,
-                         profile.sound_speed_mps)
-    return [AgentService(bus, clock, keys, opts.agent_id, behaviour_params(cfg),
-                         surge_n=cfg.controller.surge_n, depth_m=cfg.controller.depth_m,
-                         timing=timing, tick_s=cfg.controller.tick_s, seed=cfg.seed,
-                         **auth_options(cfg))]
+    return [agent_service(cfg, bus, clock, keys, opts.agent_id, profile)]
 
 
 def _install_signals(stop: Callable[[], None]) -> None:

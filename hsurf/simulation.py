@@ -168,6 +168,44 @@ def plant_params(cfg: ScenarioConfig) -> PlantParams:
                        wave_direction_rad=math.radians(v.wave_direction_deg))
 
 
+def build_world(cfg: ScenarioConfig, t0: float) -> World:
+    """The simulated world of ``cfg``: every agent's plant and the Floater's motion."""
+    x, y, psi = initial_states(cfg)
+    names = [agent_node(i) for i in range(1, cfg.agents + 1)]
+    return World(plant_params(cfg), names, x, y, psi, t0=t0, **floater_motion(cfg))
+
+
+# One builder per node kind, shared by the one-process run (Swarm) and the processes of
+# ``hsurf sim`` (hsurf/nodes.py), so that both run exactly the same services.
+
+
+def emulator_services(cfg: ScenarioConfig, bus: Bus, clock: Clock, keys: Keys, world: World,
+                      profile: ChannelProfile) -> tuple[EmulatorService, VehicleSimService]:
+    rng = np.random.default_rng([cfg.seed, 1])
+    emulator = EmulatorService(bus, clock, keys, world, profile, rng,
+                               faults=FaultPlan(list(cfg.faults), seed=cfg.seed))
+    vehicles = VehicleSimService(bus, clock, keys, world, state_rate_hz=cfg.vehicle.state_rate_hz,
+                                 truth_dt_s=cfg.output.trajectory_dt_s,
+                                 depth_m=cfg.controller.depth_m)
+    return emulator, vehicles
+
+
+def floater_service(cfg: ScenarioConfig, bus: Bus, clock: Clock, keys: Keys,
+                    profile: ChannelProfile) -> FloaterService:
+    sched = TdmaScheduler(scheduler_config(cfg, profile), capacity=auth_capacity(cfg))
+    return FloaterService(bus, clock, keys, sched, mission=mission_of(cfg), **auth_options(cfg))
+
+
+def agent_service(cfg: ScenarioConfig, bus: Bus, clock: Clock, keys: Keys, agent_id: int,
+                  profile: ChannelProfile) -> AgentService:
+    timing = ModemTiming(profile.data_airtime_s, profile.data_airtime_per_byte_s,
+                         profile.sound_speed_mps)
+    return AgentService(bus, clock, keys, agent_id, behaviour_params(cfg),
+                        surge_n=cfg.controller.surge_n, depth_m=cfg.controller.depth_m,
+                        timing=timing, tick_s=cfg.controller.tick_s, seed=cfg.seed,
+                        **auth_options(cfg))
+
+
 @dataclass
 class Swarm:
     """Every service of one simulated scenario, wired to one bus and one clock."""
@@ -186,29 +224,12 @@ class Swarm:
     def build(cls, cfg: ScenarioConfig, bus: Bus, clock: Clock) -> Swarm:
         keys = Keys(cfg.fleet)
         profile = get_profile(cfg.profile, **cfg.channel)
-        x, y, psi = initial_states(cfg)
-        names = [agent_node(i) for i in range(1, cfg.agents + 1)]
-        world = World(plant_params(cfg), names, x, y, psi, t0=clock.now(),
-                      **floater_motion(cfg))
-        rng = np.random.default_rng([cfg.seed, 1])
-        emulator = EmulatorService(bus, clock, keys, world, profile, rng,
-                                   faults=FaultPlan(list(cfg.faults), seed=cfg.seed))
-        vehicles = VehicleSimService(bus, clock, keys, world,
-                                     state_rate_hz=cfg.vehicle.state_rate_hz,
-                                     truth_dt_s=cfg.output.trajectory_dt_s,
-                                     depth_m=cfg.controller.depth_m)
+        world = build_world(cfg, clock.now())
+        emulator, vehicles = emulator_services(cfg, bus, clock, keys, world, profile)
         recorder = TruthRecorder(bus, keys)
-        floater = FloaterService(bus, clock, keys, TdmaScheduler(scheduler_config(cfg, profile),
-                                                               capacity=auth_capacity(cfg)),
-                                 mission=mission_of(cfg), **auth_options(cfg))
-        timing = ModemTiming(profile.data_airtime_s, profile.data_airtime_per_byte_s,
-                             profile.sound_speed_mps)
-        agents = [
-            AgentService(bus, clock, keys, i, behaviour_params(cfg), surge_n=cfg.controller.surge_n,
-                         depth_m=cfg.controller.depth_m, timing=timing,
-                         tick_s=cfg.controller.tick_s, seed=cfg.seed, **auth_options(cfg))
-            for i in range(1, cfg.agents + 1)
-        ]
+        floater = floater_service(cfg, bus, clock, keys, profile)
+        agents = [agent_service(cfg, bus, clock, keys, i, profile)
+                  for i in range(1, cfg.agents + 1)]
         return cls(cfg, bus, clock, world, emulator, vehicles, floater, agents, recorder)
 
     def services(self) -> list[Any]:
