@@ -37,6 +37,8 @@ from collections import Counter, deque
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 
+from common.protocols.errors import ErrorEvent, LocalProtocolError, RemoteProtocolError
+
 __all__ = [
     "ErrorEvent",
     "LocalProtocolError",
@@ -47,31 +49,6 @@ __all__ = [
     "decode_sentence",
     "encode_sentence",
 ]
-
-
-class LocalProtocolError(ValueError):
-    """The host tried to send something the protocol does not allow (our bug)."""
-
-
-class RemoteProtocolError(ValueError):
-    """The device sent something that is not the protocol (its fault, or the line's).
-
-    Stream parsers never let it escape: they count ``kind`` and report an :class:`ErrorEvent`.
-    """
-
-    def __init__(self, kind: str, detail: str = "") -> None:
-        super().__init__(f"{kind}: {detail}" if detail else kind)
-        self.kind = kind
-        self.detail = detail
-
-
-@dataclass(frozen=True, slots=True)
-class ErrorEvent:
-    """A line or frame from the device that was dropped; ``line`` is its raw bytes."""
-
-    kind: str
-    line: bytes
-    detail: str = ""
 
 
 @dataclass(frozen=True, slots=True)

@@ -100,6 +100,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
+from common.protocols.errors import ErrorEvent, LocalProtocolError, RemoteProtocolError
+
 __all__ = [
     "BROADCAST",
     "MAX_IM_BYTES",
@@ -128,19 +130,6 @@ __all__ = [
 
 BROADCAST = 255
 MAX_IM_BYTES = 64
-
-
-class LocalProtocolError(ValueError):
-    """The host tried to send a command the S2C does not accept (our bug)."""
-
-
-class RemoteProtocolError(ValueError):
-    """The modem sent something that is not the protocol; parsers count it and go on."""
-
-    def __init__(self, kind: str, detail: str = "") -> None:
-        super().__init__(f"{kind}: {detail}" if detail else kind)
-        self.kind = kind
-        self.detail = detail
 
 
 # -- commands (host -> modem) -------------------------------------------------------------------
@@ -240,15 +229,6 @@ class UnknownLine:
     """A keyword line this codec does not interpret (counted in ``unknown``)."""
 
     line: bytes
-
-
-@dataclass(frozen=True, slots=True)
-class ErrorEvent:
-    """A line from the other side that was dropped; ``line`` is its raw bytes."""
-
-    kind: str
-    line: bytes
-    detail: str = ""
 
 
 Event = (
