@@ -43,7 +43,7 @@ declared once per key and cached):
 |---|---|---|---|
 | `hsurf/*/modem/**` (modem tx, rx, status) | DROP | REAL_TIME | yes |
 | `hsurf/*/operator/**` (operator commands) | BLOCK | INTERACTIVE_HIGH | yes |
-| `hsurf/*/vehicle/*/cmd` | BLOCK | INTERACTIVE_HIGH | yes |
+| `hsurf/*/vehicle/*/cmd` | DROP | INTERACTIVE_HIGH | yes |
 | `hsurf/*/vehicle/*/state` | DROP | DATA | no |
 | `hsurf/*/telemetry/**` | DROP | DATA_LOW | no |
 | `hsurf/*/sim/**` (simulation truth) | DROP | DATA_LOW | no |
@@ -105,7 +105,9 @@ QOS_RULES: tuple[tuple[str, QoS], ...] = (
     # (seen in tests/integration/test_multihost.py: the whole fleet missed pings for 5 s).
     ("hsurf/*/modem/**", QoS(_CC.DROP, _PRIO.REAL_TIME, True)),
     ("hsurf/*/operator/**", QoS(_CC.BLOCK, _PRIO.INTERACTIVE_HIGH, True)),
-    ("hsurf/*/vehicle/*/cmd", QoS(_CC.BLOCK, _PRIO.INTERACTIVE_HIGH, True)),
+    # DROP too: a command is repeated every second anyway (the heartbeat), and BLOCK samples
+    # towards a subscriber whose link died (an operator's dashboard) stalled everyone.
+    ("hsurf/*/vehicle/*/cmd", QoS(_CC.DROP, _PRIO.INTERACTIVE_HIGH, True)),
     ("hsurf/*/vehicle/*/state", QoS(_CC.DROP, _PRIO.DATA, False)),
     ("hsurf/*/telemetry/**", QoS(_CC.DROP, _PRIO.DATA_LOW, False)),
     ("hsurf/*/sim/**", QoS(_CC.DROP, _PRIO.DATA_LOW, False)),

@@ -187,17 +187,27 @@ async def test_list_subscription_one_queue_no_duplicates(net) -> None:
     ]
     expected = [Sample(k, b"x") for k in keys if ref.matches(k.split("/"))]
     assert len(expected) == 4
-    for k in keys:
-        a.put(k, b"x")
-    got = await collect(sub, len(expected))
-    assert sorted(got, key=lambda s: s.key) == sorted(expected, key=lambda s: s.key)
-    await asyncio.sleep(0.2)  # asserting that no duplicate follows
-    assert [x for x in iter(sub.get_nowait, None) if not is_probe(x)] == []
+    want = {s.key for s in expected}
+    seen: set[str] = set()
+    for _ in range(5):  # these keys are DROP: a loaded machine may lose one, so send again
+        for k in keys:
+            a.put(k, b"x")
+        got = []
+        while (smp := await sub.get_timeout(0.5)) is not None:
+            if not is_probe(smp):
+                got.append(smp)
+        keys_got = [g.key for g in got]
+        assert len(keys_got) == len(set(keys_got)), f"duplicate delivery: {keys_got}"
+        assert set(keys_got) <= want, f"not subscribed: {set(keys_got) - want}"
+        seen |= set(keys_got)
+        if seen == want:
+            break
+    assert seen == want
 
 
 async def test_bounded_queue_drops_oldest_and_counts(net) -> None:
     _, _, a, b = net
-    key = K.vehicle_cmd("agent1")  # BLOCK: Zenoh itself drops nothing, only the queue does
+    key = K.operator_command()  # BLOCK: Zenoh itself drops nothing, only the queue does
     sub = b.subscribe(key, maxsize=10)
     await sync(a, sub)
     assert sub.dropped == 0
@@ -216,7 +226,7 @@ async def test_bounded_queue_drops_oldest_and_counts(net) -> None:
 
 async def test_burst_of_2000_arrives_complete_in_order_in_few_wakeups(net) -> None:
     _, _, a, b = net
-    key = K.vehicle_cmd("agent1")  # a BLOCK key: nothing may be lost
+    key = K.operator_command()  # a BLOCK key: nothing may be lost
     sub = b.subscribe(key)
     await sync(a, sub)
     w0 = b.wakeups
@@ -432,7 +442,7 @@ def test_qos_table() -> None:
     ]:
         assert qos_for(key) == (cc.DROP, prio.REAL_TIME, True)
     assert qos_for(K.operator_command()) == (cc.BLOCK, prio.INTERACTIVE_HIGH, True)
-    assert qos_for(K.vehicle_cmd("agent1")) == (cc.BLOCK, prio.INTERACTIVE_HIGH, True)
+    assert qos_for(K.vehicle_cmd("agent1")) == (cc.DROP, prio.INTERACTIVE_HIGH, True)
     assert qos_for(K.vehicle_state("agent1")) == (cc.DROP, prio.DATA, False)
     for key in [K.agent_telemetry("agent1"), K.floater_schedule(), K.sim_truth("agent1")]:
         assert qos_for(key) == (cc.DROP, prio.DATA_LOW, False)
