@@ -28,6 +28,7 @@ publishes the ground truth (``sim/truth/<node>``) on the bus, as the simulated v
 
 from __future__ import annotations
 
+import abc
 import asyncio
 import contextlib
 import json
@@ -296,7 +297,7 @@ def _hhmmss() -> str:
     return time.strftime("%H%M%S", time.gmtime())
 
 
-class _ModemDevice:
+class _ModemDevice(abc.ABC):
     """Shared by the emulated modems: one node, its endpoint, its address book."""
 
     def __init__(self, hub: DeviceHub, node: str, addresses: dict[str, int],
@@ -316,6 +317,7 @@ class _ModemDevice:
         """Raw bytes to the host (tests: garbled lines)."""
         self.endpoint.write(data)
 
+    @abc.abstractmethod
     def receive(self, data: bytes) -> None:
         raise NotImplementedError
 
@@ -333,9 +335,10 @@ class _ModemDevice:
             return
         self._event(o)
 
-    def _tx_ended(self, kind: str) -> None:
-        pass
+    def _tx_ended(self, kind: str) -> None:  # noqa: B027  (optional hook, default: nothing)
+        """A transmission of this modem ended (devices that report it override this)."""
 
+    @abc.abstractmethod
     def _event(self, o: Output) -> None:
         raise NotImplementedError
 

@@ -30,6 +30,7 @@ given up the old one: it gets its timeout, and the modem refuses the new one if 
 
 from __future__ import annotations
 
+import abc
 import asyncio
 import logging
 from collections.abc import Callable, Mapping
@@ -129,7 +130,7 @@ class _Ping:
     t_delivered: float | None = None
 
 
-class SerialModemDriver:
+class SerialModemDriver(abc.ABC):
     """The bus side and the transport of a serial modem driver; subclasses add the codec."""
 
     kind = "serial"
@@ -157,15 +158,19 @@ class SerialModemDriver:
         self._reset()
 
     # -- hooks for the codec side ------------------------------------------------------------
+    @abc.abstractmethod
     def _reset(self) -> None:
         raise NotImplementedError
 
+    @abc.abstractmethod
     def _on_connect(self) -> None:
         raise NotImplementedError
 
+    @abc.abstractmethod
     def _on_bytes(self, data: bytes) -> None:
         raise NotImplementedError
 
+    @abc.abstractmethod
     def _request(self, kind: str, msg: Any) -> None:
         raise NotImplementedError
 
@@ -239,7 +244,7 @@ class SerialModemDriver:
                                                range_m=range_m, travel_time_s=travel_time_s))
         self._ping_ended(p)
 
-    def _ping_ended(self, p: _Ping) -> None:
+    def _ping_ended(self, p: _Ping) -> None:  # noqa: B027  (optional hook, default: nothing)
         """Subclasses: a ping was resolved (status bookkeeping)."""
 
     def refuse(self, kind: str, dst: str | None, reason: str) -> None:

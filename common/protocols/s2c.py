@@ -94,6 +94,7 @@ for fake modems.
 
 from __future__ import annotations
 
+import abc
 import re
 from collections import Counter, deque
 from collections.abc import Iterator
@@ -334,7 +335,7 @@ def _uint(text: bytes, name: str, hi: int) -> int:
     return int(text)
 
 
-class _LineStream:
+class _LineStream(abc.ABC):
     """Lines ending in ``\\n``; one message type whose tail is ``<len>`` raw bytes."""
 
     _tail_prefix: ClassVar[bytes]
@@ -468,12 +469,15 @@ class _LineStream:
         return UnknownLine(line)
 
     # overridden by each side
+    @abc.abstractmethod
     def _parse_header(self, header: bytes) -> tuple[int, Any]:
         raise NotImplementedError
 
+    @abc.abstractmethod
     def _binary(self, header: Any, data: bytes) -> Any:
         raise NotImplementedError
 
+    @abc.abstractmethod
     def _line(self, line: bytes) -> Any:
         raise NotImplementedError
 
