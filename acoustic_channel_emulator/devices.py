@@ -319,7 +319,7 @@ class _ModemDevice(abc.ABC):
 
     @abc.abstractmethod
     def receive(self, data: bytes) -> None:
-        raise NotImplementedError
+        """Implemented by each subclass."""
 
     def _output(self, o: Output) -> None:
         if o.kind == "status":
@@ -340,7 +340,7 @@ class _ModemDevice(abc.ABC):
 
     @abc.abstractmethod
     def _event(self, o: Output) -> None:
-        raise NotImplementedError
+        """Implemented by each subclass."""
 
 
 class S2CModemDevice(_ModemDevice):

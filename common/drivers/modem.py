@@ -160,19 +160,19 @@ class SerialModemDriver(abc.ABC):
     # -- hooks for the codec side ------------------------------------------------------------
     @abc.abstractmethod
     def _reset(self) -> None:
-        raise NotImplementedError
+        """Implemented by each subclass."""
 
     @abc.abstractmethod
     def _on_connect(self) -> None:
-        raise NotImplementedError
+        """Implemented by each subclass."""
 
     @abc.abstractmethod
     def _on_bytes(self, data: bytes) -> None:
-        raise NotImplementedError
+        """Implemented by each subclass."""
 
     @abc.abstractmethod
     def _request(self, kind: str, msg: Any) -> None:
-        raise NotImplementedError
+        """Implemented by each subclass."""
 
     # -- helpers for the codec side ----------------------------------------------------------
     def now(self) -> float:

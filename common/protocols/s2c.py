@@ -471,15 +471,15 @@ class _LineStream(abc.ABC):
     # overridden by each side
     @abc.abstractmethod
     def _parse_header(self, header: bytes) -> tuple[int, Any]:
-        raise NotImplementedError
+        """Implemented by each subclass."""
 
     @abc.abstractmethod
     def _binary(self, header: Any, data: bytes) -> Any:
-        raise NotImplementedError
+        """Implemented by each subclass."""
 
     @abc.abstractmethod
     def _line(self, line: bytes) -> Any:
-        raise NotImplementedError
+        """Implemented by each subclass."""
 
 
 class S2CCodec(_LineStream):

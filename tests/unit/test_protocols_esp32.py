@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import splitting
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -73,21 +74,12 @@ def hexbytes(text: str) -> bytes:
     return bytes.fromhex(re.sub(r"\s+", "", text))
 
 
-def feed(make: Callable[[], Any], chunks: list[bytes]) -> tuple[list[Any], Counter[str], int]:
-    codec = make()
-    out: list[Any] = []
-    for c in chunks:
-        codec.receive_data(c)
-        out.extend(codec.events())
-    return out, codec.errors, codec.frames_lost
+def feed(make: Callable[[], Any], chunks: list[bytes]) -> tuple[list[Any], Any, Any]:
+    return splitting.feed(make, chunks, "frames_lost")
 
 
 def assert_split_invariant(make: Callable[[], Any], stream: bytes) -> list[Any]:
-    whole = feed(make, [stream])
-    for k in range(len(stream) + 1):
-        assert feed(make, [stream[:k], stream[k:]]) == whole, f"split at {k}"
-    assert feed(make, [bytes([b]) for b in stream]) == whole
-    return whole[0]
+    return splitting.assert_split_invariant(make, stream, "frames_lost")
 
 
 def frame_with_good_crc(body: bytes) -> bytes:

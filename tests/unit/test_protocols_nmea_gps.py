@@ -6,12 +6,11 @@ import calendar
 import itertools
 import math
 from collections import Counter
-from collections.abc import Callable
-from typing import Any
 
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from splitting import assert_split_invariant, feed
 
 from common.protocols.nmea import checksum, decode_sentence
 from common.protocols.nmea_gps import (
@@ -41,22 +40,6 @@ def with_cs(body: str) -> bytes:
     return f"${body}*{cs:02X}\r\n".encode()
 
 
-def feed(make: Callable[[], Any], chunks: list[bytes]) -> tuple[list[Any], Counter[str],
-                                                                 Counter[str]]:
-    p = make()
-    out: list[Any] = []
-    for c in chunks:
-        p.receive_data(c)
-        out.extend(p.events())
-    return out, p.errors, p.unknown
-
-
-def assert_split_invariant(make: Callable[[], Any], stream: bytes) -> list[Any]:
-    whole = feed(make, [stream])
-    for k in range(len(stream) + 1):
-        assert feed(make, [stream[:k], stream[k:]]) == whole, f"split at {k}"
-    assert feed(make, [bytes([b]) for b in stream]) == whole
-    return whole[0]
 
 
 def only_fix(p: GpsParser) -> GpsFix:

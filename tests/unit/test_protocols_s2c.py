@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import itertools
 from collections import Counter
-from collections.abc import Callable
 from typing import Any
 
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from splitting import assert_split_invariant, feed
 
 from common.protocols.s2c import (
     BROADCAST,
@@ -49,23 +49,6 @@ def _host_with_queries(*cmds: Any) -> S2CCodec:
     return codec
 
 
-def feed(make: Callable[[], Any], chunks: list[bytes]) -> tuple[list[Any], Counter[str],
-                                                                 Counter[str]]:
-    codec = make()
-    out: list[Any] = []
-    for c in chunks:
-        codec.receive_data(c)
-        out.extend(codec.events())
-    return out, codec.errors, codec.unknown
-
-
-def assert_split_invariant(make: Callable[[], Any], stream: bytes) -> list[Any]:
-    """Whole, split at every offset, and byte by byte: the same events and counters."""
-    whole = feed(make, [stream])
-    for k in range(len(stream) + 1):
-        assert feed(make, [stream[:k], stream[k:]]) == whole, f"split at {k}"
-    assert feed(make, [bytes([b]) for b in stream]) == whole
-    return whole[0]
 
 
 SESSION = (
