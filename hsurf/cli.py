@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import ast
 import json
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -26,6 +27,23 @@ from typing import Any
 from common.config import BEHAVIOURS, RANGE_RATE_SOURCES, ConfigError, load
 
 HIL_TIME_SCALE = 5.0  # hsurf sim --hil: the pty round trips stay small in simulated time
+
+
+# A number or a list of numbers separated by , or ; (e.g. -0.05,0.05 or -33.86,151.21): an
+# argument, not an option. argparse's own matcher only knows a single plain number, so
+# ``--floater-velocity -0.05,0.05`` was refused ("expected one argument").
+_NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?"
+NEGATIVE_VALUE = re.compile(rf"^-(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?(?:[,;:]{_NUM})*[,;]?$")
+
+
+class Parser(argparse.ArgumentParser):
+    """``argparse.ArgumentParser`` that takes a value starting with ``-`` followed by a number
+    (a negative number, a list of numbers) as an option's value, for every option and every
+    subcommand (``add_subparsers`` builds its parsers with this class)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = NEGATIVE_VALUE
 
 
 def _value(text: str) -> Any:
@@ -471,7 +489,7 @@ def _operator_parsers(sub: Any) -> None:
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="hsurf", description="H-SURF swarm stack")
+    p = Parser(prog="hsurf", description="H-SURF swarm stack")
     p.add_argument("-v", "--verbose", action="store_true")
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="one scenario in one process under virtual time")

@@ -269,6 +269,26 @@ class Swarm:
         return out
 
 
+def paired_by_time(agent: dict[str, np.ndarray], floater: dict[str, np.ndarray]
+                   ) -> tuple[np.ndarray, ...]:
+    """The agent's ``t, x, y`` and the Floater's ``x, y`` at those same times.
+
+    The two series are paired by time, not by index: a sample lost or late on a real bus (the
+    distributed run records over Zenoh) would otherwise pair an agent with where the Floater was
+    at another time. The Floater is linearly interpolated at each agent sample; agent samples
+    outside the Floater's recorded span are left out. No Floater samples: a still Floater at 0.
+    """
+    t, x, y = agent["t"], agent["x"], agent["y"]
+    ft = floater["t"]
+    if len(ft) == 0:
+        return t, x, y, np.zeros_like(t), np.zeros_like(t)
+    order = np.argsort(ft, kind="stable")
+    ft, fxs, fys = ft[order], floater["x"][order], floater["y"][order]
+    keep = (t >= ft[0] - 1e-9) & (t <= ft[-1] + 1e-9)
+    t, x, y = t[keep], x[keep], y[keep]
+    return t, x, y, np.interp(t, ft, fxs), np.interp(t, ft, fys)
+
+
 def compute_metrics(cfg: ScenarioConfig, rec: TruthRecorder) -> dict[str, Any]:
     """Per agent and for the run, from the true trajectory (Eqs. 16-22)."""
     from common.metrics import (
@@ -287,10 +307,7 @@ def compute_metrics(cfg: ScenarioConfig, rec: TruthRecorder) -> dict[str, Any]:
     series = []
     for i in range(1, cfg.agents + 1):
         node = agent_node(i)
-        a = rec.arrays(node)
-        n = min(len(a["t"]), len(fl["t"]))
-        t, x, y = a["t"][:n], a["x"][:n], a["y"][:n]
-        fx, fy = fl["x"][:n], fl["y"][:n]
+        t, x, y, fx, fy = paired_by_time(rec.arrays(node), fl)
         if fencing:
             per[node] = fencing_metrics(t, x, y, shape, fx, fy)
             all_dips.append(dips(t, range_error(x, y, shape, fx, fy)))
