@@ -29,6 +29,7 @@ from agent.controllers import (
     RvbFencing,
     RvbMilling,
 )
+from agent.failsafe import CycleWatch
 from agent.heading_history import HeadingHistory
 from agent.range_rate import RangeTrack, RateNoise
 from common import acoustic, auth
@@ -64,9 +65,12 @@ class BehaviourParams:
     carry_range: bool = True  # doppler/fused: carry the own range forward by the Doppler
     rate_noise: RateNoise = field(default_factory=RateNoise)  # modem noise, for fused weights
     max_theta_std_deg: float | None = None  # HEB: noise-aware conditioning test (estimator)
-    # Failsafes (docs/reliability.md): no valid own range for this long -> state "failsafe"
-    # (None: off); a range beyond abort_radius_m -> "failsafe" latched until an operator start.
+    # Failsafes (docs/reliability.md): no valid own range for max(failsafe_timeout_s,
+    # failsafe_cycles * the TDMA cycle the agent learns, agent/failsafe.py) -> state "failsafe"
+    # (timeout None: off; cycles 0: the fixed timeout); a range beyond abort_radius_m ->
+    # "failsafe" latched until an operator start.
     failsafe_timeout_s: float | None = 30.0
+    failsafe_cycles: float = 4.0
     failsafe_action: str = "surface"
     abort_radius_m: float | None = None
 
@@ -164,6 +168,7 @@ class AgentService:
         self.failsafe_log: list[tuple[float, str, str | None]] = []  # (t, new state, reason)
         self._last_valid_t: float | None = None  # clock time of the last valid own range
         self._beyond = 0  # consecutive own ranges beyond abort_radius_m
+        self.cycle = CycleWatch(agent_id)  # the TDMA cycle this agent lives in (failsafe)
         self._k_bcast = keys.modem_rx(self.node, "broadcast")
         self._k_state = keys.vehicle_state(self.node)
         self._k_cmd = keys.vehicle_cmd(self.node)
@@ -258,6 +263,7 @@ class AgentService:
             if pkt.command is not None:
                 self._reject("unauthenticated_command")  # the ranges are still used
                 pkt = dataclasses.replace(pkt, command=None)
+        self.cycle.on_broadcast(self.clock.now(), [e.agent_id for e in pkt.entries])
         if pkt.command is not None and pkt.command.target in (0, self.agent_id):
             self.apply_command(pkt.command)
         mine = next((e for e in pkt.entries if e.agent_id == self.agent_id), None)
@@ -400,6 +406,7 @@ class AgentService:
 
     def _on_valid_range(self, range_m: float) -> None:
         self._last_valid_t = self.clock.now()
+        self.cycle.on_own_range(self._last_valid_t)
         r_abort = self.params.abort_radius_m
         self._beyond = self._beyond + 1 if r_abort is not None and range_m > r_abort else 0
         if self._beyond >= ABORT_CONSECUTIVE and self.state in ("running", "failsafe"):
@@ -411,8 +418,15 @@ class AgentService:
             self._send_vehicle()
             self._send_status()
 
+    def failsafe_timeout(self) -> float | None:
+        """The no-range timeout now: the floor, or that many cycles of the learned TDMA cycle."""
+        floor = self.params.failsafe_timeout_s
+        if floor is None:
+            return None
+        return self.cycle.timeout_s(floor, self.params.failsafe_cycles)
+
     def _check_failsafe(self) -> None:
-        timeout = self.params.failsafe_timeout_s
+        timeout = self.failsafe_timeout()
         now = self.clock.now()
         if self._last_valid_t is None:
             self._last_valid_t = now

@@ -30,7 +30,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
-SIZES = (1, 3, 5, 10, 20, 50)
+SIZES = (1, 3, 5, 10, 20, 50, 127)
 SOURCES = ("differenced", "doppler", "fused")
 PAPER_1 = {"mre_m": 1.458, "mpe_m": 0.698, "art_s": 8.437}  # Table 6, 1 agent
 METRICS = ("mre_m", "mpe_m", "art_s")
@@ -47,8 +47,13 @@ def run_one(job: tuple[int, str, int, float, dict[str, Any]]) -> dict[str, Any]:
     met = run_scenario(load(None, over)).metrics
     wall = time.perf_counter() - t0
     per = [a["mre_m"] for a in met["per_agent"].values() if a.get("dips")]
+    c = met["counters"]
     return {"agents": n, "source": source, "seed": seed, "extra": extra, "run": met["run"],
             "per_agent_mre_m": per, "wall_s": wall,
+            "failsafe_entries": sum(e["no_range"] + e["abort_radius"]
+                                    for e in c["failsafe_entries_per_agent"].values()),
+            "failsafe_time_s": sum(c["failsafe_time_s_per_agent"].values()),
+            "failsafe_timeout_s": max(t or 0.0 for t in c["failsafe_timeout_s_per_agent"].values()),
             "bus_messages": met["counters"]["bus_messages"]}
 
 
@@ -71,6 +76,9 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         per = [x for r in rs for x in r["per_agent_mre_m"]]
         s["per_agent_mre_m"] = statistics.median(per) if per else None
         s["wall_s"] = statistics.median(r["wall_s"] for r in rs)
+        s["failsafe_entries"] = sum(r["failsafe_entries"] for r in rs)
+        s["failsafe_time_s"] = sum(r["failsafe_time_s"] for r in rs)
+        s["failsafe_timeout_s"] = max(r["failsafe_timeout_s"] for r in rs)
         s["bus_messages"] = statistics.median(r["bus_messages"] for r in rs)
         out.append(s)
     return out
@@ -118,6 +126,7 @@ def main() -> None:
     ap.add_argument("--out", default="docs/figures/scaling")
     ap.add_argument("--seeds", type=int, default=5, help="seeds per cell up to 20 agents")
     ap.add_argument("--seeds-large", type=int, default=2, help="seeds per cell at 50 agents")
+    ap.add_argument("--seeds-127", type=int, default=1, help="seeds per cell at 127 agents")
     ap.add_argument("--sizes", default=",".join(map(str, SIZES)))
     ap.add_argument("--duration", type=float, default=1000.0)
     ap.add_argument("--jobs", type=int, default=2)
@@ -126,7 +135,7 @@ def main() -> None:
     sizes = [int(s) for s in a.sizes.split(",")]
     jobs: list[tuple[int, str, int, float, dict[str, Any]]] = []
     for n in sizes:
-        seeds = a.seeds_large if n >= 50 else a.seeds
+        seeds = a.seeds_127 if n > 50 else a.seeds_large if n >= 50 else a.seeds
         for source in SOURCES:
             jobs += [(n, source, s, a.duration, {}) for s in range(1, seeds + 1)]
     if not a.no_ablation and 10 in sizes:
@@ -150,13 +159,16 @@ def main() -> None:
     plot(summary, out / "scaling.png")
     print(f"study wall time {time.perf_counter() - t0:.0f} s with {a.jobs} workers")
     print("| agents | range rate | seeds | MRE (m) | MPE (m) | ART (s) | per-agent MRE (m) | "
-          "wall per run (s) | bus messages per run |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "failsafe entries / time (s), all seeds | learned timeout (s) | wall per run (s) | "
+          "bus messages per run |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for s in summary:
         src = s["source"] + (f" ({s['variant']})" if s["variant"] else "")
         cells = [f"{_fmt(s[k])} ({_fmt(s[k + '_min'])}-{_fmt(s[k + '_max'])})" for k in METRICS]
         print(f"| {s['agents']} | {src} | {s['seeds']} | {' | '.join(cells)} | "
-              f"{_fmt(s['per_agent_mre_m'])} | {s['wall_s']:.1f} | {s['bus_messages']:.0f} |")
+              f"{_fmt(s['per_agent_mre_m'])} | {s['failsafe_entries']} / "
+              f"{s['failsafe_time_s']:.0f} | {s['failsafe_timeout_s']:.0f} | {s['wall_s']:.1f} | "
+              f"{s['bus_messages']:.0f} |")
 
 
 if __name__ == "__main__":

@@ -56,7 +56,8 @@ class ControllerConfig:
     inside_period_s: float = 10.0  # random-turns: time between new headings (calibrated)
     tick_s: float = 1.0  # RVB milling heading loop period (Alg. 2)
     depth_m: float = 1.0
-    failsafe_timeout_s: float = 30.0  # no valid own range this long -> failsafe (0: off)
+    failsafe_timeout_s: float = 30.0  # no own range this long (the floor) -> failsafe (0: off)
+    failsafe_cycles: float = 4.0  # ... or this many learned TDMA cycles if longer (0: fixed)
     failsafe_action: str = "surface"  # surface (thrust off, depth 0) | stop (thrust off)
     abort_radius_m: float = 0.0  # own range beyond this -> failsafe, surfaced, latched (0: off)
 
@@ -248,6 +249,7 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
     _num("controller.tick_s", c.tick_s, lo=0.0, lo_open=True)
     _num("controller.depth_m", c.depth_m, lo=0.0, hi=100.0)
     _num("controller.failsafe_timeout_s", c.failsafe_timeout_s, lo=0.0, hi=3600.0)
+    _num("controller.failsafe_cycles", c.failsafe_cycles, lo=0.0, hi=100.0)
     _choice("controller.failsafe_action", c.failsafe_action, FAILSAFE_ACTIONS)
     _num("controller.abort_radius_m", c.abort_radius_m, lo=0.0, hi=100000.0)
     v = cfg.vehicle

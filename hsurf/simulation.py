@@ -144,6 +144,7 @@ def behaviour_params(cfg: ScenarioConfig) -> BehaviourParams:
         rate_noise=rate_noise(cfg),
         max_theta_std_deg=None if cfg.range_rate == "differenced" else c.max_theta_std_deg,
         failsafe_timeout_s=c.failsafe_timeout_s or None, failsafe_action=c.failsafe_action,
+        failsafe_cycles=c.failsafe_cycles,
         abort_radius_m=c.abort_radius_m or None,
     )
 
@@ -337,6 +338,21 @@ def trajectory_csv(rec: TruthRecorder) -> str:
     return buf.getvalue()
 
 
+def failsafe_time_s(log: list[tuple[float, str, str | None]], t_end: float) -> float:
+    """Seconds an agent spent in ``failsafe`` from its transition log (open at the end: until
+    ``t_end``)."""
+    total, since = 0.0, None
+    for t, state, _why in log:
+        if state == "failsafe" and since is None:
+            since = t
+        elif state != "failsafe" and since is not None:
+            total += t - since
+            since = None
+    if since is not None:
+        total += max(0.0, t_end - since)
+    return total
+
+
 @dataclass
 class RunResult:
     metrics: dict[str, Any]
@@ -366,6 +382,9 @@ def run_scenario(cfg: ScenarioConfig, out_dir: str | Path | None = None,
         "errors": swarm.error_counts(),
         "faults": dict(sorted(swarm.emulator.faults.counters.items())),
         "failsafe_entries_per_agent": {a.node: dict(a.failsafe_entries) for a in swarm.agents},
+        "failsafe_time_s_per_agent": {a.node: failsafe_time_s(a.failsafe_log, cfg.duration_s)
+                                      for a in swarm.agents},
+        "failsafe_timeout_s_per_agent": {a.node: a.failsafe_timeout() for a in swarm.agents},
     }
     out = None
     if out_dir is not None:

@@ -182,3 +182,17 @@ def test_single_range_outliers_do_not_trip_the_abort_radius() -> None:
     swarm2, _ = _run(cfg2)
     assert swarm2.emulator.faults.counters["fault_outliers"] >= 2
     assert [e[1:] for e in swarm2.agents[0].failsafe_log] == [("failsafe", "abort_radius")]
+
+
+@pytest.mark.parametrize("agents, duration", [(30, 200.0), (60, 260.0)])
+def test_no_failsafe_on_a_lossless_channel_whatever_the_swarm(agents: int,
+                                                              duration: float) -> None:
+    # Issue 12: with a fixed 30 s timeout every agent of a 30-agent swarm (cycle 32 s) surfaced
+    # once a cycle. The timeout follows the cycle the agent learns (agent/failsafe.py).
+    res = run_scenario(load(None, {"agents": agents, "duration_s": duration,
+                                   "output.figure": False}))
+    c = res.metrics["counters"]
+    assert all(e == {"no_range": 0, "abort_radius": 0}
+               for e in c["failsafe_entries_per_agent"].values())
+    assert min(c["range_updates_per_agent"].values()) >= 3  # every agent was ranged
+    assert min(c["failsafe_timeout_s_per_agent"].values()) > 3.5 * 1.05 * agents

@@ -72,3 +72,38 @@ def test_agent_samples_outside_the_floater_record_are_left_out() -> None:
     t, *_ = paired_by_time(_recorder({"a": agent}).arrays("a"),
                            _recorder({"f": floater}).arrays("f"))
     assert math.isclose(t[0], 4.0) and len(t) == len(ts) - 8
+
+
+# ----------------------------------------------------------------------------- failsafe cycle
+
+
+def test_cycle_watch_learns_the_cycle_and_ignores_lost_updates() -> None:
+    from agent.failsafe import CycleWatch
+
+    w = CycleWatch(5)
+    assert w.timeout_s(30.0, 4.0) == 30.0  # nothing heard: the floor
+    t = 0.0
+    for k in range(40):  # a 40-agent round robin, 1.1 s slots; agent 5's own range every 44 s
+        w.on_broadcast(t, [1 + (k % 40)])
+        t += 1.1
+    assert w.agents_known == 40
+    assert 43.0 < (w.cycle_s() or 0) < 45.0
+    for k, lost in enumerate([False, False, True, False, False, False]):
+        if not lost:
+            w.on_own_range(100.0 + 44.0 * k)
+    assert 43.0 < (w.cycle_s() or 0) < 45.0  # the median ignores the doubled interval
+    assert w.timeout_s(30.0, 4.0) > 170.0
+    assert w.timeout_s(30.0, 0.0) == 30.0  # cycles 0: the fixed timeout
+    small = CycleWatch(1)
+    for k in range(10):
+        small.on_broadcast(1.1 * k, [1, 2])
+        small.on_own_range(2.2 * k)
+    assert small.timeout_s(30.0, 4.0) == 30.0  # a small swarm keeps the floor
+
+
+def test_failsafe_cycles_is_validated() -> None:
+    from common.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"controller\.failsafe_cycles"):
+        load(None, {"controller.failsafe_cycles": -1})
+    assert load(None).controller.failsafe_cycles == 4.0

@@ -10,6 +10,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 CORES = [
     "agent/plant.py", "agent/estimator.py", "agent/controllers.py", "agent/heading_history.py",
+    "agent/failsafe.py", "agent/range_rate.py",
     "common/shapes.py", "common/metrics.py", "common/acoustic.py", "common/angles.py",
     "floater/scheduler.py", "acoustic_channel_emulator/channel.py",
     "acoustic_channel_emulator/world.py",
