@@ -2,6 +2,7 @@
 
 ``hsurf run``       one scenario, every service in one process, virtual time
 ``hsurf sim``       the same scenario, every service its own process over Zenoh, scaled time
+``hsurf sweep``    a scenario over axes of any fields times seeds, on every core or on Dask
 ``hsurf reproduce`` every simulation row of the paper's Tables 6 and 7, side by side
 ``hsurf router|emulator|floater|agent``  one process of the distributed system (``--check``
                     validates the configuration, prints what it would run, exits 0 or 2)
@@ -119,6 +120,61 @@ def cmd_reproduce(a: argparse.Namespace) -> int:
     reproduce_paper(Path(a.out), seeds=a.seeds, duration_s=a.duration, jobs=a.jobs)
     print(f"wrote {a.out}/results.json and {a.out}/paper.md")
     return 0
+
+
+def cmd_sweep(a: argparse.Namespace) -> int:
+    from hsurf.sweep import DaskBackend, LocalBackend, build_spec, expand, run_sweep
+
+    if a.jobs is not None and a.jobs < 1:
+        raise ConfigError("--jobs", a.jobs, "must be >= 1")
+    if a.cluster and a.jobs is not None:
+        raise ConfigError("--jobs", a.jobs, "the cluster's workers decide; give --jobs or "
+                                            "--cluster, not both")
+    spec = build_spec(file=a.file, scenario=a.scenario, base=_overrides(a), vary=a.vary,
+                      seeds=a.seeds, samples=a.samples, random_seed=a.random_seed)
+    if a.check:
+        runs = expand(spec)
+        print(f"hsurf sweep: {len(runs)} runs ({len(runs) // max(1, len(spec.seeds))} points x "
+              f"{len(spec.seeds)} seeds), axes: {', '.join(spec.fields) or 'none'}")
+        return 0
+    backend = DaskBackend(a.cluster) if a.cluster else LocalBackend(a.jobs)
+    res = run_sweep(spec, a.out, backend=backend, retry_failed=a.retry_failed,
+                    figures=a.figures, trajectories=a.trajectories, progress=not a.quiet)
+    print(f"hsurf sweep: {len(res.runs)} runs, {len(res.ran)} run now, {len(res.reused)} "
+          f"already done, {len(res.failed)} failed; wrote {a.out}/results.csv, summary.csv"
+          + (", plots/" if spec.fields else "")
+          + (", failures.csv (--retry-failed runs them again)" if res.failed else ""))
+    return 1 if res.failed else 0
+
+
+def _sweep_parser(sub: Any) -> None:
+    sw = sub.add_parser("sweep", help="a scenario over axes of fields x seeds, every core or Dask",
+                        description="Run a base scenario (SCENARIO.toml and the options of hsurf "
+                                    "run) over axes of any fields times seeds; docs/sweeps.md.")
+    _scenario_args(sw)
+    sw.add_argument("--file", metavar="SWEEP.toml", help="a sweep file (base, axes, seeds)")
+    sw.add_argument("--vary", action="append", default=[], metavar="FIELD=V1,V2,...",
+                    help="an axis over a field named as in --set (repeatable); FIELD=LO..HI a "
+                         "random range (with --samples), FIELD=LO..HI:N N values")
+    sw.add_argument("--seeds", type=int, metavar="N", help="seeds per point (from --seed, "
+                                                            "default 1)")
+    sw.add_argument("--samples", type=int, metavar="N",
+                    help="random sweep: N points drawn from the axes instead of the full grid")
+    sw.add_argument("--random-seed", type=int, metavar="S", help="seed of the random draws")
+    sw.add_argument("--out", required=True, metavar="DIR")
+    sw.add_argument("--jobs", type=int, metavar="J", help="local worker processes (default: "
+                                                           "every core)")
+    sw.add_argument("--cluster", metavar="ADDRESS",
+                    help="a Dask scheduler, e.g. tcp://10.0.0.5:8786 (pip install "
+                         "'hsurf[cluster]')")
+    sw.add_argument("--retry-failed", action="store_true", help="run failed runs again")
+    sw.add_argument("--figures", action="store_true", help="also each run's figure.png")
+    sw.add_argument("--trajectories", action="store_true",
+                    help="also each run's trajectory.csv")
+    sw.add_argument("--check", action="store_true",
+                    help="validate every run of the sweep, print how many, exit 0 or 2")
+    sw.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    sw.set_defaults(func=cmd_sweep)
 
 
 def _node_args(p: argparse.ArgumentParser, kind: str) -> None:
@@ -523,6 +579,7 @@ def parser() -> argparse.ArgumentParser:
         _node_args(np_, kind)
         np_.set_defaults(func=cmd_node)
     _operator_parsers(sub)
+    _sweep_parser(sub)
     rp = sub.add_parser("reproduce", help="reproduce the paper's simulation tables")
     rp.add_argument("what", choices=["paper"])
     rp.add_argument("--out", default="out/paper", metavar="DIR")

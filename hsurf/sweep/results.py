@@ -1,0 +1,179 @@
+"""A sweep's tables and figures, built from its run folders only.
+
+``results.csv`` is tidy: one row per run and agent and one per run (``node`` = ``run``); a column
+``run`` (the run's id), one per varied field under its ``--set`` name, ``seed``, ``node``, then
+every metric under its ``metrics.json`` name. ``summary.csv`` has one row per point of the sweep
+and metric (the ``run`` rows): the number of seeds, the median, the quartiles, min and max.
+Everything is computed from the files in ``runs/``, in the sweep's order, so a resumed sweep, or
+one run elsewhere, writes the same bytes.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import re
+import statistics
+from pathlib import Path
+from typing import Any
+
+from hsurf.sweep.spec import Run
+
+META_COLUMNS = ("run", "seed", "node")
+
+
+def cell(v: Any) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, int | str):
+        return str(v)
+    return json.dumps(v, sort_keys=True, separators=(",", ":"))
+
+
+def _node_key(node: str) -> tuple[int, int, str]:
+    if node == "run":
+        return (0, 0, node)
+    m = re.fullmatch(r"([a-z]+)(\d+)", node)
+    return (1, int(m.group(2)), node) if m else (2, 0, node)
+
+
+def metric_rows(metrics: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
+    """``(node, metrics)`` of a run: the run's aggregate first, then each agent."""
+    rows = [("run", metrics.get("run", {}))]
+    per = metrics.get("per_agent", {})
+    rows.extend((n, per[n]) for n in sorted(per, key=_node_key))
+    return rows
+
+
+def tidy_rows(runs: list[Run], fields: tuple[str, ...],
+              metrics: dict[str, dict[str, Any]]) -> tuple[list[str], list[list[str]]]:
+    names: set[str] = set()
+    for rid in metrics:
+        for _node, d in metric_rows(metrics[rid]):
+            names.update(k for k, v in d.items() if _scalar(v))
+    cols = sorted(names)
+    header = ["run", *fields, "seed", "node", *cols]
+    out: list[list[str]] = []
+    for r in runs:
+        mt = metrics.get(r.run_id)
+        if mt is None:
+            continue
+        for node, d in metric_rows(mt):
+            out.append([r.run_id, *(cell(r.point.get(f)) for f in fields), str(r.seed), node,
+                        *(cell(d.get(c)) for c in cols)])
+    return header, out
+
+
+def _scalar(v: Any) -> bool:
+    return v is None or isinstance(v, bool | int | float | str)
+
+
+def write_csv(path: Path, header: list[str], rows: list[list[str]]) -> None:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    w.writerows(rows)
+    path.write_text(buf.getvalue())
+
+
+def _num(v: Any) -> float | None:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return None
+    f = float(v)
+    return f if math.isfinite(f) else None
+
+
+def summary_rows(runs: list[Run], fields: tuple[str, ...],
+                 metrics: dict[str, dict[str, Any]]) -> tuple[list[str], list[list[str]]]:
+    """Median and spread across seeds of every run-level metric, per point."""
+    points: dict[str, tuple[dict[str, Any], list[dict[str, Any]]]] = {}
+    for r in runs:
+        key = json.dumps([r.point.get(f) for f in fields], sort_keys=True)
+        entry = points.setdefault(key, (r.point, []))
+        if r.run_id in metrics:
+            entry[1].append(metrics[r.run_id].get("run", {}))
+    names = sorted({k for _p, ms in points.values() for d in ms for k, v in d.items()
+                    if _num(v) is not None})
+    header = [*fields, "metric", "seeds", "median", "q25", "q75", "min", "max"]
+    out: list[list[str]] = []
+    for point, ms in points.values():
+        for k in names:
+            vals = sorted(x for d in ms if (x := _num(d.get(k))) is not None)
+            if not vals:
+                continue
+            q25, q75 = (statistics.quantiles(vals, n=4, method="inclusive")[::2]
+                        if len(vals) > 1 else (vals[0], vals[0]))
+            out.append([*(cell(point.get(f)) for f in fields), k, str(len(vals)),
+                        cell(float(statistics.median(vals))), cell(float(q25)), cell(float(q75)),
+                        cell(vals[0]), cell(vals[-1])])
+    return header, out
+
+
+def plot_all(out: Path, runs: list[Run], fields: tuple[str, ...],
+             metrics: dict[str, dict[str, Any]]) -> list[Path]:
+    """One PNG per run-level metric and axis: every seed, and the median per point; one line per
+    combination of the other axes."""
+    if not fields or not metrics:
+        return []
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = sorted({k for r in runs if r.run_id in metrics
+                    for k, v in metrics[r.run_id].get("run", {}).items()
+                    if _num(v) is not None and k != "agents"})
+    d = out / "plots"
+    d.mkdir(parents=True, exist_ok=True)
+    written = []
+    for axis in fields:
+        others = [f for f in fields if f != axis]
+        xs_all = list(dict.fromkeys(cell(r.point.get(axis)) for r in runs))
+        numeric = all(_num(r.point.get(axis)) is not None for r in runs)
+        for name in names:
+            fig, ax = plt.subplots(figsize=(6.4, 4.2))
+            groups: dict[str, list[Run]] = {}
+            for r in runs:
+                if r.run_id in metrics:
+                    label = ", ".join(f"{f}={cell(r.point.get(f))}" for f in others)
+                    groups.setdefault(label, []).append(r)
+            for label, rs in groups.items():
+                per_x: dict[str, list[float]] = {}
+                xval: dict[str, float] = {}
+                for r in rs:
+                    v = _num(metrics[r.run_id]["run"].get(name))
+                    if v is None:
+                        continue
+                    xk = cell(r.point.get(axis))
+                    per_x.setdefault(xk, []).append(v)
+                    xv = r.point.get(axis)
+                    xval[xk] = float(xv) if numeric else float(xs_all.index(xk))
+                keys = sorted(per_x, key=lambda k: xval[k])
+                if not keys:
+                    continue
+                line = ax.plot([xval[k] for k in keys],
+                               [statistics.median(per_x[k]) for k in keys], marker="o",
+                               label=label or None)[0]
+                for k in keys:
+                    ax.scatter([xval[k]] * len(per_x[k]), per_x[k], s=10, alpha=0.35,
+                               color=line.get_color())
+            if not numeric:
+                ax.set_xticks(range(len(xs_all)), xs_all)
+            ax.set_xlabel(axis)
+            ax.set_ylabel(name)
+            ax.set_title(f"{name} vs {axis} (median; dots: seeds)")
+            ax.grid(alpha=0.3)
+            if len(groups) > 1:
+                ax.legend(fontsize=8)
+            fig.tight_layout()
+            p = d / f"{name}__{axis}.png"
+            fig.savefig(p, dpi=90, metadata={"Software": "hsurf"})
+            plt.close(fig)
+            written.append(p)
+    return written

@@ -1,0 +1,149 @@
+"""hsurf sweep for real: local worker processes, a Dask cluster of separate processes, resume.
+
+The Dask cluster is the real thing: ``dask scheduler`` and two ``dask worker`` processes started
+here on free localhost ports (not a LocalCluster in this process); the same sweep run locally
+writes the same result tables, byte for byte.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from distributed import Client
+
+from hsurf.launcher import free_tcp_port
+from hsurf.sweep import DaskBackend, LocalBackend, build_spec, run_sweep
+
+ROOT = Path(__file__).resolve().parents[2]
+ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
+SPEC = dict(base={"agents": 2, "duration_s": 60.0},
+            vary=["controller.surge_n=0.4,0.8", "behaviour=heb-fencing,heb-milling"], seeds=2)
+
+
+def _files(out: Path) -> dict[str, bytes]:
+    return {p.relative_to(out).as_posix(): p.read_bytes() for p in sorted(out.rglob("*"))
+            if p.is_file() and p.name != "run.json" and "plots" not in p.parts}
+
+
+@pytest.fixture
+def dask_cluster(tmp_path: Path):
+    port = free_tcp_port()
+    addr = f"tcp://127.0.0.1:{port}"
+    logs = tmp_path / "dask-logs"
+    logs.mkdir()
+    stack = contextlib.ExitStack()
+    procs = []
+    # ``dask scheduler`` / ``dask worker``, as a user starts them (python -m dask: this Python).
+    for name, args in [("scheduler", ["scheduler", "--host", "127.0.0.1", "--port", str(port),
+                                      "--dashboard-address", ":0", "--no-show"]),
+                       *[(f"worker{i}", ["worker", addr, "--nworkers", "1", "--nthreads", "1",
+                                         "--no-dashboard", "--local-directory",
+                                         str(tmp_path / f"w{i}")]) for i in range(2)]]:
+        log = stack.enter_context(open(logs / f"{name}.log", "w"))  # noqa: SIM115
+        procs.append(subprocess.Popen([sys.executable, "-m", "dask", *args], env=ENV,
+                                      stdout=log, stderr=subprocess.STDOUT,
+                                      start_new_session=True))
+    try:
+        with Client(addr, timeout="120s") as c:
+            c.wait_for_workers(2, timeout=120)
+            workers = c.scheduler_info()["workers"]
+            assert len(workers) == 2
+            # Separate processes, none of them this one.
+            pids = c.run(os.getpid)
+            assert len(set(pids.values())) == 2 and os.getpid() not in pids.values()
+        yield addr
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+        stack.close()
+
+
+def test_dask_cluster_and_local_workers_write_the_same_tables(tmp_path: Path,
+                                                              dask_cluster: str) -> None:
+    spec = build_spec(**SPEC)
+    local = run_sweep(spec, tmp_path / "local", backend=LocalBackend(2), progress=False,
+                      plots=False)
+    dask = run_sweep(spec, tmp_path / "dask", backend=DaskBackend(dask_cluster), progress=False,
+                     plots=False)
+    assert len(local.ran) == len(dask.ran) == 8 and not local.failed and not dask.failed
+    a, b = _files(tmp_path / "local"), _files(tmp_path / "dask")
+    assert a.keys() == b.keys()
+    assert "results.csv" in a and "summary.csv" in a
+    for name in a:
+        assert a[name] == b[name], name
+    rows = a["results.csv"].decode().splitlines()
+    assert rows[0].startswith("run,controller.surge_n,behaviour,seed,node,")
+    assert len(rows) == 1 + 8 * 3  # one row per run and agent plus one per run
+    assert sum(r.split(",")[4] == "run" for r in rows[1:]) == 8
+
+
+def test_a_sweep_killed_half_way_resumes_without_rerunning(tmp_path: Path) -> None:
+    out = tmp_path / "sweep"
+    # Two short runs first, then long ones: the kill lands while a long one runs.
+    cmd = [sys.executable, "-m", "hsurf.cli", "sweep", "--agents", "1", "--out", str(out),
+           "--vary", "duration_s=20,1500", "--seeds", "2", "--jobs", "1", "-q"]
+    p = subprocess.Popen(cmd, env=ENV, start_new_session=True, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+    runs = out / "runs"
+
+    def finished() -> list[Path]:
+        return sorted(runs.glob("*/metrics.json")) if runs.is_dir() else []
+
+    deadline = time.monotonic() + 300
+    while len(finished()) < 2 and p.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    os.killpg(p.pid, signal.SIGKILL)  # the coordinator and its workers, mid-sweep
+    p.wait()
+    done_before = {f.parent.name: f.stat().st_mtime_ns for f in finished()}
+    assert 2 <= len(done_before) < 4, "the sweep was to be killed half-way"
+    assert not (out / "results.csv").exists()
+
+    ran: list[str] = []
+    spec = build_spec(base={"agents": 1}, vary=["duration_s=20,1500"], seeds=2)
+    res = run_sweep(spec, out, backend=LocalBackend(1), progress=False, plots=False,
+                    on_result=lambda run, r: ran.append(run.run_id))
+    assert set(res.reused) == set(done_before)
+    assert set(ran).isdisjoint(done_before) and len(ran) == 4 - len(done_before)
+    for rid, mtime in done_before.items():
+        assert (runs / rid / "metrics.json").stat().st_mtime_ns == mtime
+    rows = (out / "results.csv").read_text().splitlines()
+    assert len(rows) == 1 + 4 * 2
+    assert not list(runs.glob(".tmp-*"))
+
+    # A third start runs nothing; the table is the same bytes.
+    again = run_sweep(spec, out, backend=LocalBackend(1), progress=False, plots=False)
+    assert again.ran == [] and len(again.reused) == 4
+    assert (out / "results.csv").read_text().splitlines() == rows
+
+
+def test_failed_runs_are_kept_and_retried_on_request(tmp_path: Path) -> None:
+    spec = build_spec(base={"agents": 1, "duration_s": 10.0}, vary=["controller.window=3,4"])
+    res = run_sweep(spec, tmp_path, backend=LocalBackend(1), progress=False, plots=False)
+    assert len(res.ran) == 2
+    # Simulate a failure recorded by an earlier sweep (e.g. a worker that ran out of memory).
+    victim = tmp_path / "runs" / res.ran[1]
+    (victim / "metrics.json").unlink()
+    (victim / "failed.json").write_text(json.dumps({"error": "MemoryError: boom"}))
+    res2 = run_sweep(spec, tmp_path, backend=LocalBackend(1), progress=False, plots=False)
+    assert res2.ran == [] and res2.failed == {res.ran[1]: "MemoryError: boom"}
+    assert "MemoryError: boom" in (tmp_path / "failures.csv").read_text()
+    res3 = run_sweep(spec, tmp_path, backend=LocalBackend(1), progress=False, plots=True,
+                     retry_failed=True)
+    assert res3.ran == [res.ran[1]] and not res3.failed
+    assert not (tmp_path / "failures.csv").exists()
+    assert (tmp_path / "plots" / "mre_m__controller.window.png").stat().st_size > 1000
