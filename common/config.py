@@ -14,6 +14,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+import types
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,6 +27,13 @@ RANGE_DELAYS = ("protocol", "paper-sim")
 LAYOUTS = ("random", "explicit")
 RANGE_RATE_SOURCES = ("differenced", "doppler", "fused")  # see agent/range_rate.py
 FAILSAFE_ACTIONS = ("surface", "stop")  # see agent/service.py and docs/reliability.md
+# Sane upper bounds: a value beyond them is a typo (or an attack), not a scenario.
+MAX_DURATION_S = 1e6  # about 11.6 days of simulated time
+MAX_RANGE_M = 10000.0  # five times an acoustic modem's range at sea (2 km)
+MIN_RANGE_M = 0.1
+MAX_SCENARIO_BYTES = 1_000_000  # a scenario file is a few kB
+MAX_NAME_CHARS = 200
+REDACTED = "<redacted>"
 
 
 class ConfigError(ValueError):
@@ -137,7 +146,15 @@ class ScenarioConfig:
     faults: tuple[Any, ...] = ()  # [[faults]] tables (acoustic_channel_emulator/faults.py)
 
     def to_dict(self) -> dict[str, Any]:
+        """Every field, secrets included: only for 0600 files (common/files.write_private)."""
         return dataclasses.asdict(self)
+
+    def redacted_dict(self) -> dict[str, Any]:
+        """:meth:`to_dict` with the fleet key replaced by ``"<redacted>"``: for result files."""
+        d = self.to_dict()
+        if d["security"]["key_hex"]:
+            d["security"]["key_hex"] = REDACTED
+        return d
 
 
 _SECTIONS: dict[str, type] = {
@@ -177,24 +194,60 @@ def _choice(name: str, v: Any, allowed: tuple[str, ...]) -> str:
     return str(v)
 
 
+def _check_type(name: str, v: Any, hint: Any) -> None:
+    """Strict scalar types: a bool is not a number, a string is not a bool, numbers are finite.
+
+    Lists, tables and ``Any`` are checked where they are used (``validate``)."""
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        opts = [h for h in typing.get_args(hint) if h is not type(None)]
+        if v is None and len(opts) < len(typing.get_args(hint)):
+            return
+        hint = opts[0] if len(opts) == 1 else Any
+    if hint is bool:
+        if not isinstance(v, bool):
+            raise ConfigError(name, v, "true or false is required")
+    elif hint is int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise ConfigError(name, v, "an integer is required")
+    elif hint is float:
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise ConfigError(name, v, "a finite number is required")
+    elif hint is str:
+        if not isinstance(v, str):
+            raise ConfigError(name, v, "a string is required")
+    elif typing.get_origin(hint) is tuple and not isinstance(v, list | tuple):
+        raise ConfigError(name, v, "a list is required")
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
 def _build(cls: type, section: str, data: Any) -> Any:
     if not isinstance(data, dict):
         raise ConfigError(section, data, "must be a table")
-    names = {f.name for f in dataclasses.fields(cls)}
-    for k in data:
-        if k not in names:
-            raise ConfigError(f"{section}.{k}", data[k], f"unknown field; allowed: {sorted(names)}")
+    hints = _hints(cls)
+    for k, v in data.items():
+        if k not in hints:
+            raise ConfigError(f"{section}.{k}", v, f"unknown field; allowed: {sorted(hints)}")
+        _check_type(f"{section}.{k}", v, hints[k])
     return cls(**data)
 
 
 def validate(cfg: ScenarioConfig) -> ScenarioConfig:
     """Check every value; returns a normalised config or raises :class:`ConfigError`."""
+    import numpy as np
+
     from acoustic_channel_emulator.channel import ChannelConfigError, get_profile
     from common.shapes import ShapeError, parse_shape
 
+    _check_types(cfg)
+    if len(cfg.name) > MAX_NAME_CHARS or not cfg.name.isprintable():
+        raise ConfigError("name", cfg.name, f"printable text of at most {MAX_NAME_CHARS} "
+                          "characters")
     _int("agents", cfg.agents, lo=1, hi=127)
     _choice("behaviour", cfg.behaviour, BEHAVIOURS)
-    _num("duration_s", cfg.duration_s, lo=0.0, lo_open=True)
+    _num("duration_s", cfg.duration_s, lo=0.0, lo_open=True, hi=MAX_DURATION_S)
     _int("seed", cfg.seed, lo=0, hi=2**63 - 1)
     _choice("range_rate", cfg.range_rate, RANGE_RATE_SOURCES)
     from common.keys import KeyError_, check_fleet
@@ -207,6 +260,10 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
         shape = parse_shape(cfg.shape)
     except ShapeError as e:
         raise ConfigError("shape", cfg.shape, str(e)) from e
+    r_d = shape.r_d_array(np.linspace(0.0, 2 * math.pi, 721))
+    if not (np.all(np.isfinite(r_d)) and r_d.min() >= MIN_RANGE_M and r_d.max() <= MAX_RANGE_M):
+        raise ConfigError("shape", cfg.shape, f"the boundary must stay within {MIN_RANGE_M:g}.."
+                          f"{MAX_RANGE_M:g} m of the Floater")
     if cfg.behaviour.startswith("rvb") and shape.name != "circle":
         raise ConfigError("shape", cfg.shape, f"{cfg.behaviour} supports only circle:R (RVB is "
                           "range-only, section 2.2)")
@@ -245,15 +302,15 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
                           "profile's Doppler has neither noise nor resolution (infinite weight)")
     _num("controller.max_correction_deg", c.max_correction_deg, lo=0.0, hi=180.0, lo_open=True)
     _choice("controller.inside", c.inside, INSIDE_BEHAVIOURS)
-    _num("controller.inside_period_s", c.inside_period_s, lo=0.0, lo_open=True)
-    _num("controller.tick_s", c.tick_s, lo=0.0, lo_open=True)
+    _num("controller.inside_period_s", c.inside_period_s, lo=0.0, lo_open=True, hi=3600.0)
+    _num("controller.tick_s", c.tick_s, lo=0.0, lo_open=True, hi=60.0)
     _num("controller.depth_m", c.depth_m, lo=0.0, hi=100.0)
     _num("controller.failsafe_timeout_s", c.failsafe_timeout_s, lo=0.0, hi=3600.0)
     _num("controller.failsafe_cycles", c.failsafe_cycles, lo=0.0, hi=100.0)
     _choice("controller.failsafe_action", c.failsafe_action, FAILSAFE_ACTIONS)
     _num("controller.abort_radius_m", c.abort_radius_m, lo=0.0, hi=100000.0)
     v = cfg.vehicle
-    _num("vehicle.mass_kg", v.mass_kg, lo=0.0, lo_open=True)
+    _num("vehicle.mass_kg", v.mass_kg, lo=0.0, lo_open=True, hi=1000.0)
     _num("vehicle.heading_rate_deg_s", v.heading_rate_deg_s, lo=0.0, lo_open=True, hi=360.0)
     _num("vehicle.dt_s", v.dt_s, lo=0.0, lo_open=True, hi=1.0)
     _num("vehicle.current_x_mps", v.current_x_mps, lo=-5.0, hi=5.0)
@@ -264,12 +321,13 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
     _num("vehicle.wave_direction_deg", v.wave_direction_deg, lo=-360.0, hi=360.0)
     i = cfg.initial
     _choice("initial.layout", i.layout, LAYOUTS)
-    _num("initial.radius_m", i.radius_m, lo=0.0)
+    _num("initial.radius_m", i.radius_m, lo=0.0, hi=MAX_RANGE_M)
     positions: list[tuple[float, float, float]] = []
     for n, p in enumerate(i.positions):
         if not isinstance(p, list | tuple) or len(p) != 3:
             raise ConfigError(f"initial.positions[{n}]", p, "each entry is [x_m, y_m, heading_deg]")
-        positions.append(tuple(_num(f"initial.positions[{n}]", q) for q in p))  # type: ignore[arg-type]
+        positions.append(tuple(_num(f"initial.positions[{n}]", q, lo=-MAX_RANGE_M,
+                                         hi=MAX_RANGE_M) for q in p))  # type: ignore[arg-type]
     if i.layout == "explicit" and len(positions) < cfg.agents:
         raise ConfigError("initial.positions", list(i.positions),
                           f"layout 'explicit' needs one [x, y, heading_deg] per agent "
@@ -287,6 +345,9 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
     from common.auth import MODES, parse_key
 
     _choice("security.auth", cfg.security.auth, MODES)
+    if cfg.security.key_hex == REDACTED:
+        raise ConfigError("security.key_hex", REDACTED, "this scenario was written with the key "
+                          "redacted: give the fleet key (--set security.key_hex=HEX)")
     if cfg.security.auth != "off":
         try:
             parse_key(cfg.security.key_hex)
@@ -303,6 +364,26 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
         cfg, shape=shape.spec(), faults=faults,
         initial=dataclasses.replace(i, positions=tuple(positions)), floater=_floater(cfg.floater),
     )
+
+
+def _check_types(cfg: ScenarioConfig) -> None:
+    hints = _hints(ScenarioConfig)
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if f.name in _SECTIONS:
+            if not isinstance(v, _SECTIONS[f.name]):
+                raise ConfigError(f.name, v, "must be a table")
+            sh = _hints(_SECTIONS[f.name])
+            for g in dataclasses.fields(v):
+                _check_type(f"{f.name}.{g.name}", getattr(v, g.name), sh[g.name])
+        elif f.name == "channel":
+            if not isinstance(v, dict):
+                raise ConfigError("channel", v, "must be a table of profile overrides")
+        elif f.name == "faults":
+            if not isinstance(v, list | tuple):
+                raise ConfigError("faults", v, "a list of [[faults]] tables is required")
+        else:
+            _check_type(f.name, v, hints[f.name])
 
 
 FLOATER_MAX_SPEED_MPS = 5.0
@@ -327,7 +408,7 @@ def _floater(f: FloaterConfig) -> FloaterConfig:
         name = f"floater.waypoints[{n}]"
         if not isinstance(w, list | tuple) or len(w) != 3:
             raise ConfigError(name, w, "each waypoint is [t_s, x_m, y_m]")
-        t, x, y = (_num(name, q) for q in w)
+        t, x, y = (_num(name, q, lo=-MAX_DURATION_S, hi=MAX_DURATION_S) for q in w)
         if t <= prev[0]:
             raise ConfigError(name, list(w), f"times must increase, after {prev[0]:g} s "
                               "(the Floater starts at (0, 0) at t = 0)")
@@ -351,6 +432,8 @@ _TOP = {f.name for f in dataclasses.fields(ScenarioConfig)}
 
 def from_dict(data: dict[str, Any]) -> ScenarioConfig:
     """Build and validate a config from a mapping shaped like the TOML file."""
+    if not isinstance(data, dict):
+        raise ConfigError("SCENARIO", data, "must be a table of scenario fields")
     data = dict(data)
     kwargs: dict[str, Any] = {}
     scen = data.pop("scenario", {})
@@ -374,31 +457,57 @@ def from_dict(data: dict[str, Any]) -> ScenarioConfig:
     return validate(cfg)
 
 
+def _read(p: Path) -> dict[str, Any]:
+    """The mapping in a scenario file (TOML, or JSON for a resolved scenario)."""
+    import json
+
+    kind = "JSON" if p.suffix == ".json" else "TOML"
+    try:
+        if p.is_dir():
+            raise ConfigError("SCENARIO", str(p), "is a folder: a scenario file is required")
+        with p.open("rb") as f:
+            raw = f.read(MAX_SCENARIO_BYTES + 1)
+        if len(raw) > MAX_SCENARIO_BYTES:
+            raise ConfigError("SCENARIO", str(p), f"larger than {MAX_SCENARIO_BYTES} bytes: "
+                              "not a scenario file")
+        text = raw.decode("utf-8")
+        # A resolved scenario, as the launcher hands it to processes, is JSON.
+        data = json.loads(text) if kind == "JSON" else tomllib.loads(text)
+    except ConfigError:
+        raise
+    except FileNotFoundError:
+        raise ConfigError("SCENARIO", str(p), "file not found") from None
+    except OSError as e:
+        raise ConfigError("SCENARIO", str(p), f"cannot read the file ({e.strerror})") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError("SCENARIO", str(p), f"not UTF-8 text (byte {raw[e.start]:#04x} at "
+                          f"offset {e.start})") from None
+    except RecursionError:
+        raise ConfigError("SCENARIO", str(p), f"not valid {kind} (nested too deeply)") from None
+    except ValueError as e:  # tomllib.TOMLDecodeError, json.JSONDecodeError
+        raise ConfigError("SCENARIO", str(p), f"not valid {kind} ({e})") from None
+    if not isinstance(data, dict):
+        raise ConfigError("SCENARIO", str(p), f"{kind} must hold a table of scenario fields")
+    return data
+
+
 def load(path: str | Path | None, overrides: dict[str, Any] | None = None) -> ScenarioConfig:
     """Read a scenario TOML (None: the defaults) and apply ``overrides`` (dotted names allowed)."""
-    data: dict[str, Any] = {}
-    if path is not None:
-        p = Path(path)
-        try:
-            if p.suffix == ".json":  # a resolved scenario, as the launcher hands it to processes
-                import json
-
-                data = json.loads(p.read_text())
-            else:
-                data = tomllib.loads(p.read_text())
-        except FileNotFoundError as e:
-            raise ConfigError("SCENARIO", str(p), "file not found") from e
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError("SCENARIO", str(p), f"not valid TOML ({e})") from e
-        except ValueError as e:  # json.JSONDecodeError
-            raise ConfigError("SCENARIO", str(p), f"not valid JSON ({e})") from e
-    flat = dict(data.pop("scenario", {}) or {})
+    data: dict[str, Any] = {} if path is None else _read(Path(path))
+    flat = data.pop("scenario", {})
+    if not isinstance(flat, dict):
+        raise ConfigError("scenario", flat, "must be a table")
     merged: dict[str, Any] = {**data, **flat}
     for k, v in (overrides or {}).items():
         if "." in k:
             sec, name = k.split(".", 1)
-            merged.setdefault(sec, {})
-            merged[sec] = {**merged[sec], name: v}
+            if sec not in _SECTIONS and sec != "channel":
+                raise ConfigError(k, v, f"{sec!r} is not a table; tables: "
+                                  f"{', '.join([*_SECTIONS, 'channel'])}")
+            base = merged.get(sec, {})
+            if not isinstance(base, dict):
+                raise ConfigError(sec, base, "must be a table")
+            merged[sec] = {**base, name: v}
         else:
             merged[k] = v
     return from_dict(merged)

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from common.config import BEHAVIOURS, RANGE_RATE_SOURCES, ConfigError, load
+from common.files import check_out_dir, check_out_file, private_dir
 
 HIL_TIME_SCALE = 5.0  # hsurf sim --hil: the pty round trips stay small in simulated time
 
@@ -46,6 +47,23 @@ class Parser(argparse.ArgumentParser):
         super().__init__(*args, **kwargs)
         self._negative_number_matcher = NEGATIVE_VALUE
 
+    def error(self, message: str) -> Any:  # type: ignore[override]
+        """One line and exit 2, like every other bad input of hsurf."""
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _finite(text: str) -> float:
+    """argparse type of every number option: finite (no nan, no inf)."""
+    import math
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"{text!r} is invalid: a finite number is required")
+    return v
+
 
 def _value(text: str) -> Any:
     """``--set`` values: numbers, booleans, lists as Python/TOML literals, else the string."""
@@ -65,7 +83,7 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--shape", help="circle:R | square:L | star:R_OUT,R_IN | ellipse:A,B | "
                                    "polygon:x1,y1;x2,y2;...")
     p.add_argument("--agents", type=int, metavar="N")
-    p.add_argument("--duration", type=float, metavar="S", help="simulated seconds")
+    p.add_argument("--duration", type=_finite, metavar="S", help="simulated seconds")
     p.add_argument("--profile", help="acoustic channel profile: paper | pool | field")
     p.add_argument("--seed", type=int)
     p.add_argument("--range-rate", choices=RANGE_RATE_SOURCES,
@@ -106,6 +124,7 @@ def cmd_run(a: argparse.Namespace) -> int:
     from hsurf.simulation import run_scenario
 
     cfg = load(a.scenario, _overrides(a))
+    check_out_dir(a.out)
     res = run_scenario(cfg, a.out)
     print(json.dumps(res.metrics["run"], indent=2, sort_keys=True))
     print(f"wrote {a.out}/metrics.json, trajectory.csv, figure.png")
@@ -117,6 +136,12 @@ def cmd_reproduce(a: argparse.Namespace) -> int:
 
     if a.what != "paper":
         raise ConfigError("reproduce", a.what, "allowed: paper")
+    if not 1 <= a.seeds <= 1000:
+        raise ConfigError("--seeds", a.seeds, "allowed range 1..1000")
+    if not 1 <= a.jobs <= 256:
+        raise ConfigError("--jobs", a.jobs, "allowed range 1..256")
+    load(None, {"duration_s": a.duration})  # the bounds of every scenario's duration
+    check_out_dir(a.out)
     reproduce_paper(Path(a.out), seeds=a.seeds, duration_s=a.duration, jobs=a.jobs)
     print(f"wrote {a.out}/results.json and {a.out}/paper.md")
     return 0
@@ -186,9 +211,9 @@ def _node_args(p: argparse.ArgumentParser, kind: str) -> None:
         _scenario_args(p)
         p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                        help="the router, e.g. tcp/127.0.0.1:7447 (repeatable)")
-        p.add_argument("--epoch", type=float, help="Unix time of simulated t = 0 "
+        p.add_argument("--epoch", type=_finite, help="Unix time of simulated t = 0 "
                        "(simulation); absent: the wall clock (hardware)")
-        p.add_argument("--time-scale", type=float, default=1.0, metavar="X")
+        p.add_argument("--time-scale", type=_finite, default=1.0, metavar="X")
         p.add_argument("--user", help="Zenoh user (transport/auth/usrpwd)")
         p.add_argument("--password", help="Zenoh password")
     if kind == "agent":
@@ -256,12 +281,17 @@ def cmd_node(a: argparse.Namespace) -> int:
 
 def cmd_sim(a: argparse.Namespace) -> int:
     from hsurf.launcher import LaunchError, run_distributed
+    from hsurf.nodes import check_endpoint, check_time
 
     cfg = load(a.scenario, _overrides(a))
     if a.time_scale is None:  # serial latency counts in simulated time: HIL runs slower
         a.time_scale = HIL_TIME_SCALE if a.hil else 10.0
-    if not a.time_scale > 0:
-        raise ConfigError("--time-scale", a.time_scale, "must be > 0")
+    check_time(None, a.time_scale)
+    if a.listen is not None:  # the launcher connects to it: TCP only
+        check_endpoint("--listen", a.listen, ("tcp",))
+    check_out_dir(a.out)
+    if a.record is not None:
+        check_out_file(a.record, "--record")
     from tqdm import tqdm
 
     bar = tqdm(total=cfg.duration_s, unit="sim s", desc="hsurf sim", disable=a.quiet)
@@ -310,6 +340,14 @@ def _datum(text: str | None) -> tuple[float, float] | None:
     return lat, lon
 
 
+def _connect(endpoints: list[str]) -> list[str]:
+    from hsurf.nodes import check_endpoint
+
+    for ep in endpoints:
+        check_endpoint("--connect", ep)
+    return endpoints or ["tcp/127.0.0.1:7447"]
+
+
 def _fleet(name: str) -> str:
     from common.keys import KeyError_, check_fleet
 
@@ -347,9 +385,12 @@ def cmd_monitor(a: argparse.Namespace) -> int:
     except ValueError as e:
         raise ConfigError("--listen", a.listen, str(e)) from None
     zcfg, fleet, datum = _zenoh_file(a.zenoh_config), _fleet(a.fleet), _datum(a.datum)
+    connect = _connect(a.connect)
+    if a.record is not None:
+        check_out_file(a.record, "--record")
 
     async def main(stop: Any) -> int:
-        return await serve_monitor(connect=a.connect or ["tcp/127.0.0.1:7447"], fleet=fleet,
+        return await serve_monitor(connect=connect, fleet=fleet,
                                    listen=a.listen, role=a.role, zenoh_config=zcfg,
                                    record=a.record, foxglove=a.foxglove, datum=datum, stop=stop)
 
@@ -369,13 +410,14 @@ def cmd_record(a: argparse.Namespace) -> int:
     zcfg, fleet, datum = _zenoh_file(a.zenoh_config), _fleet(a.fleet), _datum(a.datum)
     if a.duration is not None and not a.duration > 0:
         raise ConfigError("--duration", a.duration, "must be > 0 (wall seconds)")
+    connect = _connect(a.connect)
+    check_out_file(a.out, "--out")
 
     async def main(stop: Any) -> int:
         from common.zenoh_bus import ZenohBus
         from hsurf.recording import McapRecorder
 
-        bus = await ZenohBus.open(mode="client", connect=a.connect or ["tcp/127.0.0.1:7447"],
-                                  config_json=zcfg)
+        bus = await ZenohBus.open(mode="client", connect=connect, config_json=zcfg)
         rec = McapRecorder(bus, Keys(fleet), a.out, foxglove=a.foxglove, datum=datum)
         task = asyncio.create_task(rec.run())
         print(f"hsurf record: recording fleet {fleet!r} to {a.out}"
@@ -404,6 +446,7 @@ def cmd_replay(a: argparse.Namespace) -> int:
     if a.figure:
         from hsurf.recording import range_error_figure
 
+        check_out_file(a.figure, "--figure")
         try:
             out = range_error_figure(a.file, a.figure)
         except ValueError as e:
@@ -415,6 +458,14 @@ def cmd_replay(a: argparse.Namespace) -> int:
         raise ConfigError("--speed", a.speed, "must be > 0 (0: as fast as possible)")
     if a.connect and a.listen:
         raise ConfigError("--listen", a.listen, "give --listen or --connect, not both")
+    if not 0 <= a.delay <= 3600:
+        raise ConfigError("--delay", a.delay, "allowed range 0..3600 (wall seconds)")
+    if a.connect:
+        _connect(a.connect)
+    if a.listen:
+        from hsurf.nodes import check_endpoint
+
+        check_endpoint("--listen", a.listen)
     zcfg = _zenoh_file(a.zenoh_config)
     listen = a.listen or (None if a.connect else "tcp/127.0.0.1:7447")
 
@@ -465,13 +516,20 @@ def cmd_access(a: argparse.Namespace) -> int:
             if n in users:
                 raise ConfigError(f"--{role}", n, "user name given twice")
             users[n] = role
-    out = Path(a.out)
+    from hsurf.nodes import check_endpoint
+
     listen = a.listen or ["tcp/0.0.0.0:7447" if a.no_tls else "tls/0.0.0.0:7447"]
+    for ep in listen:
+        check_endpoint("--listen", ep)
     tls = None
     if not a.no_tls:
         if not a.host:
             raise ConfigError("--host", None, "name the Floater's address(es) on the WiFi for "
                                               "its certificate, e.g. --host 192.168.4.1")
+        for h in a.host:
+            _check_host(h)
+    out = private_dir(check_out_dir(a.out))  # it holds every password and the router's key
+    if not a.no_tls:
         tls = make_certificates(out / "tls", a.host)
     try:
         files = write_access(out, fleet, users, listen=listen, tls=tls)
@@ -481,6 +539,21 @@ def cmd_access(a: argparse.Namespace) -> int:
           + ", ".join(f"{u} ({r})" for u, r in users.items())
           + (f"; CA certificate {tls.ca_cert}" if tls else ""))
     return 0
+
+
+def _check_host(h: str) -> None:
+    """An IP address or a DNS name (it goes into the certificate's subjectAltName)."""
+    import ipaddress
+    import re
+
+    try:
+        ipaddress.ip_address(h.strip("[]"))
+        return
+    except ValueError:
+        pass
+    label = r"(?!-)[A-Za-z0-9-]{1,63}(?<!-)"
+    if len(h) > 253 or not re.fullmatch(rf"{label}(\.{label})*\.?", h):
+        raise ConfigError("--host", h, "an IP address or a DNS name, e.g. 192.168.4.1")
 
 
 def _operator_parsers(sub: Any) -> None:
@@ -522,7 +595,7 @@ def _operator_parsers(sub: Any) -> None:
     rc = sub.add_parser("record", help="record every bus sample of a fleet to MCAP")
     zenoh_args(rc)
     rc.add_argument("--out", required=True, metavar="FILE.mcap")
-    rc.add_argument("--duration", type=float, metavar="S", help="stop after S wall seconds")
+    rc.add_argument("--duration", type=_finite, metavar="S", help="stop after S wall seconds")
     rc.set_defaults(func=cmd_record)
     rpl = sub.add_parser("replay", help="play a recorded MCAP file back on a bus")
     rpl.add_argument("file", metavar="FILE.mcap")
@@ -532,10 +605,10 @@ def _operator_parsers(sub: Any) -> None:
     rpl.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                      help="replay onto an existing bus instead (acting keys are skipped)")
     rpl.add_argument("--zenoh-config", metavar="FILE.json")
-    rpl.add_argument("--speed", type=float, default=1.0, metavar="X",
+    rpl.add_argument("--speed", type=_finite, default=1.0, metavar="X",
                      help="times the recorded pace (default 1; 0: as fast as possible)")
     rpl.add_argument("--loop", action="store_true", help="start again at the end")
-    rpl.add_argument("--delay", type=float, default=0.0, metavar="S",
+    rpl.add_argument("--delay", type=_finite, default=0.0, metavar="S",
                      help="wait S seconds before playing (let dashboards connect)")
     rpl.add_argument("--all-keys", action="store_true",
                      help="with --connect, replay operator/command, modem tx and vehicle cmd too")
@@ -554,7 +627,7 @@ def parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_run)
     sm = sub.add_parser("sim", help="the scenario as separate processes over Zenoh")
     _scenario_args(sm)
-    sm.add_argument("--time-scale", type=float, default=None, metavar="X",
+    sm.add_argument("--time-scale", type=_finite, default=None, metavar="X",
                     help=f"simulated seconds per wall second (default 10, with --hil "
                          f"{HIL_TIME_SCALE:g})")
     sm.add_argument("--listen", metavar="ENDPOINT",
@@ -584,7 +657,7 @@ def parser() -> argparse.ArgumentParser:
     rp.add_argument("what", choices=["paper"])
     rp.add_argument("--out", default="out/paper", metavar="DIR")
     rp.add_argument("--seeds", type=int, default=9, help="seeds per row (median reported)")
-    rp.add_argument("--duration", type=float, default=1000.0)
+    rp.add_argument("--duration", type=_finite, default=1000.0)
     rp.add_argument("--jobs", type=int, default=2, help="worker processes")
     rp.set_defaults(func=cmd_reproduce)
     return p

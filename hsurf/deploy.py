@@ -287,9 +287,17 @@ def _check_addresses(cfg: NodeConfig) -> None:
 def load_node_config(path: str | Path, expect_kind: str | None = None) -> NodeConfig:
     p = Path(path)
     try:
-        raw = tomllib.loads(p.read_text())
+        if p.is_dir():
+            raise ConfigError("--config", str(path), "is a folder: a node config file is required")
+        raw_bytes = p.read_bytes()
+        raw = tomllib.loads(raw_bytes.decode("utf-8"))
     except OSError as e:
         raise ConfigError("--config", str(path), f"cannot read the file ({e.strerror})") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError("--config", str(path), f"not UTF-8 text (byte "
+                          f"{raw_bytes[e.start]:#04x} at offset {e.start})") from None
+    except RecursionError:
+        raise ConfigError("--config", str(path), "not valid TOML (nested too deeply)") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError("--config", str(path), f"not valid TOML ({e})") from None
     unknown = sorted(set(raw) - set(_SECTIONS))

@@ -12,6 +12,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from common.files import save_with
 from common.keys import FLOATER
 from common.shapes import parse_shape
 
@@ -65,5 +66,7 @@ def run_figure(cfg: Any, rec: Any, metrics: dict[str, Any], path: Path) -> None:
     fig.suptitle(f"{cfg.behaviour}, {cfg.agents} agent(s), {cfg.shape}, profile {cfg.profile}, "
                  f"seed {cfg.seed}\n{summary}", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110, metadata=_META)
-    plt.close(fig)
+    try:  # whole or not at all (common/files.py)
+        save_with(path, lambda tmp: fig.savefig(tmp, dpi=110, metadata=_META, format="png"))
+    finally:
+        plt.close(fig)

@@ -133,6 +133,18 @@ def write_credentials(zdir: Path, fleet: str, nodes: list[str]) -> dict[str, Pat
     return files
 
 
+def write_scenario_files(cfg: ScenarioConfig, out: Path) -> Path:
+    """``OUT/scenario.json`` with the fleet key redacted (world-readable, a result file) and the
+    full scenario in ``OUT/zenoh/scenario.json`` (0600 in a 0700 folder, beside the
+    credentials), whose path the processes get on their command line."""
+    from common.files import private_dir, write_atomic, write_private
+
+    write_atomic(out / "scenario.json",
+                 json.dumps(cfg.redacted_dict(), indent=2, sort_keys=True) + "\n")
+    return write_private(private_dir(out / "zenoh") / "scenario.json",
+                         json.dumps(cfg.to_dict(), indent=2, sort_keys=True) + "\n")
+
+
 def free_tcp_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -325,7 +337,7 @@ def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None
     MCAP file that receives every bus sample of the run (:mod:`hsurf.recording`). ``hil``: a
     modem kind (``s2c``, ``micromodem``): hardware in the loop, the real serial drivers against
     emulated devices on ptys (:mod:`hsurf.hil`)."""
-    from hsurf.simulation import compute_metrics, trajectory_csv
+    from hsurf.simulation import compute_metrics, write_results
 
     out.mkdir(parents=True, exist_ok=True)
     listen = listen or f"tcp/127.0.0.1:{free_tcp_port()}"
@@ -342,8 +354,7 @@ def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None
         from hsurf.hil import prepare
 
         launcher.node_args = prepare(cfg, out, listen, hil)
-    scenario_json = out / "scenario.json"
-    scenario_json.write_text(json.dumps(cfg.to_dict(), indent=2, sort_keys=True) + "\n")
+    scenario_json = write_scenario_files(cfg, out)  # the private one, for the processes
     print(f"hsurf sim: router listening on {listen} (connect clients to "
           f"{connect_endpoint(listen)}); fleet {cfg.fleet!r}, time scale {time_scale:g}"
           + (f"; observer credentials in {out / 'zenoh' / 'observer.json'}" if secure else ""),
@@ -363,12 +374,7 @@ def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None
     }
     if hil is not None:
         metrics["distributed"]["hil"] = hil
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
-    (out / "trajectory.csv").write_text(trajectory_csv(rec))
-    if cfg.output.figure if figure is None else figure:
-        from hsurf.figures import run_figure
-
-        run_figure(cfg, rec, metrics, out / "figure.png")
+    write_results(cfg, out, metrics, rec, cfg.output.figure if figure is None else figure)
     return metrics
 
 

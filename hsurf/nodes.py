@@ -75,6 +75,44 @@ def plan(opts: NodeOptions, cfg: ScenarioConfig) -> str:
     return "\n".join(lines)
 
 
+ENDPOINT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream")
+MAX_EPOCH = 1e10  # Unix time in the year 2286
+MAX_TIME_SCALE = 1000.0
+
+
+def check_endpoint(option: str, ep: Any, protocols: tuple[str, ...] = ENDPOINT_PROTOCOLS
+                   ) -> tuple[str, str, int]:
+    """A Zenoh endpoint ``PROTO/HOST:PORT`` (``unixsock-stream/PATH``); returns (proto, host,
+    port) or raises ConfigError naming the option. Metadata (``?...``) and config (``#...``)
+    suffixes are allowed, as Zenoh allows them."""
+    allowed = f"expected {'|'.join(protocols)}/HOST:PORT, e.g. tcp/127.0.0.1:7447"
+    if not isinstance(ep, str) or not ep.isprintable() or any(c.isspace() for c in ep):
+        raise ConfigError(option, ep, allowed)
+    proto, _, rest = ep.partition("/")
+    rest = rest.split("?", 1)[0].split("#", 1)[0]
+    if proto not in protocols or not rest:
+        raise ConfigError(option, ep, allowed)
+    if proto == "unixsock-stream":
+        return proto, rest, 0
+    host, sep, port = rest.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ConfigError(option, ep, f"{allowed} (port 1..65535)")
+    if host.startswith("[") != host.endswith("]"):
+        raise ConfigError(option, ep, f"{allowed} (IPv6 in brackets: tcp/[::1]:7447)")
+    return proto, host.strip("[]"), int(port)
+
+
+def check_time(epoch: float | None, time_scale: float) -> None:
+    """``--epoch`` and ``--time-scale``: finite, in range (a NaN epoch never starts)."""
+    import math
+
+    if epoch is not None and not (isinstance(epoch, int | float) and math.isfinite(epoch)
+                                  and 0 <= epoch <= MAX_EPOCH):
+        raise ConfigError("--epoch", epoch, f"Unix time in seconds, 0..{MAX_EPOCH:g}")
+    if not (isinstance(time_scale, int | float) and 0 < time_scale <= MAX_TIME_SCALE):
+        raise ConfigError("--time-scale", time_scale, f"must be > 0 and <= {MAX_TIME_SCALE:g}")
+
+
 def check(opts: NodeOptions, cfg: ScenarioConfig) -> None:
     """Validate what the options and the scenario say together; raise ConfigError if wrong."""
     if opts.kind not in NODE_KINDS:
@@ -87,11 +125,8 @@ def check(opts: NodeOptions, cfg: ScenarioConfig) -> None:
         raise ConfigError("--connect", None, "an endpoint is required, e.g. tcp/127.0.0.1:7447")
     for name, eps in (("--connect", opts.connect), ("--listen", opts.listen)):
         for ep in eps:
-            proto, _, rest = ep.partition("/")
-            if proto not in ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream") or not rest:
-                raise ConfigError(name, ep, "expected PROTO/ADDRESS, e.g. tcp/127.0.0.1:7447")
-    if not opts.time_scale > 0:
-        raise ConfigError("--time-scale", opts.time_scale, "must be > 0")
+            check_endpoint(name, ep)
+    check_time(opts.epoch, opts.time_scale)
     if opts.zenoh_config is not None:
         from common.zenoh_bus import make_config
 

@@ -388,14 +388,27 @@ def run_scenario(cfg: ScenarioConfig, out_dir: str | Path | None = None,
     }
     out = None
     if out_dir is not None:
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
-        (out / "trajectory.csv").write_text(trajectory_csv(swarm.recorder))
-        (out / "scenario.json").write_text(json.dumps(cfg.to_dict(), indent=2, sort_keys=True)
-                                           + "\n")
-        if cfg.output.figure if figure is None else figure:
-            from hsurf.figures import run_figure
-
-            run_figure(cfg, swarm.recorder, metrics, out / "figure.png")
+        out = write_results(cfg, Path(out_dir), metrics, swarm.recorder,
+                            cfg.output.figure if figure is None else figure)
     return RunResult(metrics, out, swarm)
+
+
+def write_results(cfg: ScenarioConfig, out: Path, metrics: dict[str, Any], rec: TruthRecorder,
+                  figure: bool) -> Path:
+    """metrics.json, trajectory.csv, scenario.json (fleet key redacted) and figure.png.
+
+    Each file is written whole (temporary file + rename) and metrics.json last, after the
+    previous run's is removed: a folder with a metrics.json holds one complete run."""
+    from common.files import write_atomic
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").unlink(missing_ok=True)
+    write_atomic(out / "trajectory.csv", trajectory_csv(rec))
+    write_atomic(out / "scenario.json",
+                 json.dumps(cfg.redacted_dict(), indent=2, sort_keys=True) + "\n")
+    if figure:
+        from hsurf.figures import run_figure
+
+        run_figure(cfg, rec, metrics, out / "figure.png")
+    write_atomic(out / "metrics.json", json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    return out
