@@ -139,6 +139,15 @@ class Keys:
     def alive(self, node: str) -> str:
         return f"{self.prefix}/alive/{node}"
 
+    # -- views for Foxglove (written by the recorder to MCAP and its live servers, not the bus) --
+    def foxglove_map(self, node: str) -> str:
+        """A node's ``foxglove.LocationFix`` for Foxglove's map panel."""
+        return f"{self.prefix}/foxglove/map/{check_node(node)}"
+
+    def foxglove_scene(self) -> str:
+        """The ``foxglove.SceneUpdate`` (boundary, range rings, vehicles) for the 3D panel."""
+        return f"{self.prefix}/foxglove/scene"
+
 
 def parse_modem_key(key: str) -> tuple[str, str, str, str]:
     """``hsurf/<fleet>/modem/<node>/<tx|rx>/<kind>`` -> (fleet, node, direction, kind)."""

@@ -377,6 +377,18 @@ def _run_until_signal(main: Any) -> int:
         return 0
 
 
+def _live_args(a: argparse.Namespace) -> None:
+    from hsurf.foxglove_ws import parse_host_port
+
+    for opt in ("foxglove", "lichtblick"):
+        v = getattr(a, opt)
+        if v is not None:
+            try:
+                parse_host_port(v)
+            except ValueError as e:
+                raise ConfigError(f"--{opt}", v, str(e)) from None
+
+
 def cmd_monitor(a: argparse.Namespace) -> int:
     from hsurf.monitor.server import parse_listen, serve_monitor
 
@@ -388,11 +400,13 @@ def cmd_monitor(a: argparse.Namespace) -> int:
     connect = _connect(a.connect)
     if a.record is not None:
         check_out_file(a.record, "--record")
+    _live_args(a)
 
     async def main(stop: Any) -> int:
         return await serve_monitor(connect=connect, fleet=fleet,
                                    listen=a.listen, role=a.role, zenoh_config=zcfg,
-                                   record=a.record, foxglove=a.foxglove, datum=datum, stop=stop)
+                                   record=a.record, foxglove=a.foxglove, datum=datum, stop=stop,
+                                   lichtblick=a.lichtblick)
 
     try:
         return _run_until_signal(main)
@@ -408,6 +422,7 @@ def cmd_record(a: argparse.Namespace) -> int:
     from common.keys import Keys
 
     zcfg, fleet, datum = _zenoh_file(a.zenoh_config), _fleet(a.fleet), _datum(a.datum)
+    _live_args(a)
     if a.duration is not None and not a.duration > 0:
         raise ConfigError("--duration", a.duration, "must be > 0 (wall seconds)")
     connect = _connect(a.connect)
@@ -418,10 +433,14 @@ def cmd_record(a: argparse.Namespace) -> int:
         from hsurf.recording import McapRecorder
 
         bus = await ZenohBus.open(mode="client", connect=connect, config_json=zcfg)
-        rec = McapRecorder(bus, Keys(fleet), a.out, foxglove=a.foxglove, datum=datum)
+        rec = McapRecorder(bus, Keys(fleet), a.out, foxglove=a.foxglove, datum=datum,
+                           lichtblick=a.lichtblick)
+        await rec.start_live()
         task = asyncio.create_task(rec.run())
         print(f"hsurf record: recording fleet {fleet!r} to {a.out}"
-              + (f", live on ws://{rec.foxglove_url}" if a.foxglove else ""), flush=True)
+              + (f", live on ws://{rec.foxglove_url}" if a.foxglove else "")
+              + (f", {rec.lichtblick.url} (foxglove.websocket.v1)" if rec.lichtblick else ""),
+              flush=True)
         try:
             with contextlib.suppress(asyncio.TimeoutError):
                 await asyncio.wait_for(stop.wait(), a.duration)
@@ -582,6 +601,9 @@ def _operator_parsers(sub: Any) -> None:
                        help="latitude,longitude of local x/y = 0 for Foxglove's map")
         p.add_argument("--foxglove", metavar="HOST:PORT",
                        help="also serve every sample live to Foxglove (foxglove.sdk.v1)")
+        p.add_argument("--lichtblick", metavar="HOST:PORT",
+                       help="also serve every sample live over foxglove.websocket.v1 "
+                            "(Lichtblick, Foxglove Studio 1.x)")
 
     mo = sub.add_parser("monitor", help="the operators' web dashboard")
     zenoh_args(mo)

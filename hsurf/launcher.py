@@ -226,13 +226,15 @@ class Launcher:
             self._spawn(n, ["agent", str(scenario_json), "--id", str(i), *common,
                             *self._zargs(n), *na.get(n, [])])
 
-    def stop_all(self, timeout_s: float = 5.0) -> dict[str, int | None]:
-        """SIGTERM in order (agents, floater, emulator, router); SIGKILL what outlives it."""
+    def stop_all(self, timeout_s: float = 5.0, *,
+                 keep_router: bool = False) -> dict[str, int | None]:
+        """SIGTERM in order (agents, floater, emulator, router unless ``keep_router``); SIGKILL
+        what outlives it."""
         order = sorted(self.procs, key=lambda p: (
             0 if p.name.startswith("agent") else 1 if p.name == FLOATER
             else 2 if p.name == "emulator" else 3))
         codes: dict[str, int | None] = {}
-        for group in (0, 1, 2, 3):
+        for group in (0, 1, 2) if keep_router else (0, 1, 2, 3):
             members = [p for p in order if _rank(p.name) == group]
             for p in members:
                 if p.popen.poll() is None:
@@ -270,7 +272,7 @@ async def _record(launcher: Launcher, epoch: float, progress: Any,
         if record is not None:  # every bus sample of the run, from before t = 0
             from hsurf.recording import McapRecorder
 
-            mcap = McapRecorder(bus, keys, record)
+            mcap = McapRecorder(bus, keys, record, epoch=epoch, clock=clock)
             mcap_task = asyncio.create_task(mcap.run())
         alive = bus.subscribe_alive(keys.alive("**"))
         rec = TruthRecorder(bus, keys)
@@ -317,6 +319,9 @@ async def _record(launcher: Launcher, epoch: float, progress: Any,
         return rec, info
     finally:
         if mcap is not None and mcap_task is not None:
+            # The nodes going offline at the end belong in the recording: stop them first.
+            await asyncio.to_thread(launcher.stop_all, keep_router=True)
+            await mcap.wait_offline(5.0)
             mcap.close()
             await asyncio.gather(mcap_task, return_exceptions=True)
         await bus.close()

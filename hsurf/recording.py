@@ -1,31 +1,40 @@
 """Recording every bus sample of a run to MCAP, playing it back, and figures from a recording.
 
 Recording (:class:`McapRecorder`; ``hsurf record``, ``hsurf sim --record``, ``hsurf monitor
---record``) writes with the ``foxglove-sdk`` MCAP writer:
+--record``) writes with the ``foxglove-sdk`` MCAP writer, every channel JSON-encoded with a JSON
+schema, every topic under ``hsurf/<fleet>/``:
 
 * one channel per bus key, the topic being the key itself (``hsurf/sim/telemetry/floater/
-  schedule``), JSON-encoded with a JSON schema named after the message (``hsurf.ScheduleTelemetry``,
-  schemas from :func:`json_schema`); MessagePack ``bytes`` fields (acoustic payloads) become
-  base64 strings (``contentEncoding: base64``); a key with no known message is kept as
-  ``{"msgpack": <base64>}`` (schema ``hsurf.Raw``);
-* liveliness changes on ``hsurf/<fleet>/alive/<node>`` as ``{"alive": true|false}``
-  (schema ``hsurf.Alive``);
-* the map for Foxglove's panels: ``/map/<node>`` ``foxglove.LocationFix`` (latitude/longitude
-  from the local x north / y east metres around ``datum``: the one given, else the datum of the
-  Floater's first ``telemetry/floater/gps`` fix, else ``DEFAULT_DATUM``; heading clockwise from
-  north) and ``/scene`` ``foxglove.SceneUpdate`` (frame ``map``, x east,
-  y north: the boundary, each agent's range ring and an arrow per vehicle), at most twice a second.
+  schedule``), with the message's schema (``hsurf.ScheduleTelemetry``; :mod:`hsurf.schemas`:
+  every field described with its unit); MessagePack ``bytes`` fields (acoustic payloads) become
+  base64 strings; a key with no known message is kept as ``{"msgpack": <base64>}``
+  (``hsurf.Raw``);
+* every online/offline change of a node's process on ``hsurf/<fleet>/alive/<node>`` as
+  ``{"alive": true|false}`` (``hsurf.Alive``), going offline at the end included when the
+  recorder outlives the nodes;
+* for Foxglove's panels, on Foxglove's own published JSON schemas (vendored in
+  ``hsurf/foxglove_schemas``): ``hsurf/<fleet>/foxglove/map/<node>`` ``foxglove.LocationFix``
+  (latitude/longitude from the local x north / y east metres around ``datum``: the one given,
+  else the datum of the Floater's first ``telemetry/floater/gps`` fix, else ``DEFAULT_DATUM``;
+  heading clockwise from north; the truth in simulation, the Floater's GPS on hardware) and
+  ``hsurf/<fleet>/foxglove/scene`` ``foxglove.SceneUpdate`` (frame ``map``, x east, y north: the
+  boundary, each agent's range ring and an arrow per vehicle), at most twice a second.
 
-The log time of each message is the wall time it was received (Unix nanoseconds); the ``t`` inside
-is the fleet's time. ``foxglove=HOST:PORT`` also serves the same channels live to Foxglove over
-its WebSocket protocol (subprotocol ``foxglove.sdk.v1``).
+Times: a message's log time, and the timestamp of every Foxglove message, is the Unix time of
+its fleet time ``t``: the run's epoch (Unix time of t = 0) plus ``t``; a sample without ``t``
+(liveliness, raw) is logged at the fleet's time when it arrived. The epoch is in the file's
+``hsurf`` metadata record (``epoch_unix_s``), so Foxglove's timeline, its plots and the ``t``
+inside every message agree. ``foxglove=HOST:PORT`` also serves every channel live over the
+``foxglove-sdk`` server (subprotocol ``foxglove.sdk.v1``, Foxglove 2.x), ``lichtblick=HOST:PORT``
+over ``foxglove.websocket.v1`` (Lichtblick, Foxglove Studio 1.x; :mod:`hsurf.foxglove_ws`).
 
 Replay (:func:`replay`; ``hsurf replay FILE.mcap``) reads a recording with the ``mcap`` package and
 puts every recorded bus sample back on a bus, re-encoded as the original MessagePack, with the
-recorded spacing divided by ``speed``; liveliness is replayed as tokens. On a bus of its own
-(``--listen``, the default: an embedded router the dashboard connects to) everything is replayed;
-joined to a live bus (``--connect``) the keys that would act on live nodes (``operator/command``,
-``modem/*/tx/*``, ``vehicle/*/cmd``) are skipped unless ``all_keys``.
+recorded spacing (fleet time) divided by ``speed``; liveliness is replayed as tokens; the
+Foxglove views are not bus samples and are left out. On a bus of its own (``--listen``, the
+default: an embedded router the dashboard connects to) everything is replayed; joined to a live
+bus (``--connect``) the keys that would act on live nodes (``operator/command``, ``modem/*/tx/*``,
+``vehicle/*/cmd``) are skipped unless ``all_keys``.
 """
 
 from __future__ import annotations
@@ -49,6 +58,7 @@ import msgpack
 from common import messages as m
 from common.bus import BusClosed, matches
 from common.keys import FLOATER, Keys
+from hsurf.schemas import ALIVE_SCHEMA, RAW_SCHEMA, foxglove_schema, json_schema
 
 log = logging.getLogger("hsurf.recording")
 
@@ -74,14 +84,13 @@ KEY_MESSAGES: tuple[tuple[str, type[m.Message]], ...] = (
     ("hsurf/*/operator/ack", m.OperatorAck),
 )
 ACTING_KEYS = ("hsurf/*/operator/command", "hsurf/*/modem/*/tx/*", "hsurf/*/vehicle/*/cmd")
-RAW_SCHEMA = {"type": "object", "title": "hsurf.Raw",
-              "description": "A bus sample of no known message: its MessagePack bytes",
-              "properties": {"msgpack": {"type": "string", "contentEncoding": "base64"}},
-              "required": ["msgpack"]}
-ALIVE_SCHEMA = {"type": "object", "title": "hsurf.Alive",
-                "description": "A liveliness token appeared (true) or vanished (false)",
-                "properties": {"alive": {"type": "boolean"}}, "required": ["alive"]}
 DEFAULT_DATUM = (43.7, 10.3)  # degrees; on hardware use the Floater's GPS datum
+UNIX_FLEET_TIME_S = 1e9  # a fleet time beyond this is Unix time already (hardware, wall clock)
+GPS_UERE_M = 2.5  # GPS 1-sigma range error: horizontal sigma ~ HDOP x this
+# foxglove.PositionCovarianceType
+COV_UNKNOWN, COV_APPROXIMATED, COV_DIAGONAL_KNOWN, COV_KNOWN = 0, 1, 2, 3
+LINE_LOOP = 1  # foxglove.LineType
+ENTITY_LIFETIME_S = 5.0  # a ring or a vehicle not refreshed for this long leaves the 3D panel
 
 
 def message_class(key: str) -> type[m.Message] | None:
@@ -94,42 +103,6 @@ def message_class(key: str) -> type[m.Message] | None:
 def is_alive_key(key: str) -> bool:
     parts = key.split("/")
     return len(parts) == 4 and parts[0] == "hsurf" and parts[2] == "alive"
-
-
-def _json_type(hint: Any) -> dict[str, Any]:
-    origin = typing.get_origin(hint)
-    args = [a for a in typing.get_args(hint) if a is not type(None)]
-    if args and origin is not dict and origin is not list:
-        return _json_type(args[0])
-    if hint is float:
-        return {"type": "number"}
-    if hint is int:
-        return {"type": "integer"}
-    if hint is bool:
-        return {"type": "boolean"}
-    if hint is str:
-        return {"type": "string"}
-    if hint is bytes:
-        return {"type": "string", "contentEncoding": "base64"}
-    if hint is dict or origin is dict:
-        return {"type": "object"}
-    if hint is list or origin is list:
-        return {"type": "array"}
-    return {}
-
-
-def json_schema(cls: type[m.Message]) -> dict[str, Any]:
-    """JSON schema of a bus message (optional fields are absent rather than null)."""
-    hints = typing.get_type_hints(cls)
-    props: dict[str, Any] = {}
-    required = []
-    for f in dataclasses.fields(cls):
-        props[f.name] = _json_type(hints[f.name])
-        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-            required.append(f.name)
-    doc = (cls.__doc__ or "").strip().split("\n\n")[0].replace("\n", " ")
-    return {"type": "object", "title": f"hsurf.{cls.__name__}", "description": doc,
-            "properties": props, "required": required}
 
 
 def _bytes_fields(cls: type[m.Message]) -> tuple[str, ...]:
@@ -170,16 +143,30 @@ def from_json(key: str, schema: str, d: dict[str, Any]) -> bytes:
     return msgpack.packb(out, use_bin_type=True)
 
 
+def stamp(unix_s: float) -> dict[str, int]:
+    """A Foxglove ``time`` / ``duration`` ({sec, nsec}) from seconds."""
+    ns = round(unix_s * 1e9)
+    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+
+
 # ---------------------------------------------------------------------------------- recording
 
 
 class McapRecorder:
-    """Every sample of one fleet (and its liveliness) to an MCAP file and/or a live Foxglove
-    server. ``await run()`` until ``close()``."""
+    """Every sample of one fleet (and its liveliness) to an MCAP file and/or live Foxglove
+    servers. ``await run()`` until ``close()``.
+
+    ``epoch``: Unix time of the fleet's t = 0 (``hsurf sim`` and in-process runs know it). Without
+    it, a fleet time beyond 1e9 s is taken as Unix time already (hardware), else the epoch is the
+    wall time of the first timed sample minus its ``t`` (a recorder joining a simulation).
+    ``clock``: the fleet's clock, for the log time of samples that carry no ``t``; without it,
+    the newest ``t`` seen."""
 
     def __init__(self, bus: Any, keys: Keys, path: str | Path | None, *,
-                 foxglove: str | None = None, datum: tuple[float, float] | None = None,
-                 scene_hz: float = 2.0, chunk_bytes: int = 256 * 1024) -> None:
+                 foxglove: str | None = None, lichtblick: str | None = None,
+                 datum: tuple[float, float] | None = None, epoch: float | None = None,
+                 clock: Any = None, scene_hz: float = 2.0,
+                 chunk_bytes: int = 256 * 1024) -> None:
         import foxglove as fg
 
         from common.protocols.nmea_gps import LocalTangentPlane
@@ -202,56 +189,123 @@ class McapRecorder:
             self.server = fg.start_server(name=f"hsurf {keys.fleet}", host=host or "127.0.0.1",
                                           port=int(port), context=self.ctx)
             self.foxglove_url = f"{host or '127.0.0.1'}:{self.server.port}"
+        self.lichtblick: Any = None
+        self._lichtblick_addr = lichtblick
+        self.epoch = epoch
+        self.epoch_source = "given" if epoch is not None else ""
+        self.clock = clock
         self.plane = LocalTangentPlane(*(datum or DEFAULT_DATUM))
         self._datum_given = datum is not None
         self.scene_dt_ns = int(1e9 / scene_hz)
         self._channels: dict[str, Any] = {}
-        self._fixes: dict[str, Any] = {}
-        self._scene: Any = None
+        self._schemas: dict[str, dict[str, Any]] = {}
         self._last_scene = 0
         self.counts: dict[str, int] = {}
         self._subs: list[Any] = []
         self._closed = False
-        # What the scene draws: newest truth, ranges, mission shape.
+        self._t_newest: float | None = None
+        # What the scene draws: newest truth, ranges, mission shape, the Floater's position.
         self._truth: dict[str, m.Truth] = {}
         self._ranges: dict[str, float] = {}
         self._shape: str | None = None
+        self._floater_xy: tuple[float, float] | None = None
+        self._alive: dict[str, bool] = {}
+        self._alive_changed = asyncio.Event()
 
-    def _channel(self, topic: str, schema_name: str, schema: dict[str, Any]) -> Any:
+    # -- times ---------------------------------------------------------------------------------
+    def _fleet_t(self, d: dict[str, Any]) -> float | None:
+        t = d.get("t")
+        if isinstance(t, int | float) and not isinstance(t, bool) and math.isfinite(t):
+            if self.epoch is None:
+                self.epoch = 0.0 if t > UNIX_FLEET_TIME_S else time.time() - t
+                self.epoch_source = ("fleet time is Unix time" if t > UNIX_FLEET_TIME_S
+                                     else "wall time of the first sample minus its t")
+            if self._t_newest is None or t > self._t_newest:
+                self._t_newest = float(t)
+            return float(t)
+        return None
+
+    def _now_ns(self) -> int:
+        """Log time of a sample with no ``t``: the fleet's time now, as Unix time."""
+        if self.epoch is None:
+            return time.time_ns()
+        if self.clock is not None:
+            return self._unix_ns(self.clock.now())
+        if self._t_newest is not None:
+            return self._unix_ns(self._t_newest)
+        return time.time_ns()
+
+    def _unix_ns(self, t: float) -> int:
+        return max(0, round(((self.epoch or 0.0) + t) * 1e9))
+
+    def unix(self, t: float) -> float:
+        """Unix time of fleet time ``t``."""
+        return (self.epoch or 0.0) + t
+
+    # -- writing -------------------------------------------------------------------------------
+    def _log(self, topic: str, schema: dict[str, Any], d: dict[str, Any], ns: int) -> None:
         ch = self._channels.get(topic)
         if ch is None:
             fg = self._fg
-            sch = fg.Schema(name=schema_name, encoding="jsonschema",
+            sch = fg.Schema(name=schema["title"], encoding="jsonschema",
                             data=json.dumps(schema).encode())
             ch = fg.Channel(topic, schema=sch, message_encoding="json", context=self.ctx)
             self._channels[topic] = ch
-        return ch
+            self._schemas[topic] = schema
+            if self.lichtblick is not None:
+                self.lichtblick.advertise(topic, schema)
+        data = json.dumps(d, separators=(",", ":")).encode()
+        ch.log(data, log_time=ns)
+        if self.lichtblick is not None:
+            self.lichtblick.publish(topic, data, ns)
+        self.counts[topic] = self.counts.get(topic, 0) + 1
 
     def record(self, key: str, payload: bytes, log_time_ns: int | None = None) -> None:
         if self._closed:
             return
-        ns = log_time_ns or time.time_ns()
         name, d = to_json(key, payload)
         cls = message_class(key)
         schema = json_schema(cls) if name != "hsurf.Raw" and cls is not None else RAW_SCHEMA
-        self._channel(key, name, schema).log(json.dumps(d).encode(), log_time=ns)
-        self.counts[key] = self.counts.get(key, 0) + 1
-        self._map(key, name, d, ns)
+        t = self._fleet_t(d) if name != "hsurf.Raw" else None
+        ns = log_time_ns or (self._unix_ns(t) if t is not None else self._now_ns())
+        self._log(key, schema, d, ns)
+        self._map(key, name, d, t)
 
     def record_alive(self, key: str, up: bool, log_time_ns: int | None = None) -> None:
         if self._closed:
             return
-        self._channel(key, "hsurf.Alive", ALIVE_SCHEMA).log(
-            json.dumps({"alive": up}).encode(), log_time=log_time_ns or time.time_ns())
-        self.counts[key] = self.counts.get(key, 0) + 1
+        self._alive[key] = up
+        self._alive_changed.set()
+        self._log(key, ALIVE_SCHEMA, {"alive": up}, log_time_ns or self._now_ns())
+
+    def online(self) -> list[str]:
+        """Liveliness keys online at the newest recorded change."""
+        return sorted(k for k, up in self._alive.items() if up)
+
+    async def wait_offline(self, timeout_s: float) -> list[str]:
+        """Until every node seen online has gone offline (the end of a run), at most
+        ``timeout_s``; the keys still online."""
+        loop = asyncio.get_running_loop()
+        end = loop.time() + timeout_s
+        while self.online() and (left := end - loop.time()) > 0:
+            self._alive_changed.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._alive_changed.wait(), left)
+        return self.online()
 
     # -- Foxglove map and scene ----------------------------------------------------------------
-    def _map(self, key: str, name: str, d: dict[str, Any], ns: int) -> None:
+    def _map(self, key: str, name: str, d: dict[str, Any], t: float | None) -> None:
+        if t is None:
+            return
         if name == "hsurf.Truth":
             node = key.rsplit("/", 1)[-1]
             tr = m.from_dict(m.Truth, d, key)
             self._truth[node] = tr
-            self._fix(node, tr, ns)
+            if node == FLOATER:
+                self._floater_xy = (tr.x, tr.y)
+            lat, lon = self.plane.to_latlon(tr.x, tr.y)
+            # Simulation truth is exact: a known, zero covariance.
+            self._fix(node, t, lat, lon, tr.psi, [0.0] * 9, COV_KNOWN)
         elif name == "hsurf.ScheduleTelemetry":
             for k, e in d.get("agents", {}).items():
                 if isinstance(e, dict) and e.get("range_m") is not None:
@@ -259,89 +313,112 @@ class McapRecorder:
         elif name == "hsurf.Mission":
             self._shape = d.get("shape")
         elif name == "hsurf.GpsFix":
-            if not self._datum_given and d.get("lat") is not None and d.get("lon") is not None:
-                # The GPS driver's own datum, near enough: one fix and its local x/y.
-                from common.protocols.nmea_gps import LocalTangentPlane
-
-                lat = float(d["lat"]) - float(d["x"]) / 111_320.0
-                lon = float(d["lon"]) - float(d["y"]) / (111_320.0 * math.cos(math.radians(lat)))
-                self.plane = LocalTangentPlane(lat, lon)
-                self._datum_given = True
+            self._gps(m.from_dict(m.GpsFix, d, key), t)
             return
         else:
             return
+        ns = self._unix_ns(t)
         if ns - self._last_scene >= self.scene_dt_ns:
             self._last_scene = ns
-            self._scene_update(ns)
+            self._scene_update(t)
 
-    def _fix(self, node: str, tr: m.Truth, ns: int) -> None:
-        from foxglove.channels import LocationFixChannel
-        from foxglove.messages import LocationFix, Timestamp
+    def _gps(self, fix: m.GpsFix, t: float) -> None:
+        if fix.lat is None or fix.lon is None:
+            return
+        if not self._datum_given:
+            # The GPS driver's own datum, near enough: one fix and its local x/y.
+            from common.protocols.nmea_gps import LocalTangentPlane
 
-        ch = self._fixes.get(node)
-        if ch is None:
-            ch = LocationFixChannel(f"/map/{node}", context=self.ctx)
-            self._fixes[node] = ch
-        lat, lon = self.plane.to_latlon(tr.x, tr.y)
-        sec = math.floor(tr.t)
-        ch.log(LocationFix(timestamp=Timestamp(sec=max(0, sec), nsec=int((tr.t - sec) * 1e9)),
-                           frame_id=node, latitude=lat, longitude=lon, altitude=0.0,
-                           heading=tr.psi % (2 * math.pi)), log_time=ns)
+            lat = fix.lat - fix.x / 111_320.0
+            lon = fix.lon - fix.y / (111_320.0 * math.cos(math.radians(lat)))
+            self.plane = LocalTangentPlane(lat, lon)
+            self._datum_given = True
+        if fix.source != "serial":
+            return  # in simulation the Floater's fix on the map is its truth
+        self._floater_xy = (fix.x, fix.y)
+        if fix.hdop is not None:
+            var = (fix.hdop * GPS_UERE_M) ** 2
+            cov, kind = [var, 0.0, 0.0, 0.0, var, 0.0, 0.0, 0.0, 4 * var], COV_APPROXIMATED
+        else:
+            cov, kind = [0.0] * 9, COV_UNKNOWN
+        self._fix(FLOATER, t, fix.lat, fix.lon, fix.course_rad, cov, kind)
 
-    def _scene_update(self, ns: int) -> None:
-        from foxglove.channels import SceneUpdateChannel
-        from foxglove.messages import (
-            ArrowPrimitive,
-            Color,
-            LinePrimitive,
-            LinePrimitiveLineType,
-            Point3,
-            Pose,
-            Quaternion,
-            SceneEntity,
-            SceneUpdate,
-            Vector3,
-        )
+    def _fix(self, node: str, t: float, lat: float, lon: float, heading: float | None,
+             cov: list[float], cov_type: int) -> None:
+        d: dict[str, Any] = {
+            "timestamp": stamp(self.unix(t)), "frame_id": node, "latitude": lat,
+            "longitude": lon, "altitude": 0.0, "position_covariance": cov,
+            "position_covariance_type": cov_type}
+        if heading is not None:
+            d["heading"] = heading % (2 * math.pi)  # clockwise from north, as ours
+        self._log(self.keys.foxglove_map(node), foxglove_schema("LocationFix"), d,
+                  self._unix_ns(t))
 
+    def _scene_update(self, t: float) -> None:
         from common.shapes import ShapeError, parse_shape
 
-        if self._scene is None:
-            self._scene = SceneUpdateChannel("/scene", context=self.ctx)
-        fx, fy = 0.0, 0.0
-        if FLOATER in self._truth:
-            fx, fy = self._truth[FLOATER].x, self._truth[FLOATER].y
+        ts = stamp(self.unix(t))
+        fx, fy = self._floater_xy or (0.0, 0.0)
+        identity = {"position": {"x": 0.0, "y": 0.0, "z": 0.0},
+                    "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
 
-        def pt(x: float, y: float) -> Point3:  # x north, y east -> ENU (x east, y north)
-            return Point3(x=y, y=x, z=0.0)
+        def color(r: float, g: float, b: float, a: float) -> dict[str, float]:
+            return {"r": r, "g": g, "b": b, "a": a}
 
-        def loop(xs: Any, ys: Any, color: Color, eid: str, width: float) -> SceneEntity:
-            return SceneEntity(id=eid, frame_id="map", lines=[LinePrimitive(
-                type=LinePrimitiveLineType.LineLoop, thickness=width, color=color,
-                points=[pt(fx + x, fy + y) for x, y in zip(xs, ys, strict=True)])])
+        def entity(eid: str, lifetime_s: float, what: str, **prims: list[Any]) -> dict[str, Any]:
+            e: dict[str, Any] = {
+                "timestamp": ts, "frame_id": "map", "id": eid, "lifetime": stamp(lifetime_s),
+                "frame_locked": False, "metadata": [{"key": "what", "value": what}]}
+            for k in ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts",
+                      "models"):
+                e[k] = prims.get(k, [])
+            return e
+
+        def loop(xs: Any, ys: Any, col: dict[str, float], width: float) -> dict[str, Any]:
+            # x north, y east -> the map frame's ENU (x east, y north)
+            return {"type": LINE_LOOP, "pose": identity, "thickness": width,
+                    "scale_invariant": False,
+                    "points": [{"x": fy + float(y), "y": fx + float(x), "z": 0.0}
+                               for x, y in zip(xs, ys, strict=True)],
+                    "color": col, "colors": [], "indices": []}
 
         entities = []
         if self._shape:
             with contextlib.suppress(ShapeError):
                 xs, ys = parse_shape(self._shape).outline(120)
-                entities.append(loop(xs, ys, Color(r=1.0, g=1.0, b=1.0, a=0.8), "boundary", 0.3))
+                entities.append(entity("boundary", 0.0, f"boundary {self._shape}", lines=[
+                    loop(xs, ys, color(1.0, 1.0, 1.0, 0.8), 0.3)]))
+        th = [2 * math.pi * i / 90 for i in range(90)]
         for node, r in self._ranges.items():
-            th = [2 * math.pi * i / 90 for i in range(90)]
-            entities.append(loop([r * math.cos(a) for a in th], [r * math.sin(a) for a in th],
-                                 Color(r=0.2, g=0.6, b=1.0, a=0.5), f"ring/{node}", 0.15))
+            entities.append(entity(f"ring/{node}", ENTITY_LIFETIME_S,
+                                   f"range ring of {node}, {r:.1f} m", lines=[loop(
+                                       [r * math.cos(a) for a in th], [r * math.sin(a) for a in th],
+                                       color(0.2, 0.6, 1.0, 0.5), 0.15)]))
         for node, tr in self._truth.items():
             yaw = math.pi / 2 - tr.psi  # compass heading -> ENU yaw
-            entities.append(SceneEntity(id=f"vehicle/{node}", frame_id="map", arrows=[
-                ArrowPrimitive(pose=Pose(position=Vector3(x=tr.y, y=tr.x, z=0.0),
-                                         orientation=Quaternion(x=0.0, y=0.0, z=math.sin(yaw / 2),
-                                                                w=math.cos(yaw / 2))),
-                               shaft_length=1.5, shaft_diameter=0.3, head_length=0.8,
-                               head_diameter=0.7,
-                               color=Color(r=1.0, g=0.8 if node == FLOATER else 0.3, b=0.1,
-                                           a=1.0))]))
-        self._scene.log(SceneUpdate(entities=entities), log_time=ns)
+            pose = {"position": {"x": tr.y, "y": tr.x, "z": 0.0},
+                    "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2),
+                                    "w": math.cos(yaw / 2)}}
+            entities.append(entity(f"vehicle/{node}", ENTITY_LIFETIME_S, f"{node} (truth)", arrows=[
+                {"pose": pose, "shaft_length": 1.5, "shaft_diameter": 0.3, "head_length": 0.8,
+                 "head_diameter": 0.7,
+                 "color": color(1.0, 0.8 if node == FLOATER else 0.3, 0.1, 1.0)}]))
+        self._log(self.keys.foxglove_scene(), foxglove_schema("SceneUpdate"),
+                  {"deletions": [], "entities": entities}, self._unix_ns(t))
 
     # -- life cycle ----------------------------------------------------------------------------
+    async def start_live(self) -> None:
+        """Start the ``foxglove.websocket.v1`` server (``lichtblick=HOST:PORT``), if asked."""
+        if self._lichtblick_addr and self.lichtblick is None:
+            from hsurf.foxglove_ws import parse_host_port, serve_v1
+
+            host, port = parse_host_port(self._lichtblick_addr)
+            self.lichtblick = await serve_v1(host, port, name=f"hsurf {self.keys.fleet}")
+            for topic, schema in self._schemas.items():
+                self.lichtblick.advertise(topic, schema)
+
     async def run(self) -> None:
+        await self.start_live()
         sub = self.bus.subscribe(self.keys.fleet_all(), maxsize=100_000)
         self._subs.append(sub)
         tasks = [asyncio.create_task(self._drain(sub))]
@@ -381,9 +458,18 @@ class McapRecorder:
             sub.close()
         self._closed = True
         if self.writer is not None:
+            self.writer.write_metadata("hsurf", {
+                "fleet": self.keys.fleet,
+                "epoch_unix_s": "" if self.epoch is None else f"{self.epoch:.6f}",
+                "epoch_source": self.epoch_source,
+                "time": "log times and Foxglove message timestamps are epoch_unix_s + the "
+                        "fleet time t of each message (t: simulated s, or Unix s on hardware)",
+                "datum": f"{self.plane.lat0:.7f},{self.plane.lon0:.7f}"})
             self.writer.close()
         if self.server is not None:
             self.server.stop()
+        if self.lichtblick is not None:
+            self.lichtblick.close()
 
 
 # ---------------------------------------------------------------------------------- reading
@@ -457,7 +543,8 @@ async def replay(bus: Any, path: str | Path, *, speed: float = 1.0, all_keys: bo
                  progress: Callable[[int], None] | None = None,
                  stop: asyncio.Event | None = None) -> int:
     """Put every recorded sample of ``path`` on ``bus``, paced by the recorded log times divided
-    by ``speed`` (``inf``: as fast as possible); returns how many samples were put."""
+    by ``speed`` (``inf``: as fast as possible; the log times are the fleet's time, so ``speed``
+    1 replays a simulation at its simulated pace); returns how many samples were put."""
     if not speed > 0:
         raise ValueError(f"replay speed {speed!r}: must be > 0")
     tokens: dict[str, Any] = {}
@@ -468,6 +555,8 @@ async def replay(bus: Any, path: str | Path, *, speed: float = 1.0, all_keys: bo
         for rec in read_mcap(path, lambda t: t.startswith("hsurf/")):
             if stop is not None and stop.is_set():
                 break
+            if rec.schema.startswith("foxglove."):
+                continue  # a view drawn from the samples, not a bus sample
             if t0_log is None:
                 t0_log = rec.log_time_ns
             if math.isfinite(speed):

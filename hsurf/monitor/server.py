@@ -18,7 +18,8 @@ A command becomes an :class:`~common.messages.OperatorCommand` on ``operator/com
 Floater answers on ``operator/ack``. A dashboard run as ``--role viewer`` refuses commands itself;
 the router's access control is what actually stops a viewer's puts (``docs/operators.md``).
 ``--record FILE.mcap`` records every sample meanwhile (:mod:`hsurf.recording`), ``--foxglove
-HOST:PORT`` serves them live to Foxglove as well.
+HOST:PORT`` serves them live to Foxglove as well (``foxglove.sdk.v1``), ``--lichtblick
+HOST:PORT`` to Lichtblick and Foxglove Studio 1.x (``foxglove.websocket.v1``).
 """
 
 from __future__ import annotations
@@ -247,7 +248,7 @@ async def serve_monitor(*, connect: list[str], fleet: str, listen: str = "127.0.
                         role: str = "operator", zenoh_config: dict[str, Any] | None = None,
                         record: str | None = None, foxglove: str | None = None,
                         datum: tuple[float, float] | None = None,
-                        stop: asyncio.Event | None = None) -> int:
+                        stop: asyncio.Event | None = None, lichtblick: str | None = None) -> int:
     """Run the dashboard until ``stop`` is set (SIGINT/SIGTERM from the CLI)."""
     from common.zenoh_bus import ZenohBus
 
@@ -259,15 +260,19 @@ async def serve_monitor(*, connect: list[str], fleet: str, listen: str = "127.0.
     rec_task = None
     mon = Monitor(bus, keys, role=role, host=host, port=port)
     try:
-        if record or foxglove:
+        if record or foxglove or lichtblick:
             from hsurf.recording import McapRecorder
 
-            recorder = McapRecorder(bus, keys, record, foxglove=foxglove, datum=datum)
+            recorder = McapRecorder(bus, keys, record, foxglove=foxglove, datum=datum,
+                                    lichtblick=lichtblick)
+            await recorder.start_live()
             rec_task = asyncio.create_task(recorder.run())
         await mon.start()
         print(f"hsurf monitor: dashboard on {mon.url} (fleet {fleet!r}, {role}, connected to "
               f"{', '.join(connect)})" + (f"; recording to {record}" if record else "")
-              + (f"; Foxglove on ws://{recorder.foxglove_url}" if recorder and foxglove else ""),
+              + (f"; Foxglove on ws://{recorder.foxglove_url}" if recorder and foxglove else "")
+              + (f"; Lichtblick on {recorder.lichtblick.url}"
+                 if recorder and recorder.lichtblick else ""),
               flush=True)
         await stop.wait()
         return 0

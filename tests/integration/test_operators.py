@@ -362,7 +362,7 @@ async def test_recording_has_every_key_and_replay_drives_the_dashboard(
                 d = json.loads(msg.data)
                 if d.get("op") == "advertise":
                     topics |= {c["topic"] for c in d["channels"]}
-        assert "/map/agent1" in topics
+        assert K.foxglove_map("agent1") in topics
     obs = await observer(fleet)
     try:
         everything = obs.subscribe(K.fleet_all())
@@ -393,7 +393,7 @@ async def test_recording_has_every_key_and_replay_drives_the_dashboard(
     assert want <= set(topics), sorted(want - set(topics))
     assert seen <= set(topics), sorted(seen - set(topics))  # every key the bus carried
     assert all(topics[k][0] == "json" and topics[k][1].startswith("hsurf.") for k in want)
-    assert topics["/map/agent1"][1] == "foxglove.LocationFix"
+    assert topics[K.foxglove_map("agent1")][1] == "foxglove.LocationFix"
     assert await asyncio.wait_for(asyncio.to_thread(recorder.popen.wait), 30.0) == 0
     recorded = mcap_topics(rec_file)
     assert {p + "telemetry/floater/schedule", p + "sim/truth/agent1"} <= set(recorded)

@@ -44,7 +44,7 @@ def test_sigkilled_recorder_keeps_everything_but_its_open_chunk(tmp_path: Path) 
         if p.poll() is None:
             p.kill()
             p.wait(timeout=20)
-    ts = [r.data["t"] for r in read_mcap(path)]
+    ts = [r.data["t"] for r in read_mcap(path, lambda t: t.endswith("/sim/truth/agent1"))]
     # In order, no gap, and only the open chunk (4 KiB here, ~100 samples at most) is lost.
     assert ts == [float(i) for i in range(len(ts))]
     assert n - 100 <= len(ts) < n

@@ -6,8 +6,10 @@ import asyncio
 import json
 from collections import defaultdict
 from pathlib import Path
+from typing import Any
 
 import pytest
+from jsonschema import Draft202012Validator
 
 from common import messages as m
 from common.bus import InProcessBus
@@ -15,6 +17,7 @@ from common.clock import VirtualClock, VirtualTimeLoop
 from common.config import load
 from common.keys import Keys
 from hsurf.recording import (
+    KEY_MESSAGES,
     McapRecorder,
     from_json,
     json_schema,
@@ -25,7 +28,10 @@ from hsurf.recording import (
     replay,
     to_json,
 )
+from hsurf.schemas import FOXGLOVE_SCHEMAS
 from hsurf.simulation import Swarm
+
+EPOCH = 1_765_000_000.0  # Unix time of the run's t = 0
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +45,7 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, 
     bus = InProcessBus()
     swarm = Swarm.build(cfg, bus, clock)
     keys = Keys(cfg.fleet)
-    rec = McapRecorder(bus, keys, path, chunk_bytes=16 * 1024)
+    rec = McapRecorder(bus, keys, path, chunk_bytes=16 * 1024, epoch=EPOCH, clock=clock)
     seen = bus.subscribe(keys.fleet_all())
     carried: dict[str, list[bytes]] = defaultdict(list)
 
@@ -82,31 +88,134 @@ def test_every_key_of_the_run_is_in_the_file_with_a_json_schema(
     for must in ("operator/command", "operator/ack", "telemetry/floater/mission",
                  "telemetry/floater/schedule", "sim/truth/agent2", "modem/floater/tx/ping"):
         assert f"hsurf/sim/{must}" in topics, must
-    # The map for Foxglove: a LocationFix per node and the scene.
-    assert topics["/map/agent1"][:2] == ("protobuf", "foxglove.LocationFix")
-    assert topics["/map/floater"][2] == len(carried["hsurf/sim/sim/truth/floater"])
-    assert topics["/scene"][:2] == ("protobuf", "foxglove.SceneUpdate")
+    # The map for Foxglove: a LocationFix per node and the scene, under the fleet's prefix too.
+    assert topics["hsurf/sim/foxglove/map/agent1"][:2] == ("json", "foxglove.LocationFix")
+    assert topics["hsurf/sim/foxglove/map/floater"][2] == len(
+        carried["hsurf/sim/sim/truth/floater"])
+    assert topics["hsurf/sim/foxglove/scene"][:2] == ("json", "foxglove.SceneUpdate")
+    assert all(t.startswith("hsurf/sim/") for t in topics), sorted(topics)
+
+
+def _messages(path: Path) -> list[tuple[Any, Any, Any]]:
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        return list(make_reader(f).iter_messages())
+
+
+def test_every_foxglove_message_validates_against_foxglove_s_published_schemas(
+        recorded: tuple[Path, dict[str, list[bytes]]]) -> None:
+    """The judge: Foxglove's own JSON schemas from the npm package @foxglove/schemas, read from
+    the vendored files (not from the recording), with the jsonschema package."""
+    path, _ = recorded
+    published = {n: json.loads((FOXGLOVE_SCHEMAS / f"{n}.json").read_text())
+                 for n in ("LocationFix", "SceneUpdate")}
+    validators = {f"foxglove.{n}": Draft202012Validator(sch) for n, sch in published.items()}
+    counts: dict[str, int] = defaultdict(int)
+    entities: set[str] = set()
+    for schema, channel, msg in _messages(path):
+        if not schema.name.startswith("foxglove."):
+            continue
+        assert (schema.encoding, channel.message_encoding) == ("jsonschema", "json")
+        assert json.loads(schema.data) == published[schema.name.removeprefix("foxglove.")]
+        d = json.loads(msg.data)
+        errors = [f"{'/'.join(map(str, e.absolute_path))}: {e.message}"
+                  for e in validators[schema.name].iter_errors(d)]
+        assert not errors, (channel.topic, errors[:5])
+        counts[schema.name] += 1
+        if schema.name == "foxglove.SceneUpdate":
+            entities |= {e["id"] for e in d["entities"]}
+        else:
+            assert len(d["position_covariance"]) == 9 and abs(d["latitude"] - 43.7) < 0.01
+    assert counts["foxglove.LocationFix"] > 100 and counts["foxglove.SceneUpdate"] > 20, counts
+    assert {"boundary", "ring/agent1", "vehicle/agent2", "vehicle/floater"} <= entities
+
+
+def test_log_times_and_message_times_agree_within_a_second(
+        recorded: tuple[Path, dict[str, list[bytes]]]) -> None:
+    """Foxglove's timeline (log time) and the times inside the messages (our t, Foxglove's
+    timestamps) are one clock: Unix time, the run's epoch (in the file's metadata) plus t."""
+    from mcap.reader import make_reader
+
+    path, _ = recorded
+    with open(path, "rb") as f:
+        meta = {r.name: r.metadata for r in make_reader(f).iter_metadata()}
+    epoch = float(meta["hsurf"]["epoch_unix_s"])
+    assert epoch == EPOCH and meta["hsurf"]["fleet"] == "sim"
+    worst, n = 0.0, 0
+    for schema, channel, msg in _messages(path):
+        d = json.loads(msg.data)
+        stamps = []
+        if "t" in d:
+            stamps.append(epoch + float(d["t"]))
+        if schema.name == "foxglove.LocationFix":
+            stamps.append(d["timestamp"]["sec"] + d["timestamp"]["nsec"] / 1e9)
+        if schema.name == "foxglove.SceneUpdate":
+            stamps += [e["timestamp"]["sec"] + e["timestamp"]["nsec"] / 1e9 for e in d["entities"]]
+        for ts in stamps:
+            worst = max(worst, abs(msg.log_time / 1e9 - ts))
+            n += 1
+        assert EPOCH - 1 <= msg.log_time / 1e9 <= EPOCH + 61, channel.topic  # a 60 s run
+    assert n > 1000 and worst < 1.0, (n, worst)
 
 
 def test_messages_read_back_as_json_that_their_schema_describes(
         recorded: tuple[Path, dict[str, list[bytes]]]) -> None:
     path, _ = recorded
-    from mcap.reader import make_reader
+    seen: set[str] = set()
+    for schema, channel, msg in _messages(path):
+        if channel.message_encoding != "json" or not schema.name.startswith("hsurf."):
+            continue
+        sch = json.loads(schema.data)
+        assert schema.encoding == "jsonschema" and sch["title"] == schema.name
+        Draft202012Validator.check_schema(sch)
+        errors = [f"{'/'.join(map(str, e.absolute_path))}: {e.message}"
+                  for e in Draft202012Validator(sch).iter_errors(json.loads(msg.data))]
+        assert not errors, (channel.topic, errors[:5])
+        seen.add(schema.name)
+    assert {"hsurf.ScheduleTelemetry", "hsurf.Mission", "hsurf.OperatorAck",
+            "hsurf.OperatorCommand", "hsurf.Truth", "hsurf.RangeEvent"} <= seen
 
-    with open(path, "rb") as f:
-        for schema, channel, msg in make_reader(f).iter_messages():
-            if channel.message_encoding != "json":
-                continue
-            sch = json.loads(schema.data)
-            assert schema.encoding == "jsonschema" and sch["title"] == schema.name
-            d = json.loads(msg.data)
-            assert set(sch["required"]) <= set(d), channel.topic
-            types = {"number": (int, float), "integer": int, "string": str, "boolean": bool,
-                     "object": dict, "array": list}
-            for k, v in d.items():
-                want = sch["properties"][k].get("type")
-                if want is not None and v is not None:
-                    assert isinstance(v, types[want]), (channel.topic, k, v)
+
+@pytest.mark.parametrize("cls", [c for _, c in KEY_MESSAGES], ids=lambda c: c.__name__)
+def test_our_schemas_describe_every_field_with_words_and_type_every_object(cls: Any) -> None:
+    sch = json_schema(cls)
+    # Words, not the dataclass's signature "PingRequest(dst: str, t: float | None = None, ...)".
+    assert not sch["description"].startswith(cls.__name__)
+    assert ": float" not in json.dumps(sch) and ": str" not in json.dumps(sch)
+
+    def walk(node: dict[str, Any], where: str) -> None:
+        if node.get("type") == "object" or "object" in node.get("type", ()):
+            assert "properties" in node or "patternProperties" in node, where  # typed
+            for k, sub in {**node.get("properties", {}),
+                           **node.get("patternProperties", {})}.items():
+                walk(sub, f"{where}.{k}")
+        elif where.count("."):
+            assert len(node.get("description", "")) > 8 or "enum" in node, where
+    walk(sch, sch["title"])
+    # Units where the name says one (_m, _s, _rad, ...), and "t" says it is the fleet's time.
+    for name, p in sch["properties"].items():
+        for suffix, unit in (("_m", "m"), ("_s", "s"), ("_rad", "rad"), ("_mps", "m/s"),
+                             ("_deg", "deg"), ("_n", "N"), ("_v", "V")):
+            if name.endswith(suffix):
+                assert f"{unit}" in p["description"].split(", ")[-1] or f" {unit}" in \
+                    p["description"], (cls.__name__, name, p["description"])
+    if "t" in sch["properties"]:
+        assert "fleet time, s" in sch["properties"]["t"]["description"]
+
+
+def test_online_and_offline_changes_are_recorded_to_the_end(tmp_path: Path) -> None:
+    path = tmp_path / "alive.mcap"
+    rec = McapRecorder(InProcessBus(), Keys("sim"), path, epoch=EPOCH)
+    key = Keys("sim").alive("agent1")
+    rec.record(Keys("sim").sim_truth("agent1"), m.Truth(t=1.0, x=0, y=0, psi=0).encode())
+    rec.record_alive(key, True)
+    rec.record(Keys("sim").sim_truth("agent1"), m.Truth(t=9.0, x=0, y=0, psi=0).encode())
+    rec.record_alive(key, False)
+    assert rec.online() == []
+    rec.close()
+    got = [(r.data["alive"], r.log_time_ns) for r in read_mcap(path) if r.topic == key]
+    assert got == [(True, int((EPOCH + 1.0) * 1e9)), (False, int((EPOCH + 9.0) * 1e9))]
 
 
 def test_replay_puts_back_the_same_bytes_in_the_same_order(
@@ -137,8 +246,8 @@ def test_unknown_or_malformed_samples_are_kept_raw() -> None:
     assert name == "hsurf.Raw" and from_json("hsurf/sim/some/new/key", name, d) == b"\x81\xa1a\x01"
     name, d = to_json("hsurf/sim/sim/truth/agent1", b"\xc1 garbage")
     assert name == "hsurf.Raw" and from_json("x", name, d) == b"\xc1 garbage"
-    assert json_schema(m.RangeEvent)["properties"]["payload"] == {
-        "type": "string", "contentEncoding": "base64"}
+    assert json_schema(m.RangeEvent)["properties"]["payload"].items() >= {
+        "type": "string", "contentEncoding": "base64"}.items()
 
 
 def test_range_and_error_figure_from_a_recording(
