@@ -352,7 +352,7 @@ _COUNTERS = (
     "answers_skipped",
 )
 
-_PRUNE_AT = 64
+_PRUNE_AT = 8  # small: _fate scans every kept interval of a modem
 
 
 class Medium:

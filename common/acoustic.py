@@ -133,6 +133,7 @@ integers) and reject floats. ``decode`` validates every field and raises
 
 from __future__ import annotations
 
+import functools
 import math
 import operator
 import struct
@@ -584,7 +585,12 @@ def decode(data: bytes | bytearray | memoryview) -> Broadcast | StatusReply:
     """Decode one acoustic packet; raises :class:`AcousticCodecError` for anything malformed."""
     if not isinstance(data, bytes | bytearray | memoryview):
         raise AcousticCodecError(f"packet: expected bytes, got {type(data).__name__}")
-    data = bytes(data)
+    return _decode_bytes(bytes(data))
+
+
+@functools.lru_cache(maxsize=256)
+def _decode_bytes(data: bytes) -> Broadcast | StatusReply:
+    # Every agent hears the same broadcast: it is decoded once (the results are frozen).
     n = len(data)
     if n == 0:
         raise AcousticCodecError("byte 0: empty packet")

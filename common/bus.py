@@ -150,6 +150,9 @@ class QueueSubscription:
         self.key_expr = exprs[0]
         self.key_exprs = exprs
         self._patterns = [validate_keyexpr(k) for k in exprs]
+        # Concrete keys match by string equality (most subscriptions): no chunk matching.
+        self._exact = frozenset(k for k in exprs if "*" not in k)
+        self._wild = [p for k, p in zip(exprs, self._patterns, strict=True) if "*" in k]
         self._q: collections.deque[Sample] = collections.deque()
         self._maxsize = maxsize
         self._waiter: asyncio.Future[None] | None = None
@@ -159,6 +162,9 @@ class QueueSubscription:
 
     def matches(self, key_chunks: list[str]) -> bool:
         return any(_match(p, key_chunks) for p in self._patterns)
+
+    def matches_key(self, key: str, key_chunks: list[str]) -> bool:
+        return key in self._exact or any(_match(p, key_chunks) for p in self._wild)
 
     def push(self, sample: Sample) -> None:
         if self._closed:
@@ -262,7 +268,7 @@ class InProcessBus:
             chunks = validate_keyexpr(key)
             if "*" in key:
                 raise KeyExprError(f"put on {key!r}: publish on concrete keys only")
-            subs = [s for s in self._subs if s.matches(chunks)]
+            subs = [s for s in self._subs if s.matches_key(key, chunks)]
             self._cache[key] = subs
         self.published += 1
         sample = Sample(key, payload)
@@ -272,13 +278,18 @@ class InProcessBus:
     def subscribe(self, key_expr: str | list[str], *, maxsize: int = 0) -> QueueSubscription:
         sub = QueueSubscription(key_expr, maxsize, on_close=self._remove)
         self._subs.append(sub)
-        self._cache.clear()
+        # Keep the cache: the new subscription is the last to be delivered to on every key.
+        for key, subs in self._cache.items():
+            if sub.matches_key(key, key.split("/")):
+                subs.append(sub)
         return sub
 
     def _remove(self, sub: QueueSubscription) -> None:
         if sub in self._subs:
             self._subs.remove(sub)
-            self._cache.clear()
+            for subs in self._cache.values():
+                if sub in subs:
+                    subs.remove(sub)
 
     async def close(self) -> None:
         for s in list(self._subs):

@@ -16,12 +16,17 @@ and ``clock.loop_seconds(dt)`` (the loop's seconds for ``dt`` simulated seconds,
 from __future__ import annotations
 
 import asyncio
+import asyncio.base_events
+import heapq
 import selectors
 import time
 from collections.abc import Coroutine
 from typing import Any, Protocol, TypeVar
 
 T = TypeVar("T")
+_MIN_SCHEDULED = asyncio.base_events._MIN_SCHEDULED_TIMER_HANDLES
+_MIN_CANCELLED_FRACTION = asyncio.base_events._MIN_CANCELLED_TIMER_HANDLES_FRACTION
+_MAX_TIMEOUT = asyncio.base_events.MAXIMUM_SELECT_TIMEOUT
 
 
 class Clock(Protocol):
@@ -102,6 +107,48 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
 
     def time(self) -> float:
         return self._vt
+
+    def _run_once(self) -> None:
+        """asyncio's iteration without the selector when only timers can wake us (the common
+        case: no file descriptor but the loop's own). Same order of callbacks, same clock
+        arithmetic as the selector path; it saves an ``epoll`` call and the event processing per
+        iteration, a large share of a virtual-time run's overhead."""
+        if self._debug or self.allow_real_wait or len(self._selector.get_map()) > 1:
+            super()._run_once()
+            return
+        sched, ready = self._scheduled, self._ready
+        n = len(sched)
+        if n > _MIN_SCHEDULED and self._timer_cancelled_count / n > _MIN_CANCELLED_FRACTION:
+            kept = []
+            for h in sched:
+                if h._cancelled:
+                    h._scheduled = False
+                else:
+                    kept.append(h)
+            heapq.heapify(kept)
+            self._scheduled = sched = kept
+            self._timer_cancelled_count = 0
+        else:
+            while sched and sched[0]._cancelled:
+                self._timer_cancelled_count -= 1
+                heapq.heappop(sched)._scheduled = False
+        if not ready and not self._stopping:
+            if not sched:
+                raise RuntimeError(
+                    "virtual time deadlock: no timer is scheduled and nothing is ready to run"
+                )
+            timeout = min(max(0, sched[0]._when - self._vt), _MAX_TIMEOUT)
+            if timeout > 0:
+                self._vt += timeout
+        end_time = self._vt + self._clock_resolution
+        while sched and sched[0]._when < end_time:
+            h = heapq.heappop(sched)
+            h._scheduled = False
+            ready.append(h)
+        for _ in range(len(ready)):
+            h = ready.popleft()
+            if not h._cancelled:
+                h._run()
 
     def advance(self, dt: float) -> None:
         self._vt += dt

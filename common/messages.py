@@ -115,13 +115,45 @@ def _check(cls: type[Message], name: str, hint: Any, v: Any, where: str) -> Any:
     return v
 
 
+_FAST: dict[type, list[tuple[str, Any, bool, tuple[type, ...], bool, bool]]] = {}
+
+
+def _fast_plan(cls: type) -> list[tuple[str, Any, bool, tuple[type, ...], bool, bool]]:
+    """Per field: (name, hint, required, exact types accepted as they are, float?, None ok?),
+    so that the common well-typed sample is checked without :func:`_check` (a hot path)."""
+    p = _FAST.get(cls)
+    if p is None:
+        p = []
+        for name, hint, required in _plan(cls):
+            inner, optional = hint, False
+            if typing.get_origin(hint) in (typing.Union, types.UnionType):
+                args = [a for a in typing.get_args(hint) if a is not type(None)]
+                optional = len(args) < len(typing.get_args(hint))
+                inner = args[0] if len(args) == 1 else None
+            ok = _SCALARS.get(inner, ()) if inner is not bytes else (bytes,)
+            p.append((name, hint, required, ok, inner is float, optional))
+        _FAST[cls] = p
+    return p
+
+
 def from_dict(cls: type[M], d: Any, where: str = "?") -> M:
     if not isinstance(d, dict):
         raise MessageError(f"{where}: {cls.kind} payload is {type(d).__name__}, expected a map")
     kwargs: dict[str, Any] = {}
-    for name, hint, required in _plan(cls):
+    for name, hint, required, ok, is_float, optional in _fast_plan(cls):
         if name in d:
-            kwargs[name] = _check(cls, name, hint, d[name], where)
+            v = d[name]
+            tv = type(v)
+            if tv in ok:
+                if is_float:
+                    v = float(v)
+                    if not math.isfinite(v):
+                        raise MessageError(f"{where}: {cls.kind}.{name} = {v!r} is not finite")
+                kwargs[name] = v
+            elif v is None and optional:
+                kwargs[name] = None
+            else:
+                kwargs[name] = _check(cls, name, hint, v, where)
         elif required:
             raise MessageError(f"{where}: {cls.kind} lacks required field {name!r}")
     try:
