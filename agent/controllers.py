@@ -49,6 +49,7 @@ __all__ = [
     "RandomTurns",
     "RangeUpdate",
     "RvbFencing",
+    "RvbFencingTurnBack",
     "RvbMilling",
     "make_controller",
 ]
@@ -301,7 +302,8 @@ class _FencingBase(_Base):
 
 
 class RvbFencing(_FencingBase):
-    """Alg. 1, RVB Fencing on a circle of ``shape_radius_m`` around the Floater.
+    """Alg. 1, RVB Fencing on a circle of ``shape_radius_m`` around the Floater, as written
+    (``rvb-fencing-paper``; :class:`RvbFencingTurnBack` is the default ``rvb-fencing``).
 
     On each new range ``r(t_i)`` with ``r(t_i) > R``: if the last three ranges are known and
     ``dr_i > dr_{i-1}`` (``dr_i = r(t_i) - r(t_{i-1})``) flip ``D``; then command
@@ -310,7 +312,7 @@ class RvbFencing(_FencingBase):
     differences, as in the paper (updates are assumed roughly regular).
     """
 
-    name: str = "rvb-fencing"
+    name: str = "rvb-fencing-paper"
 
     def __init__(
         self,
@@ -346,6 +348,128 @@ class RvbFencing(_FencingBase):
                     self.direction = -self.direction  # rotating away from the boundary
             return self._emit(ev.current_heading_rad + self._dpsi * self.direction, True, None)
         return self._emit(self._inside_cmd(ev.t, ev.current_heading_rad), False, None)
+
+
+class RvbFencingTurnBack(_FencingBase):
+    """Range-only fencing that turns back (beyond the paper; the default ``rvb-fencing``).
+
+    Why not Alg. 1 as written: it rotates the command by ``dpsi`` on *every* range outside, also
+    while the range is already falling, so an agent that found an inward heading turns away from
+    it again; and its only correction, flipping the rotation when the range difference grew,
+    compares differences measured before the heading that caused them had taken effect, so under
+    delay it can flip back and forth about an outward heading. Agents left a 25 m fence for good
+    (docs/robustness.md).
+
+    This rule uses the same inputs (ranges and when they were measured, the compass and the
+    agent's own heading history), and no bearing estimate. With ``u`` the agent's speed (the
+    largest ``|u_r|`` of its recent ranges) and ``beta`` the angle between its heading and the
+    outward radial, a range rate is ``u_r = u cos(beta)`` (Eq. 5): the rate says how far the
+    heading is from straight out, ``|beta| = acos(u_r / u)``, but not on which side. Two rates
+    taken at headings ``delta`` apart say the side: if turning by ``delta`` lowered the rate,
+    ``beta`` has the sign of ``delta``. A rate counts only when it was measured while the agent
+    had the commanded heading (*settled*: the mean heading over its interval,
+    ``RangeUpdate.heading_rad``, within ``dpsi`` of the command); while the vehicle is still
+    turning nothing new is commanded (at most ``settle_updates`` updates).
+
+    On a settled range outside, with ``psi`` the heading that produced it:
+
+    1. **Falling fast** (``u_r <= -hold_fraction u``): hold the heading.
+    2. **Side known**: turn straight to the estimated inward radial, ``psi + side (pi -
+       |beta|)``; one turn, not a rotation per update.
+    3. **Side unknown, nearly straight out** (``u_r >= 0.8 u``): turn by 180 deg.
+    4. **Side unknown**: probe, ``psi + D dpsi`` (Alg. 1's step).
+    5. **Escalate**: after ``escalate_after`` settled growing ranges in a row, whatever the
+       above, turn by 180 deg.
+
+    Why it turns back: every settled growing update either learns the side (then rule 2 turns it
+    inside the inward half-plane, where the range falls while the bearing moves less than the
+    error allowed) or probes by ``dpsi``; after at most ``escalate_after`` growing updates rule 5
+    reverses a heading that kept the range growing. It never rotates back and forth while the
+    range grows, and never turns away from a heading that closes fast.
+    """
+
+    name: str = "rvb-fencing"
+
+    def __init__(
+        self,
+        shape_radius_m: float,
+        dpsi_deg: float = 20.0,
+        inside: InsideBehaviour | None = None,
+        initial_direction: int = 1,
+        escalate_after: int = 4,
+        hold_fraction: float = 0.8,
+        settle_updates: int = 3,
+    ) -> None:
+        super().__init__(_check_inside("inside", inside))
+        self.shape_radius_m = _check_positive("shape_radius_m", shape_radius_m)
+        self.dpsi_deg = _check_positive("dpsi_deg", dpsi_deg)
+        self.initial_direction = _check_direction("initial_direction", initial_direction)
+        self.escalate_after = _check_window("escalate_after", escalate_after)
+        self.hold_fraction = _check_positive("hold_fraction", hold_fraction)
+        self.settle_updates = _check_window("settle_updates", settle_updates)
+        self._dpsi = math.radians(self.dpsi_deg)
+        self.turnbacks = 0  # escalations (rule 5), for tests and telemetry
+        self._clear()
+
+    def _clear(self) -> None:
+        self.direction = self.initial_direction
+        self._prev: tuple[float, float] | None = None  # (t, r) of the previous range
+        self._speeds: deque[float] = deque(maxlen=30)
+        self._excursion()
+
+    def _excursion(self) -> None:
+        self._last: tuple[float, float] | None = None  # settled (u_r, psi) before this one
+        self._side = 0
+        self._growing = 0
+        self._unsettled = 0
+
+    def reset(self) -> None:
+        super().reset()
+        self.turnbacks = 0
+        self._clear()
+
+    def on_range(self, ev: RangeUpdate) -> ControlOutput:
+        if not self._accept(ev):
+            return self._ignored()
+        r = ev.range_m
+        rate = None
+        if self._prev is not None and ev.t > self._prev[0]:
+            rate = (r - self._prev[1]) / (ev.t - self._prev[0])
+            self._speeds.append(abs(rate))
+        self._prev = (ev.t, r)
+        if r <= self.shape_radius_m:
+            self._excursion()
+            return self._emit(self._inside_cmd(ev.t, ev.current_heading_rad), False, None)
+        base = self._cmd if self._cmd is not None else ev.current_heading_rad
+        if rate is None:
+            return self._emit(base + self._dpsi * self.direction, True, None)
+        psi = ev.heading_rad if ev.heading_rad is not None else ev.current_heading_rad
+        if abs(wrap_pi(psi - base)) > self._dpsi and self._unsettled < self.settle_updates:
+            self._unsettled += 1
+            return self._emit(None, True, None)  # still turning: judge the command later
+        self._unsettled = 0
+        speed = max(0.05, max(self._speeds))
+        if self._last is not None:
+            r1, psi1 = self._last
+            delta = wrap_pi(psi - psi1)
+            if abs(delta) > math.radians(5.0) and abs(rate - r1) > 0.02 * speed:
+                self._side = (1 if delta > 0 else -1) * (1 if rate < r1 else -1)
+        self._last = (rate, psi)
+        self._growing = self._growing + 1 if rate >= 0.0 else 0
+        if self._growing >= self.escalate_after:  # rule 5
+            self._growing = 0
+            self._last = None
+            self.turnbacks += 1
+            return self._emit(psi + math.pi, True, None)
+        if rate <= -self.hold_fraction * speed:  # rule 1
+            return self._emit(None, True, None)
+        if self._side:  # rule 2
+            beta = math.acos(max(-1.0, min(1.0, rate / speed)))
+            return self._emit(psi + self._side * (math.pi - beta), True, None)
+        if rate >= 0.8 * speed:  # rule 3
+            self._last = None
+            return self._emit(psi + math.pi, True, None)
+        return self._emit(psi + self._dpsi * self.direction, True, None)  # rule 4
 
 
 class RvbMilling(_Base):
@@ -544,6 +668,7 @@ BEHAVIOURS: dict[str, type[Any]] = {
     HebFencing.name: HebFencing,
     HebMilling.name: HebMilling,
     RvbFencing.name: RvbFencing,
+    RvbFencingTurnBack.name: RvbFencingTurnBack,
     RvbMilling.name: RvbMilling,
 }
 

@@ -27,6 +27,7 @@ from agent.controllers import (
     RandomTurns,
     RangeUpdate,
     RvbFencing,
+    RvbFencingTurnBack,
     RvbMilling,
 )
 from agent.failsafe import CycleWatch
@@ -55,6 +56,8 @@ class BehaviourParams:
     k_deg_per_m: float = 20.0
     k_rate_deg_s: float = 0.0
     dpsi_deg: float = 20.0
+    rvb_fencing: str = "turn-back"  # or "paper": Alg. 1 as written (agent/controllers.py)
+    escalate_after: int = 4
     window: int = 5
     max_correction_deg: float = 90.0
     inside: str = "random-turns"
@@ -105,8 +108,11 @@ def build_controller(p: BehaviourParams, rng: np.random.Generator) -> Controller
                           max_theta_std_deg=p.max_theta_std_deg)
     if not isinstance(shape, Circle):
         raise ShapeError(f"{p.behaviour} needs a circle (RVB is range-only), got {p.shape!r}")
-    if p.behaviour == "rvb-fencing":
+    if p.behaviour == "rvb-fencing" and p.rvb_fencing == "paper":
         return RvbFencing(shape.radius, dpsi_deg=p.dpsi_deg, inside=inside)
+    if p.behaviour == "rvb-fencing":
+        return RvbFencingTurnBack(shape.radius, dpsi_deg=p.dpsi_deg, inside=inside,
+                                  escalate_after=p.escalate_after)
     if p.behaviour == "rvb-milling":
         return RvbMilling(shape.radius, direction=p.direction, k_deg_per_m=p.k_deg_per_m,
                           k_rate_deg_s=p.k_rate_deg_s, max_correction_deg=p.max_correction_deg)

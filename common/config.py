@@ -27,6 +27,7 @@ RANGE_DELAYS = ("protocol", "paper-sim")
 LAYOUTS = ("random", "explicit")
 RANGE_RATE_SOURCES = ("differenced", "doppler", "fused")  # see agent/range_rate.py
 FAILSAFE_ACTIONS = ("surface", "stop")  # see agent/service.py and docs/reliability.md
+RVB_FENCING_RULES = ("turn-back", "paper")  # agent/controllers.py, docs/robustness.md
 # Sane upper bounds: a value beyond them is a typo (or an attack), not a scenario.
 MAX_DURATION_S = 1e6  # about 11.6 days of simulated time
 MAX_RANGE_M = 10000.0  # five times an acoustic modem's range at sea (2 km)
@@ -53,6 +54,8 @@ class ControllerConfig:
     k_deg_per_m: float = 20.0  # milling gain k (section 2.4.2)
     k_rate_deg_s: float = 0.0  # RVB milling periodic rate (Eq. 2); 0 in the paper's simulations
     dpsi_deg: float = 20.0  # RVB fencing rotation step (section 2.4.1)
+    rvb_fencing: str = "turn-back"  # turn-back (default) | paper (Alg. 1 as written)
+    escalate_after: int = 4  # turn-back: growing ranges in a row before a 180 deg turn
     window: int = 5  # HEB FIFO length (Table 3)
     estimator_fallback: str = "speed-prior"  # poorly conditioned HEB window; see agent/estimator
     predict: bool = True  # HEB Milling: carry theta and r forward to now (beyond the paper)
@@ -287,6 +290,8 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
     _num("controller.k_deg_per_m", c.k_deg_per_m, lo=0.0, hi=1000.0)
     _num("controller.k_rate_deg_s", c.k_rate_deg_s, lo=0.0, hi=90.0)
     _num("controller.dpsi_deg", c.dpsi_deg, lo=0.0, hi=180.0, lo_open=True)
+    _choice("controller.rvb_fencing", c.rvb_fencing, RVB_FENCING_RULES)
+    _int("controller.escalate_after", c.escalate_after, lo=1, hi=100)
     _int("controller.window", c.window, lo=1, hi=100)
     _int("controller.doppler_window", c.doppler_window, lo=1, hi=100)
     _choice("controller.estimator_fallback", c.estimator_fallback, ESTIMATOR_FALLBACKS)

@@ -142,6 +142,33 @@ def dips(t: np.ndarray, e: np.ndarray) -> list[Dip]:
     return out
 
 
+def outside_summary(t: np.ndarray, e: np.ndarray) -> dict[str, float]:
+    """How far and how long an agent was outside, *unfinished excursions included* (the paper's
+    dips of Eqs. 16-19 count only the excursions that came back).
+
+    ``worst_excursion_m``: the largest ``e`` of the record (negative if never outside);
+    ``longest_outside_s``: the longest stretch with ``e > 0`` (crossings interpolated; one still
+    open at the end counts up to the end, one open at the start from the start);
+    ``time_outside_frac``: as in :func:`fencing_metrics`.
+    """
+    ee = _series("e", e)
+    tt = _times(t, len(ee))
+    if len(ee) == 0:
+        return {"worst_excursion_m": 0.0, "longest_outside_s": 0.0, "time_outside_frac": 0.0}
+    longest = 0.0
+    t_out: float | None = float(tt[0]) if ee[0] > 0.0 else None
+    for i in range(1, len(ee)):
+        if ee[i] > 0.0 and not ee[i - 1] > 0.0:
+            t_out = _cross_time(tt[i - 1], tt[i], ee[i - 1], ee[i])
+        elif ee[i - 1] > 0.0 and not ee[i] > 0.0 and t_out is not None:
+            longest = max(longest, _cross_time(tt[i - 1], tt[i], ee[i - 1], ee[i]) - t_out)
+            t_out = None
+    if t_out is not None:
+        longest = max(longest, float(tt[-1]) - t_out)
+    return {"worst_excursion_m": float(np.max(ee)), "longest_outside_s": float(longest),
+            "time_outside_frac": _time_outside_frac(tt, ee)}
+
+
 def _time_outside_frac(t: np.ndarray, e: np.ndarray) -> float:
     if len(e) < 2 or t[-1] <= t[0]:
         return float(np.mean(e > 0.0)) if len(e) else 0.0

@@ -50,9 +50,12 @@ ROWS: tuple[Row, ...] = (
         "paper-sim delay", "heb-fencing", "circle:30", 3,
         {"mre_m": 1.905, "mpe_m": 0.778, "art_s": 13.531},
         {"scheduler.range_delay": "paper-sim"}, note="range delayed N s as in the paper's sim"),
-    Row("s241-rvb-fencing-3", "Sec. 2.4.1", "RVB Fencing, circle 30 m, 3 agents",
-        "rvb-fencing", "circle:30", 3, {"mre_m": 4.0, "art_s": 22.4},
-        note="paper: MRE about 4 m, ART 22.4 s"),
+    Row("s241-rvb-fencing-3", "Sec. 2.4.1", "RVB Fencing (Alg. 1 as written), circle 30 m, "
+        "3 agents", "rvb-fencing", "circle:30", 3, {"mre_m": 4.0, "art_s": 22.4},
+        {"controller.rvb_fencing": "paper"}, note="paper: MRE about 4 m, ART 22.4 s"),
+    Row("s241-rvb-fencing-3-turn-back", "Sec. 2.4.1", "RVB Fencing (turn-back, the default), "
+        "circle 30 m, 3 agents", "rvb-fencing", "circle:30", 3, {"mre_m": 4.0, "art_s": 22.4},
+        note="beyond the paper: docs/robustness.md"),
     Row("fig5-heb-fencing-square-3", "Fig. 5", "HEB Fencing, square 60 m, 3 agents",
         "heb-fencing", "square:60", 3, {}, note="figure only in the paper"),
     Row("fig5-heb-fencing-star-3", "Fig. 5", "HEB Fencing, star 30/10 m, 3 agents",

@@ -137,6 +137,7 @@ def behaviour_params(cfg: ScenarioConfig) -> BehaviourParams:
     return BehaviourParams(
         behaviour=cfg.behaviour, shape=cfg.shape, direction=c.direction,
         k_deg_per_m=c.k_deg_per_m, k_rate_deg_s=c.k_rate_deg_s, dpsi_deg=c.dpsi_deg,
+        rvb_fencing=c.rvb_fencing, escalate_after=c.escalate_after,
         window=c.window if cfg.range_rate == "differenced" else c.doppler_window,
         max_correction_deg=c.max_correction_deg, inside=c.inside,
         inside_period_s=c.inside_period_s, estimator_fallback=c.estimator_fallback,
@@ -297,6 +298,7 @@ def compute_metrics(cfg: ScenarioConfig, rec: TruthRecorder) -> dict[str, Any]:
         aggregate_milling,
         dips,
         milling_series,
+        outside_summary,
         range_error,
     )
 
@@ -310,12 +312,16 @@ def compute_metrics(cfg: ScenarioConfig, rec: TruthRecorder) -> dict[str, Any]:
         node = agent_node(i)
         t, x, y, fx, fy = paired_by_time(rec.arrays(node), fl)
         if fencing:
-            per[node] = fencing_metrics(t, x, y, shape, fx, fy)
-            all_dips.append(dips(t, range_error(x, y, shape, fx, fy)))
+            e = range_error(x, y, shape, fx, fy)
+            per[node] = {**fencing_metrics(t, x, y, shape, fx, fy), **outside_summary(t, e)}
+            all_dips.append(dips(t, e))
         else:
             per[node] = milling_metrics(t, x, y, shape, fx, fy)
             series.append(milling_series(t, x, y, shape, fx, fy))
     run = aggregate_fencing(list(per.values()), all_dips) if fencing else aggregate_milling(series)
+    if fencing and per:  # unfinished excursions included (common.metrics.outside_summary)
+        run["worst_excursion_m"] = max(a["worst_excursion_m"] for a in per.values())
+        run["longest_outside_s"] = max(a["longest_outside_s"] for a in per.values())
     return {"behaviour": cfg.behaviour, "shape": cfg.shape, "agents": cfg.agents,
             "profile": cfg.profile, "seed": cfg.seed, "duration_s": cfg.duration_s,
             "range_rate": cfg.range_rate,

@@ -163,3 +163,20 @@ def test_cli_run_and_exit_codes(tmp_path: Path) -> None:
     (tmp_path / "s.toml").write_text('[scenario]\nprofile = "ocean"\n')
     bad = _hsurf("run", str(tmp_path / "s.toml"), cwd=tmp_path)
     assert bad.returncode == 2 and "ocean" in bad.stderr
+
+
+@pytest.mark.parametrize("agents, radius, seed, loss", [
+    (2, 25.0, 7, 0.0),  # Alg. 1 as written: left at 248 s, 32.8 m out, 552 s outside
+    (2, 25.0, 3, 0.0),  # Alg. 1: 23.3 m out, 654 s outside
+    (3, 30.0, 2, 0.1),  # Alg. 1: 80 m out, 381 s outside
+])
+def test_rvb_fencing_never_loses_an_agent(agents: int, radius: float, seed: int,
+                                          loss: float) -> None:
+    # Issue 12: the default rvb-fencing turns back (agent/controllers.RvbFencingTurnBack);
+    # no agent outside for more than 60 s, unfinished excursions included.
+    cfg = load(None, {"behaviour": "rvb-fencing", "agents": agents, "shape": f"circle:{radius}",
+                      "duration_s": 800.0 if loss == 0 else 600.0, "seed": seed,
+                      "channel.loss_base": loss, "output.figure": False})
+    run = run_scenario(cfg).metrics["run"]
+    assert run["longest_outside_s"] < 60.0, run
+    assert run["worst_excursion_m"] < 8.0, run

@@ -107,3 +107,101 @@ def test_failsafe_cycles_is_validated() -> None:
     with pytest.raises(ConfigError, match=r"controller\.failsafe_cycles"):
         load(None, {"controller.failsafe_cycles": -1})
     assert load(None).controller.failsafe_cycles == 4.0
+
+
+# ----------------------------------------------------------------------------- RVB Fencing
+
+
+def _fence_trial(controller: object, heading_deg: float, *, radius: float = 25.0,
+                 period_s: float = 2.1, delay_s: float = 1.0, t_max: float = 300.0,
+                 theta_deg: float = 0.0) -> tuple[float, float]:
+    """A point agent (0.33 m/s, heading slewing 20 deg/s to the command) that leaves a circle
+    at bearing ``theta_deg`` with ``heading_deg``; ranges every ``period_s``, each reaching the
+    controller ``delay_s`` after it was measured, paired with the mean heading since the
+    previous one (what the agent service hands over). Returns (time outside, worst excursion)."""
+    from agent.controllers import RangeUpdate
+
+    u, slew, dt = 0.33, math.radians(20.0), 0.05
+    th = math.radians(theta_deg)
+    x, y = (radius + 0.05) * math.cos(th), (radius + 0.05) * math.sin(th)
+    psi = cmd = math.radians(heading_deg)
+    pending: list[tuple[float, float, float]] = []  # (t_deliver, t_measured, r)
+    hist: list[tuple[float, float, float]] = []  # (t, cos, sin)
+    t_next, last_tm, worst, t_in = 0.0, None, 0.0, None
+    t = 0.0
+    while t < t_max:
+        r = math.hypot(x, y)
+        worst = max(worst, r - radius)
+        if r <= radius and t_in is None and t > 1.0:
+            t_in = t
+            break
+        if t >= t_next:
+            pending.append((t + delay_s, t, r))
+            t_next += period_s
+        while pending and pending[0][0] <= t:
+            _, tm, rm = pending.pop(0)
+            span = [(c, s) for (th_, c, s) in hist if (last_tm is None or th_ >= last_tm)
+                    and th_ <= tm]
+            mean = math.atan2(sum(s for _, s in span), sum(c for c, _ in span)) if span else None
+            last_tm = tm
+            out = controller.on_range(RangeUpdate(t=tm, range_m=rm, range_rate_mps=None,
+                                                  heading_rad=mean, current_heading_rad=psi))
+            if out.heading_cmd_rad is not None:
+                cmd = out.heading_cmd_rad
+        err = math.remainder(cmd - psi, 2 * math.pi)
+        psi += max(-slew * dt, min(slew * dt, err))
+        hist.append((t, math.cos(psi), math.sin(psi)))
+        x += u * math.cos(psi) * dt
+        y += u * math.sin(psi) * dt
+        t += dt
+    return (t_in if t_in is not None else t_max), worst
+
+
+@pytest.mark.parametrize("period_s, delay_s", [(2.1, 1.0), (3.2, 2.2), (6.4, 2.2)])
+def test_turn_back_fencing_returns_from_every_heading(period_s: float, delay_s: float) -> None:
+    # The promise of the default rvb-fencing: from any heading it leaves with, and either
+    # rotation direction, the agent is back inside within 45 s (2, 3 agents; 6 agents or one
+    # range in two lost), never more than 5 m out.
+    from agent.controllers import RvbFencingTurnBack
+
+    worst_t, worst_e = 0.0, 0.0
+    for direction in (1, -1):
+        for h in range(-85, 90, 10):  # every heading that leaves the fence at bearing 0
+            c = RvbFencingTurnBack(25.0, initial_direction=direction)
+            t_out, exc = _fence_trial(c, float(h), period_s=period_s, delay_s=delay_s)
+            worst_t, worst_e = max(worst_t, t_out), max(worst_e, exc)
+    assert worst_t < 45.0, worst_t  # Alg. 1 as written: 120-300 s, up to 96 m out
+    assert worst_e < 5.0, worst_e
+
+
+def test_turn_back_fencing_holds_a_heading_that_closes() -> None:
+    from agent.controllers import RangeUpdate, RvbFencingTurnBack
+
+    c = RvbFencingTurnBack(25.0)
+    inward = math.pi  # at bearing 0 the inward radial is 180 deg
+    c.on_range(RangeUpdate(t=0.0, range_m=27.0, range_rate_mps=None, heading_rad=inward,
+                           current_heading_rad=inward))
+    c._cmd = inward  # as if the probe had been commanded and reached
+    cmds = [c.on_range(RangeUpdate(t=2.0 * k, range_m=27.0 - 0.66 * k, range_rate_mps=None,
+                                   heading_rad=inward, current_heading_rad=inward)
+                       ).heading_cmd_rad for k in range(1, 4)]
+    assert cmds == [None, None, None]  # Alg. 1 would have rotated by 20 deg each time
+
+
+def test_paper_rvb_fencing_stays_selectable() -> None:
+    from agent.controllers import RvbFencing, RvbFencingTurnBack
+    from agent.service import BehaviourParams, build_controller
+
+    rng = np.random.default_rng(0)
+    p = BehaviourParams(behaviour="rvb-fencing", shape="circle:25")
+    assert isinstance(build_controller(p, rng), RvbFencingTurnBack)
+    import dataclasses
+
+    paper = build_controller(dataclasses.replace(p, rvb_fencing="paper"), rng)
+    assert isinstance(paper, RvbFencing) and paper.name == "rvb-fencing-paper"
+    assert load(None, {"behaviour": "rvb-fencing", "controller.rvb_fencing": "paper"}
+                ).controller.rvb_fencing == "paper"
+    from common.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"controller\.rvb_fencing"):
+        load(None, {"controller.rvb_fencing": "spiral"})

@@ -308,3 +308,14 @@ def test_aggregate_milling_from_series_matches_single_agent() -> None:
     for k in ("mre_m", "mu_m", "sigma_m", "samples"):
         assert run[k] == pytest.approx(single[k])
     json.dumps(run)
+
+
+def test_outside_summary_counts_unfinished_excursions() -> None:
+    from common.metrics import outside_summary
+
+    t = np.arange(0.0, 10.0, 1.0)
+    e = np.array([-1, 1, 1, -1, -1, 1, 2, 3, 4, 5], dtype=float)  # the second never returns
+    s = outside_summary(t, e)
+    assert s["worst_excursion_m"] == 5.0
+    assert math.isclose(s["longest_outside_s"], 9.0 - 4.5)
+    assert outside_summary(t, -np.ones(10))["longest_outside_s"] == 0.0
