@@ -142,8 +142,15 @@ def cmd_reproduce(a: argparse.Namespace) -> int:
         raise ConfigError("--jobs", a.jobs, "allowed range 1..256")
     load(None, {"duration_s": a.duration})  # the bounds of every scenario's duration
     check_out_dir(a.out)
-    reproduce_paper(Path(a.out), seeds=a.seeds, duration_s=a.duration, jobs=a.jobs)
-    print(f"wrote {a.out}/results.json and {a.out}/paper.md")
+    if a.jobs is not None and a.jobs < 1:
+        raise ConfigError("--jobs", a.jobs, "must be >= 1")
+    if not 1 <= a.seeds <= 1000:
+        raise ConfigError("--seeds", a.seeds, "allowed range 1..1000")
+    if not a.duration > 0:
+        raise ConfigError("--duration", a.duration, "must be > 0")
+    reproduce_paper(Path(a.out), seeds=a.seeds, duration_s=a.duration, jobs=a.jobs,
+                    cluster=a.cluster, progress=not a.quiet)
+    print(f"wrote {a.out}/results.json, paper.md, results.csv and figures/")
     return 0
 
 
@@ -680,7 +687,10 @@ def parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", default="out/paper", metavar="DIR")
     rp.add_argument("--seeds", type=int, default=9, help="seeds per row (median reported)")
     rp.add_argument("--duration", type=_finite, default=1000.0)
-    rp.add_argument("--jobs", type=int, default=2, help="worker processes")
+    rp.add_argument("--jobs", type=int, help="local worker processes (default: every core)")
+    rp.add_argument("--cluster", metavar="ADDRESS", help="run on a Dask cluster, e.g. "
+                                                         "tcp://10.0.0.5:8786 (docs/sweeps.md)")
+    rp.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     rp.set_defaults(func=cmd_reproduce)
     return p
 

@@ -2,20 +2,21 @@
 
 Each row is run with several seeds (initial positions and headings differ per seed); the median of
 each metric is reported with its min-max range, because one 1000 s run holds only a handful of
-dips and a single seed would make a noisy comparison. The first seed's run folder keeps its
-figure.
+dips and a single seed would make a noisy comparison. The rows are one sweep (hsurf/sweep): one
+case per row times the seeds, resumable, on every core or on a Dask cluster; its tidy
+``results.csv`` sits beside ``results.json``, and ``figures/<row>.png`` is each row's first seed.
 """
 
 from __future__ import annotations
 
 import json
+import shutil
 import statistics
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tqdm import tqdm
+from hsurf.sweep import DaskBackend, LocalBackend, SweepSpec, run_sweep
 
 
 @dataclass(frozen=True)
@@ -77,18 +78,6 @@ ROWS: tuple[Row, ...] = (
 )
 
 
-def _run_one(job: tuple[Row, int, float, str, bool]) -> dict[str, Any]:
-    from common.config import load
-    from hsurf.simulation import run_scenario
-
-    row, seed, duration, out, figure = job
-    over = {"behaviour": row.behaviour, "shape": row.shape, "agents": row.agents,
-            "seed": seed, "duration_s": duration, "name": row.id, **row.overrides}
-    cfg = load(None, over)
-    res = run_scenario(cfg, out, figure=figure)
-    return res.metrics["run"]
-
-
 def _fmt(v: Any) -> str:
     if v is None:
         return "-"
@@ -97,17 +86,39 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
+def paper_sweep(*, seeds: int = 5, duration_s: float = 1000.0,
+                rows: tuple[Row, ...] = ROWS) -> SweepSpec:
+    """The rows as a sweep: one case per row, ``seeds`` seeds each."""
+    cases = tuple({"name": r.id, "behaviour": r.behaviour, "shape": r.shape, "agents": r.agents,
+                   **r.overrides} for r in rows)
+    return SweepSpec(base={"duration_s": duration_s}, cases=cases,
+                     seeds=tuple(range(1, seeds + 1)))
+
+
 def reproduce_paper(out: Path, *, seeds: int = 5, duration_s: float = 1000.0,
-                    jobs: int = 2, rows: tuple[Row, ...] = ROWS) -> list[dict[str, Any]]:
+                    jobs: int | None = None, cluster: str | None = None,
+                    rows: tuple[Row, ...] = ROWS, progress: bool = True) -> list[dict[str, Any]]:
+    """Run the rows as a sweep (resumable, on every core or a Dask cluster); write
+    ``results.json`` and ``paper.md`` from its runs and each row's first-seed figure."""
     out.mkdir(parents=True, exist_ok=True)
-    work = [(r, s, duration_s, str(out / r.id / f"seed{s}"), s == 1)
-            for r in rows for s in range(1, seeds + 1)]
-    with ProcessPoolExecutor(max_workers=max(1, jobs)) as ex:
-        results = list(tqdm(ex.map(_run_one, work), total=len(work), desc="paper rows",
-                            unit="run"))
+    spec = paper_sweep(seeds=seeds, duration_s=duration_s, rows=rows)
+    backend = DaskBackend(cluster) if cluster else LocalBackend(jobs)
+    res = run_sweep(spec, out, backend=backend, figures=lambda r: r.seed == 1,
+                    progress=progress, plots=False)
+    if res.failed:
+        raise RuntimeError(f"{len(res.failed)} runs failed (see {out}/failures.csv)")
+    by_row: dict[str, list[Any]] = {}
+    for run in res.runs:
+        by_row.setdefault(run.point["name"], []).append(run)
+    (out / "figures").mkdir(exist_ok=True)
+    for r in rows:
+        first = by_row[r.id][0]
+        shutil.copyfile(out / "runs" / first.run_id / "figure.png",
+                        out / "figures" / f"{r.id}.png")
+    results = [[res.metrics[run.run_id]["run"] for run in by_row[r.id]] for r in rows]
     entries: list[dict[str, Any]] = []
     for i, r in enumerate(rows):
-        runs = results[i * seeds:(i + 1) * seeds]
+        runs = results[i]
         names = FENCING if r.behaviour.endswith("fencing") else MILLING
         ours: dict[str, Any] = {}
         spread: dict[str, Any] = {}
@@ -127,7 +138,8 @@ def reproduce_paper(out: Path, *, seeds: int = 5, duration_s: float = 1000.0,
                      "profile": "paper", "duration_s": duration_s, "seeds": seeds,
                      **r.overrides},
             "paper": r.paper, "ours": ours, "ours_range": spread,
-            "runs": [str(Path(r.id) / f"seed{s}") for s in range(1, seeds + 1)],
+            "runs": [f"runs/{run.run_id}" for run in by_row[r.id]],
+            "figure": f"figures/{r.id}.png",
         })
     (out / "results.json").write_text(json.dumps(entries, indent=2) + "\n")
     (out / "paper.md").write_text(paper_markdown(entries))

@@ -63,7 +63,8 @@ def _write_run(runs_dir: Path, run: Run, files: dict[str, bytes], info: dict[str
 
 
 def run_sweep(spec: SweepSpec, out: str | Path, *, backend: Any = None,
-              retry_failed: bool = False, figures: bool = False, trajectories: bool = False,
+              retry_failed: bool = False, figures: bool | Callable[[Run], bool] = False,
+              trajectories: bool = False,
               progress: bool = True, plots: bool = True,
               on_result: Callable[[Run, dict[str, Any]], None] | None = None) -> SweepResult:
     """Run every run of ``spec`` not already complete in ``out``; write the tables and plots."""
@@ -80,16 +81,20 @@ def run_sweep(spec: SweepSpec, out: str | Path, *, backend: Any = None,
         indent=2, sort_keys=True) + "\n")
     res = SweepResult(runs, {}, out=out)
     todo: list[Run] = []
+
+    def figure(r: Run) -> bool:
+        return figures(r) if callable(figures) else figures
+
     for r in runs:
         d = runs_dir / r.run_id
-        if _complete(d, figures, trajectories):
+        if _complete(d, figure(r), trajectories):
             res.reused.append(r.run_id)
         elif (d / "failed.json").is_file() and not retry_failed:
             res.failed[r.run_id] = json.loads((d / "failed.json").read_text()).get("error", "")
         else:
             todo.append(r)
     by_id = {r.run_id: r for r in runs}
-    jobs: list[Job] = [(r.run_id, scenario_dict(r.cfg), figures, trajectories) for r in todo]
+    jobs: list[Job] = [(r.run_id, scenario_dict(r.cfg), figure(r), trajectories) for r in todo]
     from tqdm import tqdm
 
     bar = tqdm(total=len(runs), initial=len(runs) - len(todo), unit="run", desc="hsurf sweep",

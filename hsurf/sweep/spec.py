@@ -26,7 +26,7 @@ from typing import Any
 from common.config import ConfigError, ScenarioConfig, load
 
 MODES = ("grid", "random")
-_FILE_KEYS = ("scenario", "seeds", "mode", "samples", "random_seed", "set", "vary")
+_FILE_KEYS = ("scenario", "seeds", "mode", "samples", "random_seed", "set", "vary", "case")
 
 
 @dataclass(frozen=True)
@@ -80,6 +80,9 @@ class SweepSpec:
     scenario: str | None = None
     base: dict[str, Any] = field(default_factory=dict)
     axes: tuple[Axis, ...] = ()
+    # Named sets of overrides that are not a grid (e.g. the paper's table rows); each runs with
+    # every point of the axes. Their fields are columns of the table like the axes'.
+    cases: tuple[dict[str, Any], ...] = ()
     seeds: tuple[int, ...] = (1,)
     mode: str = "grid"
     samples: int = 0
@@ -87,15 +90,23 @@ class SweepSpec:
 
     @property
     def fields(self) -> tuple[str, ...]:
-        return tuple(a.field for a in self.axes)
+        case_fields = dict.fromkeys(k for c in self.cases for k in c)
+        return (*case_fields, *(a.field for a in self.axes if a.field not in case_fields))
 
     def points(self) -> list[dict[str, Any]]:
-        """Every point of the sweep in a fixed order (grid: the first axis varies slowest)."""
+        """Every point of the sweep in a fixed order (cases, then the grid: the first axis
+        varies slowest)."""
+        grid = self._grid_points()
+        if not self.cases:
+            return grid
+        return [{**c, **g} for c in self.cases for g in grid]
+
+    def _grid_points(self) -> list[dict[str, Any]]:
         if not self.axes:
             return [{}]
         if self.mode == "grid":
             grids = [a.grid() for a in self.axes]
-            return [dict(zip(self.fields, combo, strict=True))
+            return [dict(zip((a.field for a in self.axes), combo, strict=True))
                     for combo in itertools.product(*grids)]
         import numpy as np
 
@@ -104,6 +115,7 @@ class SweepSpec:
 
     def to_dict(self) -> dict[str, Any]:
         return {"scenario": self.scenario, "set": self.base, "seeds": list(self.seeds),
+                "cases": list(self.cases),
                 "mode": self.mode, "samples": self.samples, "random_seed": self.random_seed,
                 "vary": {a.field: _axis_dict(a) for a in self.axes}}
 
@@ -308,8 +320,12 @@ def build_spec(*, file: str | Path | None = None, scenario: str | None = None,
     rs = random_seed if random_seed is not None else data.get("random_seed", 0)
     if isinstance(rs, bool) or not isinstance(rs, int) or rs < 0:
         raise ConfigError("random_seed", rs, "an integer >= 0")
+    cases = data.get("case", [])
+    if not isinstance(cases, list) or not all(isinstance(c, dict) and c for c in cases):
+        raise ConfigError("case", cases, "[[case]] tables of FIELD = value, one per case")
     return SweepSpec(scenario=scenario if scenario is not None else data.get("scenario"),
                      base=merged_base, axes=tuple(axes.values()), seeds=seeds_v, mode=mode,
+                     cases=tuple(_flatten(c) for c in cases),
                      samples=n_samples if mode == "random" else 0, random_seed=rs)
 
 

@@ -147,3 +147,25 @@ def test_failed_runs_are_kept_and_retried_on_request(tmp_path: Path) -> None:
     assert res3.ran == [res.ran[1]] and not res3.failed
     assert not (tmp_path / "failures.csv").exists()
     assert (tmp_path / "plots" / "mre_m__controller.window.png").stat().st_size > 1000
+
+
+def test_reproduce_paper_is_a_sweep(tmp_path: Path) -> None:
+    from hsurf.reproduce import ROWS, reproduce_paper
+
+    rows = (ROWS[0], ROWS[8])  # a fencing and a milling row
+    entries = reproduce_paper(tmp_path, seeds=2, duration_s=40.0, jobs=2, rows=rows,
+                              progress=False)
+    assert [e["id"] for e in entries] == [ROWS[0].id, ROWS[8].id]
+    assert set(entries[1]["ours"]) == {"mre_m", "sigma_m", "mu_m"}
+    assert all(len(e["runs"]) == 2 for e in entries)
+    for e in entries:
+        assert (tmp_path / e["figure"]).stat().st_size > 1000
+        assert all((tmp_path / r / "metrics.json").is_file() for r in e["runs"])
+    table = (tmp_path / "results.csv").read_text().splitlines()
+    assert table[0].startswith("run,name,behaviour,shape,agents,seed,node,")
+    assert len(table) == 1 + 2 * (1 + 1) + 2 * (1 + 1)
+    assert "| HEB Milling, circle 30 m, 1 agent | sigma_m |" in (tmp_path / "paper.md").read_text()
+    # Started again: nothing is run, the same results.
+    before = (tmp_path / "results.json").read_bytes()
+    reproduce_paper(tmp_path, seeds=2, duration_s=40.0, jobs=1, rows=rows, progress=False)
+    assert (tmp_path / "results.json").read_bytes() == before
