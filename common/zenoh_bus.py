@@ -141,7 +141,8 @@ def make_config(
     ``connect_private_key``, ``enable_mtls``, ``verify_name_on_connect``); ``user``/``password``
     to ``transport/auth/usrpwd``. ``config_json`` maps further config paths
     (``"transport/auth/usrpwd/dictionary_file"``, ``"timestamping/enabled"`` ...) to JSON values
-    and is applied last, so it overrides everything else. Unknown paths raise ``zenoh.ZError``.
+    and is applied last, so it overrides everything else. Unknown paths raise ``zenoh.ZError``;
+    paths under ``hsurf/`` are H-SURF's own (``hsurf/role``) and are left out.
     A router without multicast scouting gets ``scouting/delay`` 0: it has nobody to wait for, and
     ``zenoh.open`` would otherwise take 500 ms.
     """
@@ -169,7 +170,8 @@ def make_config(
         settings["transport/auth/usrpwd/password"] = password
     for name, value in (tls or {}).items():
         settings[f"transport/link/tls/{name}"] = value
-    settings.update(config_json or {})
+    # "hsurf/..." entries are ours, not Zenoh's (a credential file's "hsurf/role").
+    settings.update({k: v for k, v in (config_json or {}).items() if not k.startswith("hsurf/")})
     conf = zenoh.Config()
     for path, value in settings.items():
         conf.insert_json5(path, json.dumps(value))

@@ -104,7 +104,8 @@ class FloaterService:
         try:
             self.submit(req)
         except Refused as e:
-            self.errors.record("bad_operator_command", self._k_operator, e)
+            # Answered with the reason; an operator's refused request is not bad input.
+            self.warnings.record("refused_operator_command", self._k_operator, e)
             target = req.target if isinstance(req.target, int) else 0
             self._ack(req.request_id, False, str(e), op=req.op, target=target)
             return

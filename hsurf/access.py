@@ -32,7 +32,7 @@ import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 
-from hsurf.launcher import access_control
+from hsurf.launcher import ROLE_FIELD, access_control
 
 ROLES = ("floater", "agent", "service", "operator", "viewer", "observer")
 
@@ -117,7 +117,8 @@ def write_access(out: Path, fleet: str, users: dict[str, str], *, listen: list[s
     files["router"] = rf
     for u in users:
         d: dict[str, object] = {"transport/auth/usrpwd/user": u,
-                                "transport/auth/usrpwd/password": pw[u]}
+                                "transport/auth/usrpwd/password": pw[u],
+                                ROLE_FIELD: users[u]}  # what hsurf monitor's page offers
         if tls is not None:
             d["transport/link/tls/root_ca_certificate"] = str(Path(tls.ca_cert).resolve())
         f = out / f"{u}.json"

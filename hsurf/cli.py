@@ -387,6 +387,8 @@ def _run_until_signal(main: Any) -> int:
 def _live_args(a: argparse.Namespace) -> None:
     from hsurf.foxglove_ws import parse_host_port
 
+    if a.wait is not None and a.wait < 0:
+        raise ConfigError("--wait", a.wait, "must be >= 0 s (0: do not wait for the router)")
     for opt in ("foxglove", "lichtblick"):
         v = getattr(a, opt)
         if v is not None:
@@ -403,23 +405,41 @@ def cmd_monitor(a: argparse.Namespace) -> int:
         parse_listen(a.listen)
     except ValueError as e:
         raise ConfigError("--listen", a.listen, str(e)) from None
-    zcfg, fleet, datum = _zenoh_file(a.zenoh_config), _fleet(a.fleet), _datum(a.datum)
+    from hsurf.monitor.router import load_zenoh_config, reader
+    from hsurf.monitor.server import dashboard_role
+
+    fleet, datum = _fleet(a.fleet), _datum(a.datum)
+    # A credential file that is not there yet is waited for (hsurf sim writes it as it starts).
+    zcfg = _zenoh_file(a.zenoh_config) if _exists(a.zenoh_config) else None
+    if zcfg is not None:
+        dashboard_role(zcfg, a.role, a.zenoh_config)  # a --role the credentials forbid: exit 2
     connect = _connect(a.connect)
     if a.record is not None:
         check_out_file(a.record, "--record")
     _live_args(a)
 
     async def main(stop: Any) -> int:
-        return await serve_monitor(connect=connect, fleet=fleet,
-                                   listen=a.listen, role=a.role, zenoh_config=zcfg,
-                                   record=a.record, foxglove=a.foxglove, datum=datum, stop=stop,
-                                   lichtblick=a.lichtblick)
+        cfg = zcfg if zcfg is not None else await load_zenoh_config(
+            a.zenoh_config, who="hsurf monitor", wait_s=a.wait, stop=stop)
+        if cfg is None:
+            return 0  # stopped while waiting
+        return await serve_monitor(connect=connect, fleet=fleet, listen=a.listen,
+                                   role=dashboard_role(cfg, a.role, a.zenoh_config),
+                                   zenoh_config=cfg, record=a.record, foxglove=a.foxglove,
+                                   datum=datum, stop=stop, lichtblick=a.lichtblick,
+                                   wait_s=a.wait, zenoh_reload=reader(a.zenoh_config))
 
     try:
         return _run_until_signal(main)
-    except Exception as e:  # a router that cannot be reached, a port in use...
+    except ConfigError:
+        raise
+    except Exception as e:  # a router that refused us, a port in use...
         print(f"hsurf monitor: error: {e}", file=sys.stderr)
         return 1
+
+
+def _exists(path: str | None) -> bool:
+    return path is None or Path(path).exists()
 
 
 def cmd_record(a: argparse.Namespace) -> int:
@@ -428,7 +448,8 @@ def cmd_record(a: argparse.Namespace) -> int:
 
     from common.keys import Keys
 
-    zcfg, fleet, datum = _zenoh_file(a.zenoh_config), _fleet(a.fleet), _datum(a.datum)
+    fleet, datum = _fleet(a.fleet), _datum(a.datum)
+    zcfg = _zenoh_file(a.zenoh_config) if _exists(a.zenoh_config) else None
     _live_args(a)
     if a.duration is not None and not a.duration > 0:
         raise ConfigError("--duration", a.duration, "must be > 0 (wall seconds)")
@@ -436,10 +457,15 @@ def cmd_record(a: argparse.Namespace) -> int:
     check_out_file(a.out, "--out")
 
     async def main(stop: Any) -> int:
-        from common.zenoh_bus import ZenohBus
+        from hsurf.monitor.router import load_zenoh_config, open_when_up, reader
         from hsurf.recording import McapRecorder
 
-        bus = await ZenohBus.open(mode="client", connect=connect, config_json=zcfg)
+        cfg = zcfg if zcfg is not None else await load_zenoh_config(
+            a.zenoh_config, who="hsurf record", wait_s=a.wait, stop=stop)
+        bus = None if cfg is None else await open_when_up(
+            connect, reader(a.zenoh_config), who="hsurf record", wait_s=a.wait, stop=stop)
+        if bus is None:
+            return 0  # stopped while waiting
         rec = McapRecorder(bus, Keys(fleet), a.out, foxglove=a.foxglove, datum=datum,
                            lichtblick=a.lichtblick)
         await rec.start_live()
@@ -461,6 +487,8 @@ def cmd_record(a: argparse.Namespace) -> int:
 
     try:
         return _run_until_signal(main)
+    except ConfigError:
+        raise
     except Exception as e:
         print(f"hsurf record: error: {e}", file=sys.stderr)
         return 1
@@ -608,6 +636,9 @@ def _operator_parsers(sub: Any) -> None:
                        help="latitude,longitude of local x/y = 0 for Foxglove's map")
         p.add_argument("--foxglove", metavar="HOST:PORT",
                        help="also serve every sample live to Foxglove (foxglove.sdk.v1)")
+        p.add_argument("--wait", type=_finite, metavar="S",
+                       help="give up after S s if the router (or the --zenoh-config file) is "
+                            "not there yet (default: keep waiting, with backoff, until Ctrl-C)")
         p.add_argument("--lichtblick", metavar="HOST:PORT",
                        help="also serve every sample live over foxglove.websocket.v1 "
                             "(Lichtblick, Foxglove Studio 1.x)")
@@ -616,9 +647,10 @@ def _operator_parsers(sub: Any) -> None:
     zenoh_args(mo)
     mo.add_argument("--listen", default="127.0.0.1:8080", metavar="HOST:PORT",
                     help="where the dashboard is served (default 127.0.0.1:8080)")
-    mo.add_argument("--role", choices=("operator", "viewer"), default="operator",
-                    help="viewer: the page only watches (the router's access control decides "
-                         "what the credentials may do)")
+    mo.add_argument("--role", choices=("operator", "viewer"), default=None,
+                    help="the page's role (default: the credential file's hsurf/role, else "
+                         "operator); viewer: the page only watches. A role the credentials do "
+                         "not have is refused (the router's access control decides anyway)")
     mo.add_argument("--record", metavar="FILE.mcap", help="record every sample meanwhile")
     mo.set_defaults(func=cmd_monitor)
     rc = sub.add_parser("record", help="record every bus sample of a fleet to MCAP")

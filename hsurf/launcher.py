@@ -38,6 +38,8 @@ TRUTH_READERS = ("emulator", "recorder", "observer")
 
 OPERATOR_USERS = ("operator",)
 VIEWER_USERS = ("viewer",)
+ROLE_FIELD = "hsurf/role"  # a credential file's role, for the dashboard (not a Zenoh setting)
+DASHBOARD_ROLES = {"operator": "operator", "viewer": "viewer", "observer": "observer"}
 
 
 def access_control(fleet: str, agents: list[str], *, operators: tuple[str, ...] | list[str] = (
@@ -116,8 +118,10 @@ def write_credentials(zdir: Path, fleet: str, nodes: list[str]) -> dict[str, Pat
     files: dict[str, Path] = {}
     for u in users:
         f = zdir / f"{u}.json"
-        f.write_text(json.dumps({"transport/auth/usrpwd/user": u,
-                                 "transport/auth/usrpwd/password": pw[u]}, indent=1) + "\n")
+        d = {"transport/auth/usrpwd/user": u, "transport/auth/usrpwd/password": pw[u]}
+        if u in DASHBOARD_ROLES:  # what hsurf monitor's page offers (docs/operators.md)
+            d[ROLE_FIELD] = DASHBOARD_ROLES[u]
+        f.write_text(json.dumps(d, indent=1) + "\n")
         f.chmod(0o600)
         files[u] = f
     router = zdir / "router.json"

@@ -231,6 +231,24 @@ class Monitor:
         return ws
 
 
+def dashboard_role(creds: dict[str, Any] | None, asked: str | None, path: str | None) -> str:
+    """The page's role: the credential file's ``hsurf/role``; ``--role viewer`` may narrow it,
+    nothing may widen it (ConfigError). Credentials that do not say: ``--role``, else operator.
+    Every role but operator only watches."""
+    from common.config import ConfigError
+    from hsurf.launcher import ROLE_FIELD  # hsurf sim and hsurf access write it
+
+    declared = (creds or {}).get(ROLE_FIELD)
+    if declared is None:
+        return asked or "operator"
+    if not isinstance(declared, str) or not declared:
+        raise ConfigError("--zenoh-config", path, f"{ROLE_FIELD} must be a role name")
+    if asked is None or asked == declared or asked == "viewer":
+        return asked or declared
+    raise ConfigError("--role", asked, f"the credentials in {path} are a {declared}'s, "
+                                       "and a page cannot have more than its credentials")
+
+
 def parse_listen(text: str) -> tuple[str, int]:
     host, sep, port = text.rpartition(":")
     if not sep:
@@ -248,14 +266,20 @@ async def serve_monitor(*, connect: list[str], fleet: str, listen: str = "127.0.
                         role: str = "operator", zenoh_config: dict[str, Any] | None = None,
                         record: str | None = None, foxglove: str | None = None,
                         datum: tuple[float, float] | None = None,
-                        stop: asyncio.Event | None = None, lichtblick: str | None = None) -> int:
-    """Run the dashboard until ``stop`` is set (SIGINT/SIGTERM from the CLI)."""
-    from common.zenoh_bus import ZenohBus
+                        stop: asyncio.Event | None = None, lichtblick: str | None = None,
+                        wait_s: float | None = None,
+                        zenoh_reload: Any = None) -> int:
+    """Run the dashboard until ``stop`` is set (SIGINT/SIGTERM from the CLI); wait for the
+    router first (:func:`~hsurf.monitor.router.open_when_up`, at most ``wait_s``)."""
+    from hsurf.monitor.router import open_when_up
 
     host, port = parse_listen(listen)
     keys = Keys(fleet)
     stop = stop or asyncio.Event()
-    bus = await ZenohBus.open(mode="client", connect=connect, config_json=zenoh_config)
+    bus = await open_when_up(connect, zenoh_reload or zenoh_config, who="hsurf monitor",
+                             wait_s=wait_s, stop=stop)
+    if bus is None:
+        return 0  # stopped while waiting for the router
     recorder = None
     rec_task = None
     mon = Monitor(bus, keys, role=role, host=host, port=port)

@@ -87,10 +87,20 @@ class CommandView:
     cmd_seq: int | None = None
     agents: dict[str, str] = field(default_factory=dict)
 
+    def refused_field(self) -> str | None:
+        """The argument a refusal names (``a_m = 5000 m is out of range ...``), for the form."""
+        if self.status != "refused":
+            return None
+        if self.reason.startswith("unknown agent"):
+            return "target"
+        name = self.reason.split(" = ", 1)[0] if " = " in self.reason else ""
+        return name if name.isidentifier() else None
+
     def to_json(self) -> dict[str, Any]:
         states = set(self.agents.values())
         return {"request_id": self.request_id, "op": self.op, "target": self.target,
                 "args": self.args, "status": self.status, "reason": self.reason,
+                "refused_field": self.refused_field(),
                 "cmd_seq": self.cmd_seq, "agents": dict(self.agents),
                 "all": states.pop() if len(states) == 1 else ("mixed" if states else "")}
 
@@ -120,11 +130,12 @@ class Series:
 class FleetView:
     def __init__(self, fleet: str, *, role: str = "operator", stale_cycles: float = 2.5,
                  ack_timeout_s: float = ACK_TIMEOUT_S) -> None:
-        if role not in ("operator", "viewer"):
-            raise ValueError(f"role {role!r}: expected 'operator' or 'viewer'")
+        if not role:
+            raise ValueError("a dashboard needs a role (operator, viewer, observer, ...)")
         self.fleet = fleet
         self.prefix = f"hsurf/{fleet}/"
         self.role = role
+        self.can_command = role == "operator"  # every other role only watches
         self.stale_cycles = stale_cycles
         self.ack_timeout_s = ack_timeout_s
         self.agents: dict[str, AgentView] = {}
@@ -340,9 +351,10 @@ class FleetView:
         self.commands[rid] = c
         if len(self.commands) > 50:
             del self.commands[next(iter(self.commands))]
-        if self.role != "operator":
+        if not self.can_command:
             c.status = "refused"
-            c.reason = "not permitted: this dashboard is connected as a viewer (watching only)"
+            c.reason = (f"not permitted: this dashboard is connected as {self.role} "
+                        "(watching only)")
             self.event(f"{op} refused: {c.reason}", "warn")
             return c, None
         self.event(f"{op} {self._target(target)} sent to the Floater")
@@ -481,7 +493,8 @@ class FleetView:
         mi = self.mission
         silent = None if self.last_wall is None else round(wall - self.last_wall, 1)
         return {
-            "fleet": self.fleet, "role": self.role, "t": _r(self.now, 1),
+            "fleet": self.fleet, "role": self.role, "can_command": self.can_command,
+            "t": _r(self.now, 1),
             "generation": self.generation, "silent_s": silent,
             "floater": {"alive": self.floater_alive,
                         "x": _r(self.floater_xy[0]) if self.floater_xy else None,

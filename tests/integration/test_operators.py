@@ -32,7 +32,14 @@ from common import messages as m
 from common.config import load
 from common.keys import Keys
 from common.zenoh_bus import ZenohBus
-from hsurf.launcher import Launcher, Proc, connect_endpoint, free_tcp_port, write_credentials
+from hsurf.launcher import (
+    ROLE_FIELD,
+    Launcher,
+    Proc,
+    connect_endpoint,
+    free_tcp_port,
+    write_credentials,
+)
 
 FLEET = "op"
 K = Keys(FLEET)
@@ -94,14 +101,20 @@ def fleet(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Fleet]:
         ports = [free_tcp_port() for _ in range(4)]
         mcap = tmp / "run.mcap"
         monitors = [
-            ("monitor-operator", "operator", "operator",
+            ("monitor-operator", "operator", None,
              ["--record", str(mcap), "--foxglove", f"127.0.0.1:{ports[3]}"]),
-            ("monitor-spoof", "viewer", "operator", []),
-            ("monitor-viewer", "viewer", "viewer", []),
+            ("monitor-spoof", "spoof", "operator", []),
+            ("monitor-viewer", "viewer", None, []),  # the role from the credential file
         ]
+        # The spoofing page: the viewer's user and password in a file that does not say its
+        # role (as a hand-written one would), so the page believes --role operator.
+        unlabelled = json.loads(la.zenoh_files["viewer"].read_text())
+        unlabelled.pop(ROLE_FIELD)
+        (tmp / "viewer-unlabelled.json").write_text(json.dumps(unlabelled))
+        files = {**la.zenoh_files, "spoof": tmp / "viewer-unlabelled.json"}
         for (name, user, role, extra), port in zip(monitors, ports, strict=False):
             la._spawn(name, ["monitor", "--connect", ep, "--fleet", FLEET, "--zenoh-config",
-                             str(la.zenoh_files[user]), "--role", role,
+                             str(files[user]), *(["--role", role] if role else []),
                              "--listen", f"127.0.0.1:{port}", *extra])
         for (name, *_), port in zip(monitors, ports, strict=False):
             wait_port(port, next(p for p in la.procs if p.name == name))
@@ -260,11 +273,12 @@ async def test_out_of_range_command_is_refused_with_its_reason_and_changes_nothi
 
 
 async def test_a_viewer_cannot_command(fleet: Fleet, browser: Any) -> None:
-    # The viewer's page offers no command at all...
+    # The viewer's page (its role read from its credential file) offers no command at all...
     page = await live_page(browser, fleet.viewer_url)
     try:
-        assert await page.is_disabled("#btn-abort")
-        assert "viewer" in await page.inner_text("#cmd-note")
+        assert not await page.is_visible("#command-panel")
+        assert not await page.is_visible("#btn-abort")
+        assert await page.inner_text("#role") == "viewer: watching only"
     finally:
         await page.close()
     # ... and a page that claims to be an operator with a viewer's credentials gets nowhere:

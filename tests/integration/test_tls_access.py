@@ -99,6 +99,7 @@ def test_hsurf_access_writes_the_floater_set_up(tmp_path: Path) -> None:
     assert [u.split(":")[0] for u in users] == ["floater", "agent1", "agent2", "alice", "deck"]
     alice = json.loads((out / "alice.json").read_text())
     assert Path(alice["transport/link/tls/root_ca_certificate"]).name == "ca.crt"
+    assert alice["hsurf/role"] == "operator"  # what hsurf monitor's page offers
     assert (out / "alice.json").stat().st_mode & 0o077 == 0
     san = subprocess.run(["openssl", "x509", "-in", str(out / "tls" / "router.crt"), "-noout",
                           "-ext", "subjectAltName"], capture_output=True, text=True, timeout=30)

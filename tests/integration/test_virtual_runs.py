@@ -91,7 +91,8 @@ def test_malformed_packets_are_counted_and_dropped() -> None:
         bus.put(keys.modem_rx("agent1", "broadcast"), b"\xc1 not msgpack")
         bus.put(keys.modem_tx("floater", "ping"), m.BroadcastRequest(payload=b"x").encode())
         bus.put(keys.vehicle_cmd("agent2"), b"\x93\x01\x02\x03")
-        bus.put(keys.operator_command(), m.OperatorCommand(t=1.0, op="fly").encode())
+        bus.put(keys.operator_command(), b"\xc1 not msgpack")  # bad input
+        bus.put(keys.operator_command(), m.OperatorCommand(t=1.0, op="fly").encode())  # refused
 
     async def main() -> None:
         task = asyncio.create_task(inject())
@@ -103,7 +104,8 @@ def test_malformed_packets_are_counted_and_dropped() -> None:
     assert errs["agent1"] == {"bad_broadcast": 2}
     assert errs["emulator"] == {"bad_request": 1}
     assert errs["vehicles"] == {"bad_command": 1}
-    assert errs["floater"] == {"bad_operator_command": 1}
+    assert errs["floater"] == {"bad_operator_command": 1}  # the refusal is not bad input
+    assert swarm.floater.warnings.counts["refused_operator_command"] == 1
     # ... and nothing else was lost: agent1 kept ranging after the garbage.
     assert swarm.agents[0].updates > 80  # one range per 2-agent cycle of ~2.1 s
     met = compute_metrics(cfg, swarm.recorder)

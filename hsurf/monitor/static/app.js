@@ -4,12 +4,16 @@
 
 const $ = (id) => document.getElementById(id);
 const store = { state: null, gen: null, tracks: {}, ranges: {}, errors: {}, events: [],
-                bounds: null, ws: null, live: false };
+                bounds: null, boundsFor: null, fits: 0, locked: false, ws: null, live: false,
+                mine: new Map(), marked: new Set(), refused: new Map() };
 const MAX_POINTS = 4000;
 
 function fmt(v, nd) {
   if (v === null || v === undefined || Number.isNaN(v)) return "—";
   return Number(v).toFixed(nd);
+}
+function signed(v, nd, pos, neg, unit) {  // 3.0 S, never -3.0 N
+  return `${fmt(Math.abs(v), nd)}${unit || ""} ${v < 0 ? neg : pos}`;
 }
 function pct(v) { return v === null || v === undefined ? "—" : (100 * v).toFixed(0) + " %"; }
 function el(tag, attrs, text) {
@@ -30,6 +34,7 @@ function connect() {
   ws.onmessage = (ev) => {
     const msg = JSON.parse(ev.data);
     if (msg.type === "update") update(msg);
+    else if (msg.type === "command") store.mine.set(msg.command.request_id, msg.command);
     else if (msg.type === "error") logLocal("error", msg.error);
   };
 }
@@ -80,15 +85,16 @@ function render() {
   if (!s) return;
   $("fleet").textContent = s.fleet;
   const role = $("role");
-  role.textContent = s.role;
-  role.className = "badge " + (s.role === "operator" ? "good" : "");
+  role.textContent = s.can_command ? s.role : `${s.role}: watching only`;
+  role.className = "badge " + (s.can_command ? "good" : "");
+  role.dataset.role = s.role;
   $("time").textContent = fmt(s.t, 1);
   $("cycle").textContent = fmt(s.schedule.cycle_s, 2);
   const f = s.floater;
   $("floater").textContent = (f.alive === false ? "GONE" : f.alive ? "up" : "?")
-    + (f.x !== null ? ` (${fmt(f.x, 1)} N, ${fmt(f.y, 1)} E${f.source ? ", " + f.source : ""})` : "")
-    + (f.lat !== null && f.lat !== undefined ? ` ${fmt(f.lat, 5)}° N ${fmt(f.lon, 5)}° E` : "")
-    + (f.errors ? `, ${f.errors} bad inputs` : "");
+    + (f.x !== null ? ` (${signed(f.x, 1, "N", "S")}, ${signed(f.y, 1, "E", "W")}${f.source ? ", " + f.source : ""})` : "")
+    + (f.lat !== null && f.lat !== undefined ? ` ${signed(f.lat, 5, "N", "S", "°")} ${signed(f.lon, 5, "E", "W", "°")}` : "")
+    + (f.errors ? `, ${f.errors} bad inputs` : "");  // malformed data; refusals are not counted
   const mi = s.mission;
   $("mission").textContent = mi ? `${mi.behaviour} on ${mi.shape}, ${mi.state}` : "—";
   const silent = $("silent");
@@ -98,6 +104,7 @@ function render() {
   } else silent.classList.add("hidden");
   renderAgents(s);
   renderCommands(s);
+  markRefusals(s);
   renderEvents();
   drawMap();
   drawPlot($("plot-range"), store.ranges, "m", false);
@@ -153,9 +160,8 @@ function renderAgents(s) {
     for (const a of s.agents) target.appendChild(el("option", { value: String(a.id) }, a.node));
     target.value = want.includes(cur) ? cur : "0";
   }
-  const viewer = s.role !== "operator";
-  for (const b of document.querySelectorAll("#command-panel button")) b.disabled = viewer;
-  $("cmd-note").textContent = viewer ? "viewer: watching only" : "";
+  // The page never offers what its role cannot do: no command panel unless an operator's.
+  $("command-panel").hidden = !s.can_command;
 }
 
 function renderCommands(s) {
@@ -200,9 +206,19 @@ function niceStep(span) {
   for (const k of [1, 2, 5, 10]) if (k * p >= raw) return k * p;
   return 10 * p;
 }
+// Compass labels, never negative: 30 m west of the datum is "30 W", not "-30 E".
+function compass(v, pos, neg) {
+  const r = Math.round(v);
+  return r === 0 ? "0" : `${Math.abs(r)} ${r > 0 ? pos : neg}`;
+}
+function boundaryKey(s) { return (s.boundaries || []).map((b) => `${b.for}:${b.spec}`).join("|"); }
 function mapBounds(s) {
-  // [minN, maxN, minE, maxE]: grows to hold everything; "fit" starts again.
+  // [minN, maxN, minE, maxE]: grows to hold everything; a new boundary or "fit" starts again;
+  // "lock" keeps the view as it is.
   const fx = s.floater.x || 0, fy = s.floater.y || 0;
+  const key = boundaryKey(s);
+  if (store.locked && store.bounds) return store.bounds;
+  if (store.boundsFor !== key) { store.bounds = null; store.boundsFor = key; store.fits += 1; }
   let b = store.bounds || [fx - 20, fx + 20, fy - 20, fy + 20];
   const grow = (x, y) => { b = [Math.min(b[0], x), Math.max(b[1], x), Math.min(b[2], y), Math.max(b[3], y)]; };
   for (const bd of (s.boundaries || [])) for (const [x, y] of bd.points) grow(fx + x, fy + y);
@@ -213,6 +229,7 @@ function mapBounds(s) {
   store.bounds = b;
   return b;
 }
+function overlaps(a, b) { return a.x < b.x + b.w && b.x < a.x + a.w && a.y < b.y + b.h && b.y < a.y + a.h; }
 function drawMap() {
   const s = store.state, cv = $("map");
   const ctx = cv.getContext("2d");
@@ -225,16 +242,29 @@ function drawMap() {
   const cN = (b[0] + b[1]) / 2, cE = (b[2] + b[3]) / 2;
   const X = (e) => W / 2 + (e - cE) * scale;      // east to the right
   const Y = (n) => H / 2 - (n - cN) * scale;      // north up
-  // grid
+  // Reserved corners: the scale bar (bottom left) and the north arrow (top right).
+  const barM = niceStep(Math.max(spanN, spanE) / 1.5), barPx = barM * scale;
+  const scaleBox = { x: 4, y: H - 34, w: Math.max(barPx, 40) + 16, h: 30 };
+  const northBox = { x: W - 42, y: 2, w: 40, h: 64 };
+  store.frames = (store.frames || 0) + 1;
+  const layout = { labels: [], scaleBar: scaleBox, north: northBox, ticks: [], fits: store.fits,
+                   locked: store.locked, bounds: b.slice(), scale, frame: store.frames };
+  const label = (text, x, y) => {
+    const w = ctx.measureText(text).width, r = { x, y: y - 10, w, h: 12 };
+    if (overlaps(r, scaleBox) || overlaps(r, northBox) || x < 0 || x + w > W) return;
+    ctx.fillText(text, x, y);
+    layout.labels.push({ text, ...r });
+  };
+  // grid: east-west labels along the top, north-south along the left edge
   const step = niceStep(Math.max(spanN, spanE));
-  ctx.strokeStyle = "#e4e9ee"; ctx.lineWidth = 1; ctx.fillStyle = "#8a97a6"; ctx.font = "10px sans-serif";
+  ctx.strokeStyle = "#e4e9ee"; ctx.lineWidth = 1; ctx.fillStyle = "#6b7886"; ctx.font = "10px sans-serif";
   for (let e = Math.ceil((cE - W / 2 / scale) / step) * step; X(e) < W; e += step) {
     ctx.beginPath(); ctx.moveTo(X(e), 0); ctx.lineTo(X(e), H); ctx.stroke();
-    ctx.fillText(`${e.toFixed(0)} E`, X(e) + 2, H - 4);
+    label(compass(e, "E", "W"), X(e) + 3, 12);
   }
   for (let n = Math.ceil((cN - H / 2 / scale) / step) * step; Y(n) > 0; n += step) {
     ctx.beginPath(); ctx.moveTo(0, Y(n)); ctx.lineTo(W, Y(n)); ctx.stroke();
-    ctx.fillText(`${n.toFixed(0)} N`, 2, Y(n) - 2);
+    if (Y(n) > 18) label(compass(n, "N", "S"), 3, Y(n) - 3);
   }
   const fx = s.floater.x || 0, fy = s.floater.y || 0;
   // boundary
@@ -245,24 +275,44 @@ function drawMap() {
     ctx.closePath(); ctx.stroke();
   }
   ctx.setLineDash([]);
-  // range rings
+  // range rings: thin, dotted, in the agent's colour
   if ($("show-rings").checked) {
+    ctx.setLineDash([2, 3]);
     for (const a of s.agents) {
       if (a.range_m === null) continue;
-      ctx.strokeStyle = a.color; ctx.globalAlpha = a.stale ? 0.25 : 0.55; ctx.lineWidth = 1.2;
+      ctx.strokeStyle = a.color; ctx.globalAlpha = a.stale ? 0.3 : 0.8; ctx.lineWidth = 1;
       ctx.beginPath(); ctx.arc(X(fy), Y(fx), a.range_m * scale, 0, 2 * Math.PI); ctx.stroke();
     }
-    ctx.globalAlpha = 1;
+    ctx.setLineDash([]); ctx.globalAlpha = 1;
   }
-  // tracks
+  // tracks: solid, with a tick and its time every few minutes of fleet time
   if ($("show-tracks").checked) {
+    let t0 = Infinity, t1 = -Infinity;
+    for (const tr of Object.values(store.tracks)) if (tr.length) { t0 = Math.min(t0, tr[0][0]); t1 = Math.max(t1, tr[tr.length - 1][0]); }
+    const tickS = Number.isFinite(t0) ? niceStep(Math.max(t1 - t0, 30)) : 60;
+    const tickLabels = [];
     for (const a of s.agents) {
       const tr = store.tracks[a.node];
       if (!tr || tr.length < 2) continue;
-      ctx.strokeStyle = a.color; ctx.globalAlpha = 0.7; ctx.lineWidth = 1.5;
+      ctx.strokeStyle = a.color; ctx.globalAlpha = 0.75; ctx.lineWidth = 1.8;
       ctx.beginPath();
       tr.forEach(([, x, y], i) => (i ? ctx.lineTo(X(y), Y(x)) : ctx.moveTo(X(y), Y(x))));
       ctx.stroke();
+      ctx.globalAlpha = 1; ctx.fillStyle = a.color; ctx.font = "9px sans-serif";
+      let next = Math.ceil(tr[0][0] / tickS) * tickS;
+      for (const [t, x, y] of tr) {
+        if (t < next) continue;
+        next = Math.floor(t / tickS) * tickS + tickS;
+        const px = X(y), py = Y(x);
+        ctx.beginPath(); ctx.arc(px, py, 2.6, 0, 2 * Math.PI); ctx.fill();
+        const text = `${Math.round(t)} s`;
+        const r = { x: px + 4, y: py - 12, w: ctx.measureText(text).width, h: 10 };
+        if (!tickLabels.some((q) => overlaps(q, r))) {  // a crowded mark keeps its dot only
+          ctx.fillStyle = "#34404c"; ctx.fillText(text, px + 4, py - 3); ctx.fillStyle = a.color;
+          tickLabels.push(r);
+        }
+        layout.ticks.push({ node: a.node, t, text });
+      }
     }
     ctx.globalAlpha = 1;
   }
@@ -289,14 +339,39 @@ function drawMap() {
     ctx.fillStyle = a.stale ? "#b3261e" : "#111"; ctx.font = "11px sans-serif";
     ctx.fillText(a.node + (a.stale ? " " + a.link.toUpperCase() : "") + (estimated ? " (est.)" : ""), px + 9, py - 8);
   }
-  // north arrow and scale bar
+  // north arrow (top right) and scale bar (bottom left), each on its own white card
+  ctx.fillStyle = "rgba(255,255,255,0.92)";
+  ctx.fillRect(northBox.x, northBox.y, northBox.w, northBox.h);
+  ctx.fillRect(scaleBox.x, scaleBox.y, scaleBox.w, scaleBox.h);
   ctx.fillStyle = "#12263a"; ctx.strokeStyle = "#12263a"; ctx.lineWidth = 2;
-  ctx.beginPath(); ctx.moveTo(W - 24, 44); ctx.lineTo(W - 24, 14); ctx.stroke();
-  ctx.beginPath(); ctx.moveTo(W - 24, 8); ctx.lineTo(W - 30, 20); ctx.lineTo(W - 18, 20); ctx.closePath(); ctx.fill();
-  ctx.font = "bold 13px sans-serif"; ctx.fillText("N", W - 29, 60);
-  const barM = niceStep(Math.max(spanN, spanE) / 1.5), barPx = barM * scale;
-  ctx.fillRect(12, H - 22, barPx, 4);
-  ctx.font = "11px sans-serif"; ctx.fillText(`${barM} m`, 12, H - 26);
+  ctx.beginPath(); ctx.moveTo(W - 22, 44); ctx.lineTo(W - 22, 14); ctx.stroke();
+  ctx.beginPath(); ctx.moveTo(W - 22, 8); ctx.lineTo(W - 28, 20); ctx.lineTo(W - 16, 20); ctx.closePath(); ctx.fill();
+  ctx.font = "bold 13px sans-serif"; ctx.fillText("N", W - 27, 60);
+  ctx.fillRect(scaleBox.x + 8, H - 12, barPx, 4);
+  ctx.fillRect(scaleBox.x + 8, H - 16, 1.5, 8); ctx.fillRect(scaleBox.x + 8 + barPx - 1.5, H - 16, 1.5, 8);
+  ctx.font = "11px sans-serif"; ctx.fillText(`${barM} m`, scaleBox.x + 8, H - 18);
+  window.hsurfMap = layout;  // what was drawn where (the browser tests read it)
+  cv.dataset.fits = String(store.fits);
+  renderLegend(s);
+}
+function renderLegend(s) {
+  const box = $("legend");
+  const key = s.agents.map((a) => a.node + a.color).join() + ($("show-rings").checked ? "r" : "") + ($("show-tracks").checked ? "t" : "");
+  if (box.dataset.key === key) return;
+  box.dataset.key = key;
+  box.innerHTML = "";
+  const item = (cls, text, color) => {
+    const d = el("span", { class: "lg " + cls });
+    const mark = el("span", { class: "mark" });
+    if (color) mark.style.setProperty("--c", color);
+    d.appendChild(mark); d.appendChild(document.createTextNode(text));
+    box.appendChild(d);
+  };
+  item("boundary", "boundary (commanded)");
+  if ($("show-rings").checked) item("ring", "range ring: the range the Floater measured", "#556");
+  if ($("show-tracks").checked) item("track", "true track, dots mark the time (simulation)", "#556");
+  item("floater", "Floater");
+  for (const a of s.agents) item("agent", a.node, a.color);
 }
 
 // ------------------------------------------------------------------ plots
@@ -340,14 +415,61 @@ function drawPlot(cv, data, unit, zeroLine) {
 }
 
 // ------------------------------------------------------------------ commands
+// Which form field holds each argument the Floater may refuse.
+const FIELD = { k_deg_per_m: "cmd-k", k_rate_deg_s: "cmd-krate", dpsi_deg: "cmd-dpsi",
+                a_m: "cmd-a", b_m: "cmd-b", shape: "cmd-shape", behaviour: "cmd-behaviour",
+                direction: "cmd-direction", target: "cmd-target" };
 function num(id) { const v = $(id).value; return v === "" ? null : Number(v); }
-function command(op, args) {
-  send({ type: "command", op, target: Number($("cmd-target").value), args: args || {} });
+function refusedInputs(args, target) {
+  // Fields of this command still holding a value the Floater refused (not resent as they are).
+  const out = [];
+  for (const [k, id] of Object.entries(FIELD)) {
+    const r = store.refused.get(id);
+    if (!r) continue;
+    const v = k === "target" ? String(target) : (args[k] === undefined ? null : String(args[k]));
+    if (v !== null && v === r.value) out.push([id, r.reason]);
+  }
+  return out;
+}
+function command(op, args, target) {
+  args = args || {};
+  target = target === undefined ? Number($("cmd-target").value) : target;
+  const stuck = refusedInputs(args, target);
+  if (stuck.length) {
+    for (const [id] of stuck) { $(id).classList.remove("flash"); void $(id).offsetWidth; $(id).classList.add("flash"); }
+    $("form-note").textContent = `not sent: change the highlighted value first (${stuck[0][1]})`;
+    return;
+  }
+  $("form-note").textContent = "";
+  send({ type: "command", op, target, args });
+}
+function markRefusals(s) {
+  // The operator's own refused commands: highlight the refused value in the form.
+  for (const c of s.commands) {
+    if (c.status !== "refused" || !store.mine.has(c.request_id) || store.marked.has(c.request_id)) continue;
+    store.marked.add(c.request_id);
+    const id = FIELD[c.refused_field];
+    if (!id) continue;
+    const sent = store.mine.get(c.request_id);
+    const value = c.refused_field === "target" ? String(sent.target) : String(sent.args[c.refused_field]);
+    if ($(id).value !== value) continue;  // already changed since
+    store.refused.set(id, { value, reason: c.reason });
+    $(id).classList.add("refused");
+    $(id).title = `refused by the Floater: ${c.reason}`;
+    $("form-note").textContent = `refused: ${c.reason}`;
+  }
+}
+function clearRefusal(id) {
+  if (!store.refused.has(id)) return;
+  store.refused.delete(id);
+  $(id).classList.remove("refused", "flash");
+  $(id).title = "";
+  if (!store.refused.size) $("form-note").textContent = "";
 }
 function wire() {
   $("btn-start").onclick = () => command("start");
   $("btn-stop").onclick = () => command("stop");
-  $("btn-abort").onclick = () => send({ type: "command", op: "abort", target: 0, args: {} });
+  $("btn-abort").onclick = () => command("abort", {}, 0);
   $("btn-behaviour").onclick = () => {
     const behaviour = $("cmd-behaviour").value;
     const args = { behaviour, direction: Number($("cmd-direction").value), k_deg_per_m: num("cmd-k") };
@@ -360,9 +482,20 @@ function wire() {
     if (shape === "star" || shape === "ellipse") args.b_m = num("cmd-b");
     command("set_shape", args);
   };
-  $("fit").onclick = () => { store.bounds = null; render(); };
+  for (const id of Object.values(FIELD)) {
+    $(id).addEventListener("input", () => clearRefusal(id));
+    $(id).addEventListener("change", () => clearRefusal(id));
+  }
+  $("fit").onclick = () => { store.bounds = null; store.locked = false; syncLock(); render(); };
+  $("lock").onclick = () => { store.locked = !store.locked; syncLock(); render(); };
   $("show-tracks").onchange = render;
   $("show-rings").onchange = () => { store.bounds = null; render(); };
+}
+function syncLock() {
+  const b = $("lock");
+  b.textContent = store.locked ? "unlock view" : "lock view";
+  b.classList.toggle("on", store.locked);
+  b.setAttribute("aria-pressed", store.locked ? "true" : "false");
 }
 
 wire();
