@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import reprlib
 import tomllib
 import types
 import typing
@@ -44,7 +45,16 @@ class ConfigError(ValueError):
         self.field = field_name
         self.value = value
         self.allowed = allowed
-        super().__init__(f"{field_name} = {value!r} is invalid: {allowed}")
+        msg = f"{field_name} = {_SHORT.repr(value)} is invalid: {allowed}"
+        # One line whatever the file holds: control characters (a key "\r") are escaped.
+        super().__init__("".join(c if c.isprintable() else repr(c)[1:-1] for c in msg))
+
+
+# Values in messages are cut short: one line, whatever a file holds (a 1 MB string, a table
+# nested a thousand deep).
+_SHORT = reprlib.Repr()
+_SHORT.maxlevel, _SHORT.maxstring, _SHORT.maxother = 3, 80, 80
+_SHORT.maxlist = _SHORT.maxtuple = _SHORT.maxdict = 8
 
 
 @dataclass(frozen=True)
@@ -307,22 +317,22 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
                           "profile's Doppler has neither noise nor resolution (infinite weight)")
     _num("controller.max_correction_deg", c.max_correction_deg, lo=0.0, hi=180.0, lo_open=True)
     _choice("controller.inside", c.inside, INSIDE_BEHAVIOURS)
-    _num("controller.inside_period_s", c.inside_period_s, lo=0.0, lo_open=True, hi=3600.0)
-    _num("controller.tick_s", c.tick_s, lo=0.0, lo_open=True, hi=60.0)
+    _num("controller.inside_period_s", c.inside_period_s, lo=0.1, hi=3600.0)
+    _num("controller.tick_s", c.tick_s, lo=0.01, hi=60.0)
     _num("controller.depth_m", c.depth_m, lo=0.0, hi=100.0)
     _num("controller.failsafe_timeout_s", c.failsafe_timeout_s, lo=0.0, hi=3600.0)
     _num("controller.failsafe_cycles", c.failsafe_cycles, lo=0.0, hi=100.0)
     _choice("controller.failsafe_action", c.failsafe_action, FAILSAFE_ACTIONS)
     _num("controller.abort_radius_m", c.abort_radius_m, lo=0.0, hi=100000.0)
     v = cfg.vehicle
-    _num("vehicle.mass_kg", v.mass_kg, lo=0.0, lo_open=True, hi=1000.0)
+    _num("vehicle.mass_kg", v.mass_kg, lo=0.1, hi=1000.0)
     _num("vehicle.heading_rate_deg_s", v.heading_rate_deg_s, lo=0.0, lo_open=True, hi=360.0)
-    _num("vehicle.dt_s", v.dt_s, lo=0.0, lo_open=True, hi=1.0)
+    _num("vehicle.dt_s", v.dt_s, lo=0.001, hi=1.0)  # smaller: a run that never ends
     _num("vehicle.current_x_mps", v.current_x_mps, lo=-5.0, hi=5.0)
     _num("vehicle.current_y_mps", v.current_y_mps, lo=-5.0, hi=5.0)
-    _num("vehicle.state_rate_hz", v.state_rate_hz, lo=0.0, lo_open=True, hi=100.0)
+    _num("vehicle.state_rate_hz", v.state_rate_hz, lo=0.01, hi=100.0)
     _num("vehicle.wave_velocity_mps", v.wave_velocity_mps, lo=0.0, hi=5.0)
-    _num("vehicle.wave_period_s", v.wave_period_s, lo=0.0, lo_open=True, hi=60.0)
+    _num("vehicle.wave_period_s", v.wave_period_s, lo=0.1, hi=60.0)
     _num("vehicle.wave_direction_deg", v.wave_direction_deg, lo=-360.0, hi=360.0)
     i = cfg.initial
     _choice("initial.layout", i.layout, LAYOUTS)
@@ -346,7 +356,7 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
     _choice("scheduler.range_delay", s.range_delay, RANGE_DELAYS)
     if not isinstance(s.rate_across_gaps, bool):
         raise ConfigError("scheduler.rate_across_gaps", s.rate_across_gaps, "true or false")
-    _num("output.trajectory_dt_s", cfg.output.trajectory_dt_s, lo=0.0, lo_open=True, hi=0.5)
+    _num("output.trajectory_dt_s", cfg.output.trajectory_dt_s, lo=0.01, hi=0.5)
     from common.auth import MODES, parse_key
 
     _choice("security.auth", cfg.security.auth, MODES)

@@ -10,19 +10,28 @@ found (issue 10).
 
 from __future__ import annotations
 
+import argparse
 import contextlib
+import dataclasses
 import io
 import json
 import os
+import re
 import stat
+import tempfile
+import types
 from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
+from common import config as config_mod
 from common.config import ConfigError, load
 from common.files import check_out_dir, check_out_file, write_atomic, write_private
 from hsurf.cli import main
+from hsurf.cli import parser as cli_parser
 
 
 def cli(argv: list[str]) -> tuple[int, str, str]:
@@ -228,7 +237,7 @@ def test_a_failed_figure_leaves_no_metrics(tmp_path: Path, monkeypatch: pytest.M
     from hsurf.simulation import run_scenario
 
     cfg = load(None, {"duration_s": 5, "agents": 1})
-    run_scenario(cfg, tmp_path)
+    run_scenario(cfg, tmp_path, figure=False)
     assert (tmp_path / "metrics.json").exists()
 
     def broken(*_: Any) -> None:
@@ -286,3 +295,299 @@ def test_hsurf_access_writes_no_secret_others_can_read(tmp_path: Path) -> None:
         assert not any(pw.encode() in data for pw in passwords), p
     for p in [out, *out.iterdir()]:
         assert stat.S_IMODE(p.stat().st_mode) & 0o077 == 0, p
+
+
+# -- generated scenario files (hypothesis) ------------------------------------------------------
+
+
+N = int(os.environ.get("HSURF_FUZZ_EXAMPLES", "300"))
+GENERATED = settings(max_examples=max(20, N // 2), deadline=None, derandomize=True,
+                     suppress_health_check=list(HealthCheck))
+
+NASTY_NUMBERS = st.sampled_from([0, -1, 1e308, -1e308, 1e-308, float("nan"), float("inf"),
+                                 -float("inf"), 2**63 - 1, -(2**63), 127, 128, 1e6, 1e7, -0.0])
+SCALARS = st.one_of(st.booleans(), st.integers(-(2**63), 2**63 - 1), NASTY_NUMBERS,
+                    st.floats(allow_nan=True, allow_infinity=True),
+                    st.text(max_size=10), st.sampled_from(["", "<redacted>", "circle:30",
+                                                           "heb-milling", "nan", "true"]))
+VALUES = st.recursive(SCALARS, lambda c: st.lists(c, max_size=4) | st.dictionaries(
+    st.text(max_size=6), c, max_size=3), max_leaves=8)
+
+
+CHOICES = {
+    "behaviour": config_mod.BEHAVIOURS, "range_rate": config_mod.RANGE_RATE_SOURCES,
+    "profile": ("paper", "pool", "field"), "estimator_fallback": config_mod.ESTIMATOR_FALLBACKS,
+    "inside": config_mod.INSIDE_BEHAVIOURS, "failsafe_action": config_mod.FAILSAFE_ACTIONS,
+    "layout": config_mod.LAYOUTS, "range_delay": config_mod.RANGE_DELAYS,
+    "auth": ("off", "commands", "all"), "fleet": ("sim", "t1"), "name": ("x", "fuzz"),
+    "shape": ("circle:30", "square:60", "star:30,10", "ellipse:40,20", "circle:2",
+              "polygon:0,20;20,0;0,-20;-20,0"),
+    "key_hex": ("", "000102030405060708090a0b0c0d0e0f"),
+}
+
+
+def _valid_ish(f: dataclasses.Field[Any]) -> st.SearchStrategy[Any]:
+    """A value of the field's kind near its default: most scenarios built from these are valid,
+    so that the generated files reach the range checks, the builders and a short run."""
+    default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+    if f.name in CHOICES:
+        return st.sampled_from(CHOICES[f.name])
+    if f.name == "guard_s":
+        return st.floats(0.0, 0.2)
+    if isinstance(default, bool):
+        return st.booleans()
+    if f.name == "direction":
+        return st.sampled_from([1, -1])
+    if isinstance(default, int):
+        return st.integers(1, max(2, 2 * default)) if f.name != "agents" else st.integers(1, 4)
+    if isinstance(default, float):
+        return st.just(default) | st.floats(0.5, 2.0).map(lambda k: default * k)
+    if f.name == "velocity_mps":
+        return st.tuples(st.floats(-1, 1), st.floats(-1, 1)).map(list)
+    return st.just(list(default) if isinstance(default, tuple) else default)
+
+
+def _valid_section(cls: type) -> st.SearchStrategy[dict[str, Any]]:
+    fields = dataclasses.fields(cls)
+    return st.lists(st.sampled_from(fields), max_size=4, unique_by=lambda f: f.name).flatmap(
+        lambda chosen: st.fixed_dictionaries({f.name: _valid_ish(f) for f in chosen}))
+
+
+TOP = [f for f in dataclasses.fields(config_mod.ScenarioConfig)
+       if f.name not in config_mod._SECTIONS and f.name not in ("channel", "faults")]
+FIELD_NAMES = sorted({f.name for f in TOP} | set(config_mod._SECTIONS)
+                     | {f.name for c in config_mod._SECTIONS.values()
+                        for f in dataclasses.fields(c)} | {"channel", "faults", "scenario"})
+KEYS = st.sampled_from(FIELD_NAMES) | st.text(min_size=1, max_size=6)
+CHANNEL = st.dictionaries(st.sampled_from(["range_noise_std_m", "guard_s", "loss_base",
+                                           "ping_airtime_s", "max_range_m"]),
+                          st.floats(0.01, 0.9), max_size=2)
+FAULT = st.fixed_dictionaries({"kind": st.sampled_from(["loss", "blackout", "mute"]),
+                               "start_s": st.floats(0, 10), "end_s": st.floats(10, 20)})
+
+
+@st.composite
+def scenario_dicts(draw: st.DrawFn) -> dict[str, Any]:
+    """A scenario of valid-ish values, then 0 to 3 mutations anywhere: a value replaced by a
+    nasty one (wrong type, huge, NaN, inf, a table, a list), or an unknown key added."""
+    d: dict[str, Any] = {}
+    for f in draw(st.lists(st.sampled_from(TOP), max_size=5, unique_by=lambda f: f.name)):
+        d[f.name] = draw(_valid_ish(f))
+    for name, cls in config_mod._SECTIONS.items():
+        if draw(st.integers(0, 2)) == 0:
+            d[name] = draw(_valid_section(cls))
+    if draw(st.integers(0, 3)) == 0:
+        d["channel"] = draw(CHANNEL)
+    if draw(st.integers(0, 5)) == 0:
+        d["faults"] = draw(st.lists(FAULT, max_size=2))
+    for _ in range(draw(st.integers(0, 3))):
+        target = d
+        tables = [k for k, v in d.items() if isinstance(v, dict)]
+        if tables and draw(st.booleans()):
+            target = d[draw(st.sampled_from(tables))]
+        keys = list(target)
+        key = draw(st.sampled_from(keys) if keys and draw(st.booleans()) else KEYS)
+        target[key] = draw(VALUES)
+    if draw(st.integers(0, 5)) == 0:
+        d = {"scenario": d}
+    return d
+
+
+def _key(k: str) -> str:
+    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else json.dumps(k)
+
+
+def _toml_value(v: Any) -> str:
+    if v is None:  # TOML has no null: an empty string instead
+        return '""'
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return "nan" if v != v else ("inf" if v > 0 else "-inf") if abs(v) == float("inf") \
+            else repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)  # JSON string escapes are TOML basic-string escapes
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return "{" + ", ".join(f"{_key(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
+
+
+def to_toml(d: dict[str, Any]) -> str:
+    """A small TOML writer for the generated mappings (tables as [headers], the rest inline)."""
+    lines = [f"{_key(k)} = {_toml_value(v)}" for k, v in d.items() if not isinstance(v, dict)]
+    for k, v in d.items():
+        if isinstance(v, dict):
+            lines.append(f"[{_key(k)}]")
+            lines += [f"{_key(kk)} = {_toml_value(vv)}" for kk, vv in v.items()]
+    return "\n".join(lines) + "\n"
+
+
+def _check(code: int, err: str) -> None:
+    assert "Traceback" not in err, err
+    assert code in (0, 2), (code, err)
+    if code == 2:
+        assert len(err.strip().splitlines()) == 1, err
+
+
+def _try_scenario(path: Path) -> None:
+    """``hsurf floater --check SCENARIO``: loads and validates it through the command line; an
+    accepted scenario must also build and run a few simulated seconds."""
+    code, _, err = cli(["floater", str(path), "--check"])
+    _check(code, err)
+    try:
+        cfg = load(path)
+    except ConfigError:
+        assert code == 2
+        return
+    assert code == 0, err
+    if cfg.agents <= 3:
+        from hsurf.simulation import run_scenario
+
+        run_scenario(dataclasses.replace(cfg, duration_s=min(cfg.duration_s, 2.0)))
+
+
+@GENERATED
+@given(d=scenario_dicts(), as_json=st.booleans())
+def test_generated_scenario_files_never_give_a_traceback(d: dict[str, Any], as_json: bool
+                                                        ) -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        if as_json:
+            p = Path(tmp, "s.json")
+            p.write_text(json.dumps(d, allow_nan=True))
+        else:
+            p = Path(tmp, "s.toml")
+            p.write_text(to_toml(d))
+        _try_scenario(p)
+
+
+VALID = (b'[scenario]\nagents = 2\nshape = "square:60"\nduration_s = 50\n[controller]\n'
+         b'direction = -1\n[vehicle]\nmass_kg = 9.5\n[channel]\nrange_noise_std_m = 0.1\n')
+
+
+@GENERATED
+@given(edits=st.lists(st.tuples(st.integers(0, len(VALID)), st.integers(0, 3),
+                                st.binary(min_size=0, max_size=4)), min_size=1, max_size=4))
+def test_mangled_scenario_bytes_never_give_a_traceback(edits: list[tuple[int, int, bytes]]
+                                                       ) -> None:
+    """A valid file with bytes cut and inserted anywhere (bad UTF-8, broken syntax, ...)."""
+    data = bytearray(VALID)
+    for at, cut, ins in edits:
+        data[at:at + cut] = ins
+    with tempfile.TemporaryDirectory() as tmp:
+        p = Path(tmp, "s.toml")
+        p.write_bytes(bytes(data))
+        _try_scenario(p)
+
+
+@pytest.mark.parametrize("depth", [10, 200, 1000, 20000])
+def test_deeply_nested_tables_and_arrays(tmp_path: Path, depth: int) -> None:
+    (tmp_path / "a.toml").write_text("[" + ".".join(["t"] * depth) + "]\nx = 1\n")
+    (tmp_path / "b.toml").write_text("x = " + "[" * depth + "]" * depth + "\n")
+    (tmp_path / "c.toml").write_text("x = " + "{a = " * depth + "1" + "}" * depth + "\n")
+    (tmp_path / "d.json").write_text('{"a": ' * depth + "1" + "}" * depth)
+    for name in ("a.toml", "b.toml", "c.toml", "d.json"):
+        assert_refused(["run", str(tmp_path / name)])
+
+
+# -- generated command lines (hypothesis) -------------------------------------------------------
+
+
+def _subparsers() -> dict[str, argparse.ArgumentParser]:
+    act = next(a for a in cli_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return dict(act.choices)
+
+
+SUBCOMMANDS = _subparsers()
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
+    """Paths an option may be given: good, missing, a folder, not UTF-8, under a regular file."""
+    d = tmp_path_factory.mktemp("argfiles")
+    (d / "file").write_text("x = 1\n")
+    (d / "scenario.toml").write_text('agents = 2\nshape = "square:60"\n')
+    (d / "latin1.toml").write_bytes(b"name = \"caf\xe9\"\n")
+    (d / "zenoh.json").write_text("{}")
+    (d / "list.json").write_text("[1]")
+    (d / "rec.mcap").write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 40)
+    (d / "node.toml").write_text('[node]\nkind = "agent"\nid = 1\n')
+    (d / "sweep.toml").write_text("[axes]\nagents = [1, 2]\n")
+    (d / "dir").mkdir()
+    return {k: str(d / k) for k in ("file", "scenario.toml", "latin1.toml", "zenoh.json",
+                                      "list.json", "rec.mcap", "node.toml", "sweep.toml", "dir")
+            } | {"missing": str(d / "missing" / "x"), "under-file": str(d / "file" / "x")}
+
+
+WORDS = ["nan", "inf", "-inf", "1e308", "-1", "0", "1", "2", "3", "127", "128", "0.5", "-0.05,0.05",
+         "x", "", " ", "tcp/127.0.0.1:7447", "tcp/garbage", "tls/host:0", "udp/[::1]:7447",
+         "127.0.0.1:8080", "a,b", "agents=5", "controller.direction=true", "output.figure=no",
+         "agents.x=1", "vehicle.mass_kg=1e308", "sim", "bad/fleet*", "circle:1e308", "circle:30",
+         "paper", "0.08,0", "43.7,10.3", "91,0", "s2c", "heb-milling", "agents=1,2",
+         "duration_s=1..5", "security.key_hex=00", "paper-sim", "-", "\u00e9\u2603", "1" * 400]
+
+
+@st.composite
+def command_lines(draw: st.DrawFn, paths: dict[str, str]) -> list[str]:
+    name = draw(st.sampled_from(sorted(SUBCOMMANDS)))
+    sub = SUBCOMMANDS[name]
+    acts = [a for a in sub._actions if not isinstance(a, argparse._HelpAction)]
+    value = st.sampled_from(WORDS) | st.sampled_from(sorted(paths.values()))
+    argv = [name]
+    for a in draw(st.lists(st.sampled_from(acts), max_size=5)):
+        if a.option_strings:
+            argv.append(draw(st.sampled_from(a.option_strings)))
+            if a.nargs != 0:
+                argv.append(draw(st.sampled_from(a.choices) if a.choices and draw(st.booleans())
+                                 else value))
+        else:  # a positional
+            argv.append(draw(st.sampled_from(a.choices) if a.choices else value))
+    if "--check" in {o for a in acts for o in a.option_strings} and draw(st.booleans()):
+        argv.append("--check")
+    return argv
+
+
+@pytest.fixture
+def no_runs(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
+    """Everything up to the start of a run happens for real; the run itself is a stub (the
+    command lines test parsing and validation, not the simulation)."""
+    import hsurf.access
+    import hsurf.cli
+    import hsurf.launcher
+    import hsurf.nodes
+    import hsurf.reproduce
+    import hsurf.simulation
+    import hsurf.sweep
+
+    ns = types.SimpleNamespace
+    monkeypatch.setattr(hsurf.simulation, "run_scenario", lambda *a, **k: ns(metrics={"run": {}}))
+    monkeypatch.setattr(hsurf.launcher, "run_distributed", lambda *a, **k: {"run": {}})
+    monkeypatch.setattr(hsurf.reproduce, "reproduce_paper", lambda *a, **k: [])
+    monkeypatch.setattr(hsurf.sweep, "run_sweep",
+                        lambda *a, **k: ns(runs=[], ran=[], reused=[], failed=[]))
+    monkeypatch.setattr(hsurf.nodes, "main_node", lambda *a, **k: 0)
+    monkeypatch.setattr(hsurf.cli, "_run_until_signal", lambda *a, **k: 0)
+    monkeypatch.setattr(hsurf.access, "make_certificates", lambda out, hosts: hsurf.access.TlsFiles(
+        Path(out) / "ca.crt", Path(out) / "router.crt", Path(out) / "router.key"))
+    monkeypatch.chdir(tmp_path)
+    return tmp_path
+
+
+def test_generated_command_lines_exit_0_or_2_with_one_line(no_runs: Path,
+                                                           files: dict[str, str]) -> None:
+    seen: dict[str, set[int]] = {}
+
+    @GENERATED
+    @given(argv=command_lines(files))
+    def one(argv: list[str]) -> None:
+        code, _, err = cli(argv)
+        assert "Traceback" not in err, (argv, err)
+        assert code in (0, 2), (argv, code, err)
+        if code == 2:
+            assert len(err.strip().splitlines()) == 1, (argv, err)
+        seen.setdefault(argv[0], set()).add(code)
+
+    one()
+    assert set(seen) == set(SUBCOMMANDS)  # every subcommand was tried
+    assert {0, 2} <= set().union(*seen.values())  # and some command lines were accepted
