@@ -136,18 +136,14 @@ def cmd_reproduce(a: argparse.Namespace) -> int:
 
     if a.what != "paper":
         raise ConfigError("reproduce", a.what, "allowed: paper")
-    if not 1 <= a.seeds <= 1000:
-        raise ConfigError("--seeds", a.seeds, "allowed range 1..1000")
-    if not 1 <= a.jobs <= 256:
-        raise ConfigError("--jobs", a.jobs, "allowed range 1..256")
-    load(None, {"duration_s": a.duration})  # the bounds of every scenario's duration
-    check_out_dir(a.out)
     if a.jobs is not None and a.jobs < 1:
         raise ConfigError("--jobs", a.jobs, "must be >= 1")
     if not 1 <= a.seeds <= 1000:
         raise ConfigError("--seeds", a.seeds, "allowed range 1..1000")
     if not a.duration > 0:
         raise ConfigError("--duration", a.duration, "must be > 0")
+    load(None, {"duration_s": a.duration})  # the bounds of every scenario's duration
+    check_out_dir(a.out)
     reproduce_paper(Path(a.out), seeds=a.seeds, duration_s=a.duration, jobs=a.jobs,
                     cluster=a.cluster, progress=not a.quiet)
     print(f"wrote {a.out}/results.json, paper.md, results.csv and figures/")
@@ -170,6 +166,7 @@ def cmd_sweep(a: argparse.Namespace) -> int:
               f"{len(spec.seeds)} seeds), axes: {', '.join(spec.fields) or 'none'}")
         return 0
     backend = DaskBackend(a.cluster) if a.cluster else LocalBackend(a.jobs)
+    check_out_dir(a.out)
     res = run_sweep(spec, a.out, backend=backend, retry_failed=a.retry_failed,
                     figures=a.figures, trajectories=a.trajectories, progress=not a.quiet)
     print(f"hsurf sweep: {len(res.runs)} runs, {len(res.ran)} run now, {len(res.reused)} "

@@ -53,13 +53,25 @@ def _write_run(runs_dir: Path, run: Run, files: dict[str, bytes], info: dict[str
     tmp.mkdir(parents=True)
     for name, data in files.items():
         (tmp / name).write_bytes(data)
-    (tmp / "scenario.json").write_text(json.dumps(scenario_dict(run.cfg), indent=2,
-                                                  sort_keys=True) + "\n")
+    (tmp / "scenario.json").write_text(json.dumps(run.cfg.redacted_dict(), indent=2,
+                                                  sort_keys=True) + "\n")  # no fleet key
     (tmp / "run.json").write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
     final = runs_dir / run.run_id
     if final.exists():
         shutil.rmtree(final)
     os.replace(tmp, final)
+
+
+def _redacted(spec: dict[str, Any]) -> dict[str, Any]:
+    """The sweep's description without the fleet key (sweep.json is a result file)."""
+    from common.config import REDACTED
+
+    for k in ("security.key_hex",):
+        if spec["set"].get(k):
+            spec["set"] = {**spec["set"], k: REDACTED}
+        if k in spec["vary"]:
+            spec["vary"] = {**spec["vary"], k: REDACTED}
+    return spec
 
 
 def run_sweep(spec: SweepSpec, out: str | Path, *, backend: Any = None,
@@ -76,7 +88,7 @@ def run_sweep(spec: SweepSpec, out: str | Path, *, backend: Any = None,
         shutil.rmtree(stale, ignore_errors=True)
     code = code_version()
     (out / "sweep.json").write_text(json.dumps(
-        {"sweep": spec.to_dict(), "code_version": code,
+        {"sweep": _redacted(spec.to_dict()), "code_version": code,
          "runs": [{"id": r.run_id, "point": r.point, "seed": r.seed} for r in runs]},
         indent=2, sort_keys=True) + "\n")
     res = SweepResult(runs, {}, out=out)

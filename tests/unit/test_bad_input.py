@@ -159,6 +159,7 @@ def test_a_redacted_scenario_asks_for_the_key(tmp_path: Path) -> None:
     (["replay", "x.mcap", "--delay", "nan"], ["--delay"]),
     (["reproduce", "paper", "--seeds", "0"], ["--seeds = 0", "1..1000"]),
     (["reproduce", "paper", "--jobs", "0"], ["--jobs = 0"]),
+    (["sweep", "--out", "o", "--jobs", "0"], ["--jobs = 0"]),
     (["reproduce", "paper", "--duration", "1e9"], ["duration_s", "1e+06"]),
     (["access", "--out", "acc", "--host", "a,b"], ["--host = 'a,b'"]),
     (["access", "--out", "acc", "--no-tls", "--listen", "tcp/x"], ["--listen = 'tcp/x'"]),
