@@ -318,7 +318,7 @@ class McapRecorder:
         else:
             return
         ns = self._unix_ns(t)
-        if ns - self._last_scene >= self.scene_dt_ns:
+        if ns - self._last_scene >= self.scene_dt_ns or ns < self._last_scene:  # or time went back
             self._last_scene = ns
             self._scene_update(t)
 

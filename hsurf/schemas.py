@@ -208,9 +208,18 @@ def field_doc(cls_name: str, name: str) -> str:
     return FIELD_DOCS.get(f"{cls_name}.{name}") or FIELD_DOCS[name]
 
 
-@functools.cache
+_SCHEMAS: dict[type[m.Message], dict[str, Any]] = {}
+
+
 def json_schema(cls: type[m.Message]) -> dict[str, Any]:
-    """JSON schema of a bus message (optional fields are absent rather than null)."""
+    """JSON schema of a bus message (optional fields are absent rather than null); one dict per
+    class, shared: do not modify it."""
+    if cls not in _SCHEMAS:
+        _SCHEMAS[cls] = _build_schema(cls)
+    return _SCHEMAS[cls]
+
+
+def _build_schema(cls: type[m.Message]) -> dict[str, Any]:
     hints = typing.get_type_hints(cls)
     props: dict[str, Any] = {}
     required = []

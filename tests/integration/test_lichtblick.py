@@ -6,13 +6,12 @@ from __future__ import annotations
 import asyncio
 import json
 import shutil
-import tarfile
 from pathlib import Path
-from typing import Any
 
 import aiohttp
 import pytest
 from jsonschema import Draft202012Validator
+from lichtblick_client import install, receive
 
 from common import messages as m
 from common.bus import InProcessBus
@@ -20,10 +19,6 @@ from common.keys import Keys
 from hsurf.recording import McapRecorder
 from hsurf.schemas import foxglove_schema
 
-HERE = Path(__file__).resolve().parent / "lichtblick"
-PACKAGES = {"@foxglove/ws-protocol": "foxglove-ws-protocol-0.8.0", "debug": "debug-4.4.3",
-            "ms": "ms-2.1.3", "eventemitter3": "eventemitter3-5.0.4", "tslib": "tslib-2.9.1",
-            "ws": "ws-8.23.2"}
 EPOCH = 1_765_000_000.0
 K = Keys("sim")
 
@@ -32,19 +27,7 @@ pytestmark = pytest.mark.skipif(shutil.which("node") is None, reason="needs node
 
 @pytest.fixture(scope="module")
 def client_js(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """client.js beside a node_modules unpacked from the vendored npm tarballs (no network)."""
-    root = tmp_path_factory.mktemp("lichtblick")
-    for name, tgz in PACKAGES.items():
-        dst = root / "node_modules" / name
-        dst.mkdir(parents=True)
-        with tarfile.open(HERE / "vendor" / f"{tgz}.tgz") as tf:
-            for member in tf.getmembers():
-                if "/" not in member.name:
-                    continue
-                member.name = member.name.split("/", 1)[1]  # strip "package/"
-                tf.extract(member, dst, filter="data")
-    shutil.copy(HERE / "client.js", root / "client.js")
-    return root / "client.js"
+    return install(tmp_path_factory.mktemp("lichtblick"))
 
 
 async def _feed(bus: InProcessBus, stop: asyncio.Event) -> None:
@@ -71,12 +54,7 @@ async def test_a_lichtblick_client_connects_lists_channels_and_receives_data(
         assert rec.lichtblick is not None
         url = f"ws://127.0.0.1:{rec.lichtblick.port}"
         topics = [K.sim_truth("agent1"), K.foxglove_map("agent1"), K.floater_schedule()]
-        p = await asyncio.create_subprocess_exec(
-            "node", str(client_js), url, ",".join(topics), "3", cwd=client_js.parent,
-            stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
-        out, err = await asyncio.wait_for(p.communicate(), 90.0)
-        assert p.returncode == 0, err.decode()
-        got: dict[str, Any] = json.loads(out)
+        got = await receive(client_js, url, topics)
         # A server that answers the old subprotocol, and Foxglove's client takes it.
         assert got["protocol"] == "foxglove.websocket.v1" and got["server"] == "hsurf sim"
         assert set(topics) <= set(got["topics"])

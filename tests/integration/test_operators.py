@@ -26,6 +26,7 @@ from typing import Any
 import aiohttp
 import pytest
 import pytest_asyncio
+from lichtblick_client import install, receive
 
 from common import acoustic
 from common import messages as m
@@ -76,6 +77,7 @@ class Fleet:
     spoof_url: str  # viewer credentials, page claiming the operator role
     viewer_url: str
     foxglove_port: int
+    lichtblick_port: int
     mcap: Path
     tmp: Path
 
@@ -98,11 +100,12 @@ def fleet(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Fleet]:
     try:
         la.start_router()
         la.start_services(scen, time.time() + 4.0)
-        ports = [free_tcp_port() for _ in range(4)]
+        ports = [free_tcp_port() for _ in range(5)]
         mcap = tmp / "run.mcap"
         monitors = [
             ("monitor-operator", "operator", None,
-             ["--record", str(mcap), "--foxglove", f"127.0.0.1:{ports[3]}"]),
+             ["--record", str(mcap), "--foxglove", f"127.0.0.1:{ports[3]}",
+              "--lichtblick", f"127.0.0.1:{ports[4]}"]),
             ("monitor-spoof", "spoof", "operator", []),
             ("monitor-viewer", "viewer", None, []),  # the role from the credential file
         ]
@@ -118,7 +121,8 @@ def fleet(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Fleet]:
                              "--listen", f"127.0.0.1:{port}", *extra])
         for (name, *_), port in zip(monitors, ports, strict=False):
             wait_port(port, next(p for p in la.procs if p.name == name))
-        yield Fleet(la, ep, *(f"http://127.0.0.1:{p}/" for p in ports[:3]), ports[3], mcap, tmp)
+        yield Fleet(la, ep, *(f"http://127.0.0.1:{p}/" for p in ports[:3]), ports[3], ports[4],
+                    mcap, tmp)
     finally:
         la.stop_all(timeout_s=3.0)
 
@@ -377,6 +381,15 @@ async def test_recording_has_every_key_and_replay_drives_the_dashboard(
                 if d.get("op") == "advertise":
                     topics |= {c["topic"] for c in d["channels"]}
         assert K.foxglove_map("agent1") in topics
+    # Lichtblick's protocol (foxglove.websocket.v1) on the same monitor, with Foxglove's own
+    # client library: the live fleet's channels and data.
+    got = await receive(install(fleet.tmp / "lichtblick"),
+                        f"ws://127.0.0.1:{fleet.lichtblick_port}",
+                        [K.foxglove_map("agent2"), K.floater_schedule()], n=2)
+    assert got["protocol"] == "foxglove.websocket.v1"
+    fix = got["received"][K.foxglove_map("agent2")][0]
+    assert fix["schemaName"] == "foxglove.LocationFix"
+    assert abs(fix["data"]["latitude"] - 43.7) < 0.01
     obs = await observer(fleet)
     try:
         everything = obs.subscribe(K.fleet_all())
