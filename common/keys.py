@@ -148,6 +148,50 @@ class Keys:
         """The ``foxglove.SceneUpdate`` (boundary, range rings, vehicles) for the 3D panel."""
         return f"{self.prefix}/foxglove/scene"
 
+    # -- lockstep virtual time across processes (common/lockstep.py, docs/distributed.md) -----
+    def clock_grant(self, node: str) -> str:
+        """The time master's grant to ``node``: it may run up to ``t`` (``ClockGrant``)."""
+        return f"{self.prefix}/clock/{check_node(node)}/grant"
+
+    def clock_report(self, node: str) -> str:
+        """A node's ``ClockReport`` to the time master: idle, next timer, message counts."""
+        return f"{self.prefix}/clock/{check_node(node)}/report"
+
+    def clock_progress(self) -> str:
+        """Simulated time for observers (recorders, progress bars), and the end of the run."""
+        return f"{self.prefix}/clock/progress"
+
+    def clock_all(self) -> str:
+        return f"{self.prefix}/clock/**"
+
+    def lockstep_inbox(self, node: str | None) -> str:
+        """The one subscription through which a lockstep process hears what the barrier orders:
+        for a node, everything addressed to it (modem events and status, vehicle state, its
+        grants); for the emulator (``None``), every other process's keys (modem requests,
+        vehicle commands, clock reports). One subscriber, because Zenoh keeps the order of one
+        session's samples per subscriber, not across subscribers."""
+        if node is None:
+            return f"{self.prefix}/*/*/**"
+        return f"{self.prefix}/*/{check_node(node)}/**"
+
+
+# Barrier keys: ``hsurf/<fleet>/(modem|vehicle)/<node>/...``. ``True``: from <node> to the
+# emulator (modem tx, vehicle cmd); ``False``: from the emulator to <node> (modem rx and status,
+# vehicle state).
+_TO_EMULATOR = {("modem", "tx"): True, ("modem", "rx"): False, ("modem", "status"): False,
+                ("vehicle", "cmd"): True, ("vehicle", "state"): False}
+
+
+def lockstep_route(key: str) -> tuple[str, bool] | None:
+    """``(node, towards_emulator)`` of a key the lockstep barrier counts, else ``None``."""
+    parts = key.split("/", 5)
+    if len(parts) < 5 or parts[0] != ROOT:
+        return None
+    d = _TO_EMULATOR.get((parts[2], parts[4]))
+    if d is None:
+        return None
+    return parts[3], d
+
 
 def parse_modem_key(key: str) -> tuple[str, str, str, str]:
     """``hsurf/<fleet>/modem/<node>/<tx|rx>/<kind>`` -> (fleet, node, direction, kind)."""

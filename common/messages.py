@@ -423,3 +423,42 @@ class Mission(Message):
     dpsi_deg: float = 20.0
     state: str = "running"
     agents: dict[str, Any] = field(default_factory=dict)
+
+
+# -- lockstep virtual time (common/lockstep.py) -------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class ClockGrant(Message):
+    """``clock/<node>/grant``: the node may run what is due up to ``t``; ``sent``: barrier
+    samples the master had sent it before this grant (a check of delivery order); ``end``: the
+    run is over. ``clock/progress`` carries the same for observers, and at the end ``truth``:
+    the number of ``sim/truth/<node>`` samples published per node (a recorder knows it has
+    them all) and ``events``: ``[node, "dropped" | "joined", t]`` of nodes that left the barrier
+    (their process died) or came back."""
+
+    kind: ClassVar[str] = "clock/grant"
+    t: float
+    seq: int
+    sent: int = 0
+    end: bool = False
+    reason: str | None = None
+    truth: dict[str, Any] | None = None
+    events: list[Any] | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class ClockReport(Message):
+    """``clock/report/<node>``: the node is idle at ``t``, its next timer is at ``next_t``
+    (absent: none), it has published ``sent`` barrier samples and processed ``received``;
+    ``join``: a node (re)starting, asking for the present time. ``incarnation`` tells a
+    restarted process from its predecessor."""
+
+    kind: ClassVar[str] = "clock/report"
+    node: str
+    t: float
+    sent: int
+    received: int
+    incarnation: int
+    next_t: float | None = None
+    join: bool = False

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import ast
 import json
+import os
 import re
 import sys
 from pathlib import Path
@@ -218,6 +219,11 @@ def _node_args(p: argparse.ArgumentParser, kind: str) -> None:
         p.add_argument("--epoch", type=_finite, help="Unix time of simulated t = 0 "
                        "(simulation); absent: the wall clock (hardware)")
         p.add_argument("--time-scale", type=_finite, default=1.0, metavar="X")
+        p.add_argument("--clock", choices=("lockstep", "scaled"),
+                       default=os.environ.get("HSURF_CLOCK") or None,
+                       help="lockstep: virtual time granted by the emulator, deterministic "
+                            "(simulation); scaled: --epoch/--time-scale, or the wall clock "
+                            "without --epoch (default: $HSURF_CLOCK, else scaled)")
         p.add_argument("--user", help="Zenoh user (transport/auth/usrpwd)")
         p.add_argument("--password", help="Zenoh password")
     if kind == "agent":
@@ -271,6 +277,7 @@ def cmd_node(a: argparse.Namespace) -> int:
         agent_id=getattr(a, "id", None),
         epoch=getattr(a, "epoch", None),
         time_scale=getattr(a, "time_scale", 1.0),
+        clock=getattr(a, "clock", None) or "scaled",
         user=getattr(a, "user", None),
         password=getattr(a, "password", None),
         zenoh_config=zcfg,
@@ -288,9 +295,13 @@ def cmd_sim(a: argparse.Namespace) -> int:
     from hsurf.nodes import check_endpoint, check_time
 
     cfg = load(a.scenario, _overrides(a))
-    if a.time_scale is None:  # serial latency counts in simulated time: HIL runs slower
-        a.time_scale = HIL_TIME_SCALE if a.hil else 10.0
-    check_time(None, a.time_scale)
+    if a.time_scale is None and a.hil:  # serial latency counts in simulated time: HIL is slower
+        a.time_scale = HIL_TIME_SCALE
+    clock = "scaled" if a.time_scale is not None else os.environ.get("HSURF_CLOCK") or "lockstep"
+    if clock not in ("lockstep", "scaled"):
+        raise ConfigError("HSURF_CLOCK", clock, "allowed: lockstep, scaled")
+    if a.time_scale is not None:
+        check_time(None, a.time_scale)
     if a.listen is not None:  # the launcher connects to it: TCP only
         check_endpoint("--listen", a.listen, ("tcp",))
     check_out_dir(a.out)
@@ -308,7 +319,7 @@ def cmd_sim(a: argparse.Namespace) -> int:
     try:
         metrics = run_distributed(cfg, Path(a.out), listen=a.listen, time_scale=a.time_scale,
                                   progress=progress, secure=not a.insecure, record=a.record,
-                                  hil=a.hil_modem if a.hil else None)
+                                  hil=a.hil_modem if a.hil else None, clock=clock)
     except LaunchError as e:
         bar.close()
         print(f"hsurf sim: error: {e} (logs in {a.out}/logs)", file=sys.stderr)
@@ -686,8 +697,10 @@ def parser() -> argparse.ArgumentParser:
     sm = sub.add_parser("sim", help="the scenario as separate processes over Zenoh")
     _scenario_args(sm)
     sm.add_argument("--time-scale", type=_finite, default=None, metavar="X",
-                    help=f"simulated seconds per wall second (default 10, with --hil "
-                         f"{HIL_TIME_SCALE:g})")
+                    help=f"run on the wall clock times X (live demos, dashboards, --hil: "
+                         f"default {HIL_TIME_SCALE:g} there); without it every process runs on "
+                         f"lockstep virtual time, deterministic and as fast as the CPUs allow "
+                         f"($HSURF_CLOCK=scaled: scale 10)")
     sm.add_argument("--listen", metavar="ENDPOINT",
                     help="where the router listens (default tcp/127.0.0.1:<free port>)")
     sm.add_argument("--out", default="out/sim", metavar="DIR")

@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import math
 import os
 import secrets
 import signal
@@ -179,6 +180,7 @@ class Launcher:
     env: dict[str, str] = field(default_factory=dict)
     zenoh_files: dict[str, Path] = field(default_factory=dict)  # user -> config (secure runs)
     node_args: dict[str, list[str]] = field(default_factory=dict)  # process -> extra (--hil)
+    clock: str = "scaled"  # or "lockstep": virtual time granted by the emulator
 
     def _zargs(self, user: str) -> list[str]:
         f = self.zenoh_files.get(user)
@@ -217,9 +219,11 @@ class Launcher:
         raise LaunchError(f"router did not listen on {self.listen} within 15 s")
 
     def start_services(self, scenario_json: Path, epoch: float) -> None:
+        clock = (["--clock", "lockstep"] if self.clock == "lockstep" else
+                 ["--clock", "scaled", "--epoch", f"{epoch:.6f}",
+                  "--time-scale", f"{self.time_scale:g}"])
         common = ["--connect", connect_endpoint(self.listen), "--fleet", self.cfg.fleet,
-                  "--epoch", f"{epoch:.6f}", "--time-scale", f"{self.time_scale:g}",
-                  *self.extra_args]
+                  *clock, *self.extra_args]
         na = self.node_args
         self._spawn("emulator", ["emulator", str(scenario_json), *common,
                                  *self._zargs("emulator"), *na.get("emulator", [])])
@@ -285,6 +289,8 @@ async def _record(launcher: Launcher, epoch: float, progress: Any,
         want = set(launcher.node_names())
         seen: set[str] = set()
         t_alive = time.time()
+        if launcher.clock == "lockstep":  # nobody starts before everyone is up: no epoch
+            epoch = time.time() + 60.0 + cfg.agents
         while not want <= seen:
             left = epoch - 0.5 - time.time()
             if left <= 0:
@@ -297,16 +303,20 @@ async def _record(launcher: Launcher, epoch: float, progress: Any,
         alive_after = time.time() - t_alive
         if ready is not None:
             ready(launcher)
+        lockstep_info: dict[str, Any] = {}
         step = max(1.0, cfg.duration_s / 100)
-        while (now := clock.now()) < cfg.duration_s:
+        if launcher.clock == "lockstep":
+            lockstep_info = await _follow_lockstep(launcher, bus, alive, progress, rec)
+        while launcher.clock != "lockstep" and (now := clock.now()) < cfg.duration_s:
             await clock.sleep_until(min(cfg.duration_s, now + step))
             if progress:
                 progress(clock.now())
             dead = [p.name for p in launcher.procs if p.popen.poll() is not None]
             if dead:
                 raise LaunchError(f"process(es) exited during the run: {', '.join(dead)}")
-        # Let the last truth samples arrive.
-        await asyncio.sleep(max(0.2, 2 * cfg.output.trajectory_dt_s / launcher.time_scale))
+        if launcher.clock != "lockstep":  # let the last truth samples arrive
+            await asyncio.sleep(max(0.2, 2 * cfg.output.trajectory_dt_s / launcher.time_scale))
+        # (lockstep: the end grant came after every truth sample, same session and priority)
         rec.drain()
         rec.sub.close()
         await asyncio.gather(rec_task, return_exceptions=True)
@@ -320,6 +330,8 @@ async def _record(launcher: Launcher, epoch: float, progress: Any,
             schedule = m.decode(m.ScheduleTelemetry, last.payload).agents
         info = {"alive_after_s": round(alive_after, 3), "nodes": sorted(seen),
                 "schedule": schedule}
+        if lockstep_info:
+            info["lockstep"] = lockstep_info
         return rec, info
     finally:
         if mcap is not None and mcap_task is not None:
@@ -331,13 +343,74 @@ async def _record(launcher: Launcher, epoch: float, progress: Any,
         await bus.close()
 
 
+async def _follow_lockstep(launcher: Launcher, bus: Any, alive: Any, progress: Any,
+                           rec: Any) -> dict[str, Any]:
+    """Follow the time master's grants to the end of the run (an observer: never in the
+    barrier). A node that dies is dropped by the master (the run goes on, its modem silent);
+    the master dying ends the run with an error."""
+    from common import messages as m
+
+    keys = Keys(launcher.cfg.fleet)
+    grants = bus.subscribe(keys.clock_progress())
+    t = 0.0
+    n = 0
+    t_wall = time.monotonic()
+    emulator = next(p for p in launcher.procs if p.name == "emulator")
+    last_progress = -math.inf
+    step = max(1.0, launcher.cfg.duration_s / 100)
+    while True:
+        s = await grants.get_timeout(1.0)
+        if s is None:
+            if emulator.popen.poll() is not None:
+                # The nodes see the master's token go and end by themselves (exit 3).
+                deadline = time.monotonic() + 5.0
+                while time.monotonic() < deadline and any(
+                        p.popen.poll() is None for p in launcher.procs if p.name != "router"):
+                    await asyncio.sleep(0.05)
+                raise LaunchError(f"the time master (emulator) exited with "
+                                  f"{emulator.popen.returncode} at t = {t:.3f} s before the end "
+                                  f"of the run (see {emulator.log_path})")
+            continue
+        g = m.decode(m.ClockGrant, s.payload, s.key)
+        n += 1
+        t = max(t, g.t)
+        if progress and (g.end or t - last_progress >= step):
+            last_progress = t
+            progress(t)
+        if g.end:
+            wall = time.monotonic() - t_wall
+            if g.reason != "end":
+                raise LaunchError(f"the time master ended the run at t = {t:.3f} s: {g.reason}")
+            # The truth comes through another subscriber (no order between the two): wait
+            # until we hold as many samples as the emulator says it published.
+            want = {k: int(v) for k, v in (g.truth or {}).items()}
+            deadline = time.monotonic() + 30.0
+            while time.monotonic() < deadline:
+                rec.drain()
+                if all(len(rec.rows.get(k, ())) >= v for k, v in want.items()):
+                    break
+                await asyncio.sleep(0.02)
+            else:
+                got = {k: len(rec.rows.get(k, ())) for k in want}
+                raise LaunchError(f"ground truth incomplete after the end: {got} of {want}")
+            return {"progress_samples": n, "end_t": t, "wall_s": round(wall, 3),
+                    "sim_s_per_wall_s": round(t / wall, 1) if wall > 0 else None,
+                    "events": g.events or []}
+
+
 def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None,
-                    time_scale: float = 10.0, start_delay_s: float | None = None,
+                    time_scale: float | None = None, start_delay_s: float | None = None,
                     progress: Any = None, figure: bool | None = None,
                     extra_args: list[str] | None = None, secure: bool = True,
                     ready: Any = None, record: str | Path | None = None,
-                    hil: str | None = None) -> dict[str, Any]:
+                    hil: str | None = None, clock: str | None = None) -> dict[str, Any]:
     """Run ``cfg`` as separate processes; write the same files as ``hsurf run``.
+
+    ``clock``: ``lockstep`` (the default without ``time_scale``) runs every process on virtual
+    time granted by the emulator (:mod:`common.lockstep`): deterministic, as fast as the CPUs
+    allow; metrics.json then holds only what the run computed (byte-identical for a seed) and
+    the launcher's own figures (wall time, exit codes, grants, gaps) go to distributed.json.
+    ``scaled`` runs them on the wall clock times ``time_scale`` (default 10).
 
     ``secure``: every process authenticates with its own user and random password, and the
     router enforces :func:`access_control` (agents cannot see the ground truth); the files are in
@@ -348,6 +421,14 @@ def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None
     emulated devices on ptys (:mod:`hsurf.hil`)."""
     from hsurf.simulation import compute_metrics, write_results
 
+    if clock is None:
+        clock = "scaled" if time_scale is not None or hil is not None else "lockstep"
+    if clock not in ("lockstep", "scaled"):
+        raise LaunchError(f"clock {clock!r}: expected 'lockstep' or 'scaled'")
+    if clock == "lockstep" and hil is not None:
+        raise LaunchError("--hil runs on the scaled clock (serial devices cannot wait)")
+    if time_scale is None:
+        time_scale = 10.0
     out.mkdir(parents=True, exist_ok=True)
     listen = listen or f"tcp/127.0.0.1:{free_tcp_port()}"
     if start_delay_s is None:
@@ -355,7 +436,7 @@ def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None
         # a second each, so the allowance grows with the swarm.
         start_delay_s = 6.0 + 0.6 * (cfg.agents + 2)
     launcher = Launcher(cfg, out, listen, time_scale, start_delay_s,
-                        extra_args=list(extra_args or []))
+                        extra_args=list(extra_args or []), clock=clock)
     if secure:
         launcher.zenoh_files = write_credentials(out / "zenoh", cfg.fleet,
                                                  launcher.node_names())
@@ -365,7 +446,8 @@ def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None
         launcher.node_args = prepare(cfg, out, listen, hil)
     scenario_json = write_scenario_files(cfg, out)  # the private one, for the processes
     print(f"hsurf sim: router listening on {listen} (connect clients to "
-          f"{connect_endpoint(listen)}); fleet {cfg.fleet!r}, time scale {time_scale:g}"
+          f"{connect_endpoint(listen)}); fleet {cfg.fleet!r}, "
+          + ("lockstep virtual time" if clock == "lockstep" else f"time scale {time_scale:g}")
           + (f"; observer credentials in {out / 'zenoh' / 'observer.json'}" if secure else ""),
           flush=True)
     t_wall = time.time()
@@ -374,17 +456,29 @@ def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None
         epoch = time.time() + start_delay_s
         launcher.start_services(scenario_json, epoch)
         rec, info = asyncio.run(_record(launcher, epoch, progress, ready, record))
+        if clock == "lockstep":  # the nodes end by themselves at the end grant
+            deadline = time.monotonic() + 5.0
+            for p in launcher.procs:
+                if p.name != "router":
+                    with contextlib.suppress(subprocess.TimeoutExpired):
+                        p.popen.wait(max(0.0, deadline - time.monotonic()))
     finally:
         codes = launcher.stop_all()
     metrics = compute_metrics(cfg, _trim(rec, cfg.duration_s))
-    metrics["distributed"] = {
-        "time_scale": time_scale, "wall_s": round(time.time() - t_wall, 2),
+    dist = {
+        "clock": clock, "wall_s": round(time.time() - t_wall, 2),
         "exit_codes": codes, "listen": listen, **info,
     }
+    if clock == "scaled":
+        dist["time_scale"] = time_scale
+        metrics["distributed"] = dist  # (a scaled run is one draw anyway)
     if hil is not None:
-        metrics["distributed"]["hil"] = hil
+        dist["hil"] = hil
+    from common.files import write_atomic
+
+    write_atomic(out / "distributed.json", json.dumps(dist, indent=2, sort_keys=True) + "\n")
     write_results(cfg, out, metrics, rec, cfg.output.figure if figure is None else figure)
-    return metrics
+    return {**metrics, "distributed": dist}
 
 
 def _trim(rec: Any, duration_s: float) -> Any:

@@ -13,8 +13,10 @@ import asyncio
 import contextlib
 import json
 import logging
+import os
 import signal
 import sys
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -28,6 +30,7 @@ from common.keys import FLOATER, Keys, agent_node
 log = logging.getLogger("hsurf.nodes")
 
 NODE_KINDS = ("router", "emulator", "floater", "agent")
+CLOCKS = ("lockstep", "scaled")
 
 
 @dataclass(frozen=True)
@@ -39,6 +42,7 @@ class NodeOptions:
     agent_id: int | None = None
     epoch: float | None = None  # Unix time of simulated t = 0; None: the wall clock
     time_scale: float = 1.0
+    clock: str = "scaled"  # "lockstep": virtual time across processes (common/lockstep.py)
     user: str | None = None
     password: str | None = None
     zenoh_config: dict[str, Any] | None = None
@@ -58,6 +62,9 @@ def plan(opts: NodeOptions, cfg: ScenarioConfig) -> str:
     fleet = opts.fleet or cfg.fleet
     clock = ("wall clock" if opts.epoch is None
              else f"scaled clock, epoch {opts.epoch:.3f}, scale {opts.time_scale:g}")
+    if opts.clock == "lockstep":
+        clock = ("lockstep virtual time, time master" if opts.kind == "emulator"
+                 else "lockstep virtual time, granted by the emulator")
     where = (f"listen {', '.join(opts.listen)}" if opts.kind == "router"
              else f"connect {', '.join(opts.connect)}")
     lines = [f"hsurf {opts.kind}: fleet {fleet!r}, {where}, {clock}"]
@@ -127,6 +134,11 @@ def check(opts: NodeOptions, cfg: ScenarioConfig) -> None:
         for ep in eps:
             check_endpoint(name, ep)
     check_time(opts.epoch, opts.time_scale)
+    if opts.clock not in CLOCKS:
+        raise ConfigError("--clock", opts.clock, f"allowed: {', '.join(CLOCKS)}")
+    if opts.clock == "lockstep" and (opts.devices or opts.hardware is not None):
+        raise ConfigError("--clock", opts.clock, "real or emulated serial devices run on the "
+                          "scaled clock (lockstep cannot make a serial line wait)")
     if opts.zenoh_config is not None:
         from common.zenoh_bus import make_config
 
@@ -137,7 +149,7 @@ def check(opts: NodeOptions, cfg: ScenarioConfig) -> None:
             raise ConfigError("--zenoh-config", opts.zenoh_config, f"refused by Zenoh: {e}") from e
 
 
-def _services(opts: NodeOptions, cfg: ScenarioConfig, bus: Any, clock: ScaledClock) -> list[Any]:
+def _services(opts: NodeOptions, cfg: ScenarioConfig, bus: Any, clock: Any) -> list[Any]:
     from acoustic_channel_emulator.channel import get_profile
     from hsurf.simulation import agent_service, build_world, emulator_services, floater_service
 
@@ -183,6 +195,8 @@ async def serve(opts: NodeOptions, cfg: ScenarioConfig, *, ready: Callable[[], N
 
     stopped = asyncio.Event()
     _install_signals(stopped.set)
+    if opts.clock == "lockstep" and opts.kind != "router":
+        return await _serve_lockstep(opts, cfg, stopped, ready)
     if opts.kind == "router":
         bus = await ZenohBus.open(mode="router", listen=list(opts.listen),
                                   config_json=opts.zenoh_config)
@@ -234,8 +248,106 @@ async def serve(opts: NodeOptions, cfg: ScenarioConfig, *, ready: Callable[[], N
         await bus.close()
 
 
+async def _serve_lockstep(opts: NodeOptions, cfg: ScenarioConfig, stopped: asyncio.Event,
+                          ready: Callable[[], None] | None) -> int:
+    """One node on lockstep virtual time: the emulator is the time master, the others wait for
+    its grants (common/lockstep.py). Same services as on the scaled clock."""
+    from common.clock import VirtualClock
+    from common.lockstep import (
+        EXIT_MASTER_GONE,
+        LockstepBus,
+        LockstepLoop,
+        MasterClock,
+        NodeClock,
+    )
+
+    loop = asyncio.get_running_loop()
+    if not isinstance(loop, LockstepLoop):
+        raise RuntimeError("a lockstep node runs on a LockstepLoop (see main_node)")
+    keys = Keys(opts.fleet or cfg.fleet)
+    master = opts.kind == "emulator"
+    bus = await LockstepBus.open_lockstep(
+        keys.lockstep_inbox(None if master else opts.node), mode="client",
+        connect=list(opts.connect), user=opts.user, password=opts.password,
+        config_json=opts.zenoh_config)
+    clock = VirtualClock(loop)
+    services: list[Any] = []
+    coord: MasterClock | NodeClock
+    try:
+        if master:
+            coord = MasterClock(bus, keys, loop, end_t=cfg.duration_s,
+                                expected=[FLOATER, *(agent_node(i)
+                                                     for i in range(1, cfg.agents + 1))])
+        else:
+            coord = NodeClock(bus, keys, loop, opts.node)
+        bus.declare_alive(keys.alive(opts.node))
+        services = _services(opts, cfg, bus, clock)
+        if isinstance(coord, MasterClock):
+            _mute_the_dead(coord, services)
+        if ready:
+            ready()
+        gate = coord.start_future if isinstance(coord, MasterClock) else coord.joined
+        stopper = asyncio.ensure_future(stopped.wait())
+        await asyncio.wait({gate, stopper, coord.finished}, return_when=asyncio.FIRST_COMPLETED)
+        if not gate.done():
+            coord.finish("stopped")
+            stopper.cancel()
+            return EXIT_MASTER_GONE if coord.finished.result() == "master gone" else 0
+        tasks = [asyncio.create_task(s.run(), name=type(s).__name__) for s in services]
+        await asyncio.wait({*tasks, stopper, coord.finished}, return_when=asyncio.FIRST_COMPLETED)
+        reason = coord.finished.result() if coord.finished.done() else "stopped"
+        for s in services:
+            s.stop()
+        results = await asyncio.gather(*tasks, return_exceptions=True)
+        coord.finish(reason)  # from here on the loop no longer waits for grants
+        stopper.cancel()
+        failed = [r for r in results if isinstance(r, BaseException)]
+        for r in failed:
+            log.error("%s: service failed: %r", opts.node, r)
+        if os.environ.get("HSURF_LOCKSTEP_STATS"):
+            print(f"lockstep: {opts.node}: {reason} after {coord.grants} grants, CPU "
+                  f"{time.process_time():.2f} s, order errors {coord.order_errors}",
+                  file=sys.stderr, flush=True)
+        if isinstance(coord, MasterClock):
+            await coord.wait_nodes_gone(3.0)
+        if reason == "master gone":
+            print(f"hsurf {opts.kind}: the time master (emulator) is gone: run ended",
+                  file=sys.stderr, flush=True)
+            return EXIT_MASTER_GONE
+        return 1 if failed else 0
+    finally:
+        await bus.close()
+
+
+def _mute_the_dead(master: Any, services: list[Any]) -> None:
+    """A node dropped from the barrier is gone from the water too: its modem goes silent."""
+    import dataclasses
+    import math
+
+    from acoustic_channel_emulator.service import EmulatorService
+
+    emu = next((s for s in services if isinstance(s, EmulatorService)), None)
+    if emu is None:
+        return
+
+    def drop(node: str, t: float) -> None:
+        emu.faults.add({"kind": "mute", "start_s": t, "nodes": [node]})
+
+    def join(node: str, t: float) -> None:
+        emu.faults.faults = [
+            dataclasses.replace(f, end_s=t) if f.kind == "mute" and f.nodes == (node,)
+            and math.isinf(f.end_s) and f.start_s <= t else f for f in emu.faults.faults]
+
+    master.on_drop, master.on_join = drop, join
+
+
 def main_node(opts: NodeOptions, cfg: ScenarioConfig) -> int:
     try:
+        if opts.clock == "lockstep" and opts.kind != "router":
+            from common.clock import run_on
+            from common.lockstep import LockstepLoop
+
+            return run_on(LockstepLoop(0.0), serve(opts, cfg))
         return asyncio.run(serve(opts, cfg))
     except KeyboardInterrupt:
         return 0

@@ -1,0 +1,663 @@
+"""Lockstep virtual time across processes: the distributed simulation, deterministic.
+
+Every process of a simulated swarm runs its services on a :class:`LockstepLoop`, a
+:class:`~common.clock.VirtualTimeLoop` whose time moves only when the time master allows it. The
+master is the emulator process (the hub of every simulated interaction: modem requests and
+events, vehicle commands and state); the nodes are the Floater and the agents. Conservative
+synchronisation: simulated time advances to the next instant anything is due only once every
+node has run everything due before it and every simulated message sent before it has been
+delivered and processed.
+
+Protocol (keys in :mod:`common.keys`, messages ``ClockGrant`` / ``ClockReport``; the full
+description is in ``docs/distributed.md``):
+
+* a node whose loop has nothing runnable (all its tasks wait for a sample or a timer) publishes
+  ``clock/report/<node>`` = (its time, its next timer, barrier samples sent, barrier samples
+  processed), but only when one of them changed since its last report;
+* the master counts, per node, the barrier samples it received from it and sent to it (the
+  *barrier keys* are ``modem/**`` and ``vehicle/**``: :func:`common.keys.lockstep_route`). A node
+  is *settled* when its last report balances both counts and its next timer is after the
+  present. When every node is settled, the master delivers what the nodes sent at this instant
+  to its own services, in a fixed order (Floater, then agents by number; each node's samples in
+  the order it sent them), so the emulator's random draws never depend on which process the
+  scheduler of the machine ran first. When nothing is left to deliver, the master grants
+  ``t = min(next timer of every node and of itself)`` on ``clock/grant``;
+* a node advances its loop to the granted time when its loop is idle; it runs its own timers of
+  that instant before the samples of that instant (it holds the emulator's samples until its
+  loop is idle again), so the order in which it sees things never depends on the network.
+
+What is relied upon from Zenoh: a reliable, BLOCK sample is not lost (hop to hop reliability
+over TCP); from one session, samples of one priority are delivered in the order they were put,
+across keys (ordering per link). Completeness (the counts) needs only the first; determinism
+(the emulator's grant reaches a node before the samples the emulator published after it, and a
+node's samples reach the emulator in the order it put them) needs the second. So every key a
+process publishes in lockstep mode has the same priority, and every barrier, clock and truth key
+is BLOCK (:func:`lockstep_qos`).
+
+Failure: the master watches the nodes' liveliness tokens; a node whose token goes is dropped
+from the barrier and its modem is muted; a restarted node sends ``join`` and the master answers
+with the present grant, so it rejoins at the present. Nodes watch the master's token: if it goes
+they stop with :data:`EXIT_MASTER_GONE`. Observers (recorders, dashboards) never report, so they
+are never part of the barrier.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import logging
+import math
+import os
+import selectors
+import time
+from collections.abc import Callable, Iterable
+from typing import Any
+
+import zenoh
+
+from common import messages as m
+from common.bus import QueueSubscription, Sample, _match, validate_keyexpr
+from common.clock import VirtualTimeLoop
+from common.keys import FLOATER, KeyError_, Keys, agent_id_of, lockstep_route
+from common.zenoh_bus import QoS, ZenohBus
+
+log = logging.getLogger("hsurf.lockstep")
+
+EMULATOR = "emulator"  # the time master's node name (its liveliness token alive/emulator)
+EXIT_MASTER_GONE = 3
+
+_CC = zenoh.CongestionControl
+# One priority for everything a lockstep process publishes (see the module doc): FIFO across
+# keys. BLOCK where a loss would break the barrier or the results; telemetry stays DROP (nobody
+# in the simulation reads it, and a dead dashboard must not stall the run).
+LOCKSTEP_PRIORITY = zenoh.Priority.DATA
+_LOSSLESS = QoS(_CC.BLOCK, LOCKSTEP_PRIORITY, True)
+_LOSSY = QoS(_CC.DROP, LOCKSTEP_PRIORITY, True)
+
+
+def lockstep_qos(key: str) -> QoS:
+    """QoS of ``key`` in lockstep mode: same priority for all, DROP only for telemetry."""
+    parts = key.split("/", 3)
+    return _LOSSY if len(parts) > 2 and parts[2] == "telemetry" else _LOSSLESS
+
+
+def node_rank(node: str) -> tuple[int, int]:
+    """The fixed order in which the master delivers the samples of one instant."""
+    if node == FLOATER:
+        return (0, 0)
+    try:
+        return (1, agent_id_of(node))
+    except KeyError_:
+        return (2, 0)
+
+
+# -- the loop --------------------------------------------------------------------------------
+
+IDLE, PROCEED = 0, 1
+
+
+class _LockstepSelector(selectors.DefaultSelector):
+    """Never advances time by itself: when the loop is idle it asks the coordinator."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.loop: LockstepLoop | None = None
+
+    def select(self, timeout: float | None = None) -> list[tuple[selectors.SelectorKey, int]]:
+        ready = super().select(0)
+        loop = self.loop
+        if ready or timeout == 0 or loop is None:
+            return ready
+        coord = loop.coordinator
+        if coord is None or coord.free:
+            # Not (or no longer) in lockstep: plain virtual time, real waits allowed.
+            if timeout is None:
+                return super().select(None)
+            loop.advance(timeout)
+            return ready
+        nxt = loop.next_timer()
+        while True:
+            if coord.on_idle(loop.time(), nxt) == PROCEED:
+                return []
+            if coord.free:
+                return []
+            ready = super().select(coord.poll_s)
+            if ready:
+                return ready
+
+
+class LockstepLoop(VirtualTimeLoop):
+    """A virtual-time loop whose time a :class:`Coordinator` moves (``set_time``)."""
+
+    def __init__(self, start: float = 0.0) -> None:
+        sel = _LockstepSelector()
+        asyncio.SelectorEventLoop.__init__(self, sel)
+        sel.loop = self
+        self._vt = float(start)
+        self.allow_real_wait = True
+        self._clock_resolution = 1e-9
+        self.coordinator: Coordinator | None = None
+
+    def next_timer(self) -> float | None:
+        """The exact time of the earliest live timer (asyncio pops cancelled heads before
+        it selects, so the head is live but for a cancel from another thread)."""
+        sched = self._scheduled
+        if not sched:
+            return None
+        if not sched[0].cancelled():
+            return sched[0].when()
+        live = [h.when() for h in sched if not h.cancelled()]
+        return min(live) if live else None
+
+    def set_time(self, t: float) -> None:
+        if t > self._vt:
+            self._vt = t
+
+
+# -- the bus ---------------------------------------------------------------------------------
+
+_INBOX = object()  # marks inbox samples in ZenohBus's hand-over buffer
+_BARRIER_SECTIONS = ("modem", "vehicle")
+
+
+class LockstepBus(ZenohBus):
+    """A :class:`ZenohBus` for lockstep: one inbox subscriber, barrier samples counted and held.
+
+    The inbox (:meth:`common.keys.Keys.lockstep_inbox`, remote samples only) is the one Zenoh
+    subscriber through which this process hears the barrier's traffic, in the order it was put;
+    the coordinator sees each sample first (``on_arrived``) and hands barrier samples to the
+    local subscriptions (``deliver``) when the barrier allows. ``subscribe`` on barrier keys
+    inside the inbox is served locally from there; anything else is an ordinary subscription.
+    Every put uses :func:`lockstep_qos`; barrier puts are announced to the coordinator.
+    """
+
+    coordinator: Coordinator | None = None
+
+    def _setup_lockstep(self, inbox: str) -> None:
+        self.inbox_expr = inbox
+        self._inbox_pat = validate_keyexpr(inbox)
+        self._local: list[tuple[QueueSubscription, list[list[str]]]] = []
+        self._inbox_zsub = self.session.declare_subscriber(
+            inbox, self._inbox_callback, allowed_origin=zenoh.Locality.REMOTE)
+
+    @classmethod
+    async def open_lockstep(cls, inbox: str, **kw: Any) -> LockstepBus:
+        bus = await cls.open(**kw)
+        assert isinstance(bus, LockstepBus)
+        bus._setup_lockstep(inbox)
+        return bus
+
+    def put(self, key: str, payload: bytes) -> None:
+        if self._closed:
+            return
+        c = self.coordinator
+        route = lockstep_route(key) if c is not None else None
+        if route is not None and not route[1]:
+            c.before_send(route[0])  # type: ignore[union-attr]
+        pub = self._publishers.get(key)
+        if pub is None:
+            validate_keyexpr(key)
+            cc, prio, express = lockstep_qos(key)
+            pub = self.session.declare_publisher(key, congestion_control=cc, priority=prio,
+                                                 express=express)
+            self._publishers[key] = pub
+        pub.put(payload)
+        self.published += 1
+        if route is not None:
+            c.on_sent(route[0], route[1])  # type: ignore[union-attr]
+        elif c is not None and c.count_truth and key.startswith(c.truth_prefix):
+            c.truth[key[len(c.truth_prefix):]] += 1
+
+    def subscribe(self, key_expr: str | list[str], *, maxsize: int = 0) -> QueueSubscription:
+        exprs = [key_expr] if isinstance(key_expr, str) else list(key_expr)
+        local = [e for e in exprs if self._is_local(e)]
+        if not local:
+            return super().subscribe(exprs, maxsize=maxsize)
+        rest = [e for e in exprs if e not in local]
+        if rest:
+            sub = super().subscribe(rest, maxsize=maxsize)
+            sub.key_exprs = exprs
+        else:
+            self._check_open()
+            sub = QueueSubscription(exprs, maxsize, on_close=self._on_sub_close)
+            self._subs[sub] = []
+        self._local.append((sub, [validate_keyexpr(e) for e in local]))
+        return sub
+
+    def _is_local(self, expr: str) -> bool:
+        chunks = validate_keyexpr(expr)
+        return (len(chunks) > 3 and chunks[2] in _BARRIER_SECTIONS
+                and _includes(self._inbox_pat, chunks))
+
+    def _on_sub_close(self, sub: QueueSubscription) -> None:
+        self._local = [(s, p) for s, p in getattr(self, "_local", []) if s is not sub]
+        super()._on_sub_close(sub)
+
+    def _inbox_callback(self, zs: zenoh.Sample) -> None:  # Zenoh's thread
+        self._hand_over(_INBOX, Sample(str(zs.key_expr), zs.payload.to_bytes()))  # type: ignore[arg-type]
+
+    def _drain(self) -> None:
+        self._wake_pending = False
+        self.wakeups += 1
+        buf = self._buffer
+        c = self.coordinator
+        while buf:
+            sub, sample = buf.popleft()
+            if sub is _INBOX:
+                if c is not None:
+                    c.on_arrived(sample)
+            else:
+                sub.push(sample)
+
+    def deliver(self, sample: Sample) -> None:
+        """Hand one held barrier sample to every local subscription that matches it."""
+        chunks = sample.key.split("/")
+        for sub, pats in self._local:
+            if any(_match(p, chunks) for p in pats):
+                sub.push(sample)
+
+    def _undeclare_all(self) -> None:
+        z = getattr(self, "_inbox_zsub", None)
+        self._inbox_zsub = None
+        if z is not None:
+            try:
+                z.undeclare()
+            except zenoh.ZError:
+                pass
+        super()._undeclare_all()
+
+
+def _includes(outer: list[str], inner: list[str]) -> bool:
+    """True when every key matched by ``inner`` is matched by ``outer``."""
+    if not outer:
+        return not inner
+    if outer[0] == "**":
+        return any(_includes(outer[1:], inner[k:]) for k in range(len(inner) + 1))
+    if not inner or inner[0] == "**":
+        return False
+    if outer[0] == "*" or outer[0] == inner[0]:
+        return (outer[0] == "*" or inner[0] != "*") and _includes(outer[1:], inner[1:])
+    return False
+
+
+# -- coordinators ----------------------------------------------------------------------------
+
+
+class Coordinator:
+    """What a :class:`LockstepLoop` asks when idle; subclasses are the master and the nodes."""
+
+    poll_s = 1.0  # a blocked loop re-checks this often (liveliness also wakes it at once)
+    count_truth = False
+    truth_prefix = ""
+
+    def __init__(self, bus: LockstepBus, keys: Keys, loop: LockstepLoop) -> None:
+        self.bus, self.keys, self.loop = bus, keys, loop
+        self.free = False  # set when the run is over: the loop goes back to plain virtual time
+        self.finished: asyncio.Future[str] = loop.create_future()
+        self.grants = 0
+        self.order_errors = 0  # samples that overtook a grant or a report (must stay 0)
+        self.truth: collections.Counter[str] = collections.Counter()
+        trace = os.environ.get("HSURF_LOCKSTEP_TRACE")  # a folder: one event file per process
+        self.trace = None if not trace else open(  # noqa: SIM115 - a debugging aid
+            os.path.join(trace, f"{type(self).__name__}-{os.getpid()}.txt"), "w")
+        bus.coordinator = self
+        loop.coordinator = self
+
+    def before_send(self, node: str) -> None:
+        """The master is about to put a barrier sample addressed to ``node``."""
+
+    def on_sent(self, node: str, to_master: bool) -> None:
+        """A barrier sample was put (``to_master``: a node's, else the master's to ``node``)."""
+
+    def on_arrived(self, sample: Sample) -> None:
+        """An inbox sample reached this process (on the loop, in arrival order)."""
+
+    def on_idle(self, now: float, next_t: float | None) -> int:
+        raise NotImplementedError  # pragma: no cover - abstract
+
+    def finish(self, reason: str) -> None:
+        self.free = True
+        if not self.finished.done():
+            self.finished.set_result(reason)
+        if self.trace:
+            self.trace.close()
+            self.trace = None
+
+
+class NodeClock(Coordinator):
+    """A node (Floater or agent) in the barrier of the master."""
+
+    def __init__(self, bus: LockstepBus, keys: Keys, loop: LockstepLoop, node: str) -> None:
+        super().__init__(bus, keys, loop)
+        self.node = node
+        self.sent = 0
+        self.received = 0  # barrier samples delivered to the services
+        self.arrived = 0  # barrier samples that reached the inbox
+        self.incarnation = int.from_bytes(os.urandom(4), "big")
+        self.joined: asyncio.Future[float] = loop.create_future()
+        self._k_report = keys.clock_report(node)
+        self._k_grant = keys.clock_grant(node)
+        # Grants and barrier samples, in the order they arrived (which is the order put).
+        self.inbox: collections.deque[Sample | m.ClockGrant] = collections.deque()
+        self._master = bus.subscribe_alive(keys.alive(EMULATOR))
+        self._last: tuple[Any, ...] | None = None
+        self._join_sent = -math.inf
+        self.master_seen = False
+        self.discarded = 0
+
+    def on_sent(self, node: str, to_master: bool) -> None:
+        if to_master:
+            self.sent += 1
+
+    def on_arrived(self, sample: Sample) -> None:
+        if sample.key == self._k_grant:
+            try:
+                g = m.decode(m.ClockGrant, sample.payload, sample.key)
+            except m.MessageError as e:
+                log.warning("%s: bad clock grant: %s", self.node, e)
+                return
+            if not self.joined.done():
+                # Before it joins, a node drops what reached it ahead of its first grant: the
+                # master did not count it (a restarted node hears the emulator before it joins).
+                self.discarded += len(self.inbox)
+                self.inbox.clear()
+                self.arrived = self.received = g.sent
+            elif g.sent != self.arrived and not g.end:
+                self.order_errors += 1
+                log.error("%s: grant t = %.6f after %d samples, %d arrived", self.node, g.t,
+                          g.sent, self.arrived)
+            self.inbox.append(g)
+            return
+        route = lockstep_route(sample.key)
+        if route is None or route[1]:
+            return  # not a barrier sample for us (e.g. the Floater's GPS telemetry)
+        self.arrived += 1
+        self.inbox.append(sample)
+
+    def _report(self, now: float, next_t: float | None, join: bool) -> None:
+        r = m.ClockReport(node=self.node, t=now, next_t=next_t, sent=self.sent,
+                          received=self.received, incarnation=self.incarnation, join=join)
+        self.bus.put(self._k_report, r.encode())
+
+    def on_idle(self, now: float, next_t: float | None) -> int:
+        while (s := self._master.get_nowait()) is not None:
+            if s.payload == b"+":
+                self.master_seen = True
+            elif self.master_seen:
+                log.error("%s: the time master (emulator) is gone at t = %.3f s: ending",
+                          self.node, now)
+                self.finish("master gone")
+                return PROCEED
+        inbox = self.inbox
+        if inbox:
+            head = inbox[0]
+            if isinstance(head, m.ClockGrant):
+                inbox.popleft()
+                if head.end:
+                    self.finish(head.reason or "end")
+                    return PROCEED
+                self.grants += 1
+                if self.trace:
+                    print(f"{head.t!r} grant {head.seq}", file=self.trace)
+                self.loop.set_time(head.t)
+                if not self.joined.done():
+                    self.joined.set_result(head.t)
+                return PROCEED
+            # Samples up to the next grant: they were sent at the present instant.
+            while inbox and not isinstance(inbox[0], m.ClockGrant):
+                smp = inbox.popleft()
+                assert isinstance(smp, Sample)
+                if self.trace:
+                    print(f"{now!r} deliver {smp.key} {hash(smp.payload)}", file=self.trace)
+                self.bus.deliver(smp)
+                self.received += 1
+            return PROCEED
+        if not self.joined.done():
+            # Ask for the present (again every few seconds, in case the master came up later).
+            wall = time.monotonic()
+            if wall - self._join_sent > 2.0:
+                self._join_sent = wall
+                self._report(now, None, True)
+            return IDLE
+        state = (next_t, self.sent, self.received)
+        if state != self._last:
+            self._last = state
+            self._report(now, next_t, False)
+        return IDLE
+
+
+class _Member:
+    __slots__ = ("granted", "incarnation", "next_t", "received", "recv_from", "reported",
+                 "sent", "sent_to", "t")
+
+    def __init__(self, incarnation: int) -> None:
+        self.incarnation = incarnation
+        self.sent_to = 0  # barrier samples the master sent to the node
+        self.recv_from = 0  # barrier samples of the node that reached the master
+        self.sent = 0  # as last reported by the node
+        self.received = 0
+        self.next_t: float | None = None
+        self.t = -math.inf
+        self.granted = -math.inf  # the last time granted to it
+        self.reported = False
+
+
+class MasterClock(Coordinator):
+    """The time master, in the emulator process.
+
+    ``expected``: the nodes to wait for before t = 0 (at most ``start_timeout_s`` wall seconds,
+    then the run starts with those present and the others join when they come). ``end_t``: the
+    last instant granted; after it the master publishes the end. ``on_drop(node, t)`` /
+    ``on_join(node, t)``: the emulator mutes / unmutes that node's modem.
+
+    Grants are lazy: a node is granted the present only when it has a timer due now or just
+    before the master puts the first sample addressed to it at this instant, so an agent that
+    has nothing to do at an instant is not woken.
+    """
+
+    count_truth = True
+
+    def __init__(self, bus: LockstepBus, keys: Keys, loop: LockstepLoop, *,
+                 expected: Iterable[str], end_t: float = math.inf,
+                 start_timeout_s: float = 60.0,
+                 on_drop: Callable[[str, float], None] | None = None,
+                 on_join: Callable[[str, float], None] | None = None,
+                 progress_every_s: float | None = None) -> None:
+        super().__init__(bus, keys, loop)
+        self.expected = set(expected)
+        self.end_t = end_t
+        self.start_timeout_s = start_timeout_s
+        self.on_drop, self.on_join = on_drop, on_join
+        self.members: dict[str, _Member] = {}
+        self.alive: set[str] = set()
+        self.held: dict[str, list[Sample]] = {}
+        self.started = False
+        self.start_future: asyncio.Future[float] = loop.create_future()
+        self.seq = 0
+        self.t = 0.0
+        self.dropped: list[tuple[str, float]] = []
+        self.joined_late: list[tuple[str, float]] = []
+        self.releases = 0
+        self.discarded = 0
+        self.truth_prefix = keys.sim_truth_all()[:-1]
+        self.progress_every_s = (progress_every_s if progress_every_s is not None
+                                 else max(1.0, end_t / 200) if math.isfinite(end_t) else 1.0)
+        self._next_progress = 0.0
+        self._t_open = time.monotonic()
+        self._k_progress = keys.clock_progress()
+        self._report_prefix = keys.clock_all()[:-2]
+        self._alive = bus.subscribe_alive(keys.alive("*"))
+
+    # counting (barrier samples, by the node of their key)
+    def before_send(self, node: str) -> None:
+        mem = self.members.get(node)
+        if mem is not None and mem.granted < self.t:
+            self._grant(node, mem, self.t)
+
+    def on_sent(self, node: str, to_master: bool) -> None:
+        mem = self.members.get(node)
+        if mem is not None and not to_master:
+            mem.sent_to += 1
+
+    def on_arrived(self, sample: Sample) -> None:
+        key = sample.key
+        route = lockstep_route(key)
+        if route is not None:
+            node, to_master = route
+            if not to_master:
+                return
+            mem = self.members.get(node)
+            if mem is None:
+                self.discarded += 1  # a dropped node's last words, or a node not in the run
+                return
+            mem.recv_from += 1
+            self.held.setdefault(node, []).append(sample)
+        elif key.startswith(self._report_prefix) and key.endswith("/report"):
+            self._take_report(sample)
+
+    def _grant(self, node: str, mem: _Member, t: float, *, end: bool = False,
+               reason: str | None = None) -> None:
+        self.seq += 1
+        mem.granted = t
+        if self.trace:
+            print(f"{t!r} grant {node} {self.seq}", file=self.trace)
+        g = m.ClockGrant(t=t, seq=self.seq, sent=mem.sent_to, end=end, reason=reason)
+        self.bus.put(self.keys.clock_grant(node), g.encode())
+
+    def _progress(self, t: float, *, end: bool = False, reason: str | None = None) -> None:
+        events = sorted([[n, "dropped", t] for n, t in self.dropped]
+                        + [[n, "joined", t] for n, t in self.joined_late], key=lambda e: e[2])
+        g = m.ClockGrant(t=t, seq=self.seq, end=end, reason=reason,
+                         truth=dict(sorted(self.truth.items())) if end else None,
+                         events=events if end else None)
+        self.bus.put(self._k_progress, g.encode())
+
+    def _drop(self, node: str, now: float, why: str) -> None:
+        if self.members.pop(node, None) is None:
+            return
+        self.held.pop(node, None)
+        self.dropped.append((node, now))
+        log.warning("lockstep: %s dropped from the barrier at t = %.3f s (%s)", node, now, why)
+        if self.on_drop is not None:
+            self.on_drop(node, now)
+
+    def _take_report(self, s: Sample) -> None:
+        try:
+            r = m.decode(m.ClockReport, s.payload, s.key)
+        except m.MessageError as e:
+            log.warning("lockstep: bad clock report: %s", e)
+            return
+        now = self.t
+        mem = self.members.get(r.node)
+        if mem is None or mem.incarnation != r.incarnation:
+            if not r.join:
+                return  # a stale report of a dropped incarnation
+            if mem is not None:
+                self._drop(r.node, now, "restarted")
+            mem = _Member(r.incarnation)
+            mem.received = mem.sent_to = r.received
+            mem.sent = mem.recv_from = r.sent
+            self.members[r.node] = mem
+            if self.started:
+                self.joined_late.append((r.node, now))
+                log.warning("lockstep: %s joins at t = %.3f s", r.node, now)
+                if self.on_join is not None:
+                    self.on_join(r.node, now)
+                self._grant(r.node, mem, now)  # tells it the present
+            return
+        if r.join:
+            if self.started:
+                self._grant(r.node, mem, now)  # our answer crossed its repeated join: again
+            return
+        if r.sent != mem.recv_from:
+            self.order_errors += 1
+            log.error("lockstep: %s reports %d sent, %d arrived before the report", r.node,
+                      r.sent, mem.recv_from)
+        mem.sent, mem.received, mem.next_t, mem.t = r.sent, r.received, r.next_t, r.t
+        mem.reported = True
+
+    def _take_alive(self, now: float) -> None:
+        while (s := self._alive.get_nowait()) is not None:
+            node = s.key.rsplit("/", 1)[-1]
+            if s.payload == b"+":
+                self.alive.add(node)
+            else:
+                self.alive.discard(node)
+                self._drop(node, now, "its liveliness token is gone")
+
+    def _settled(self, mem: _Member, now: float) -> bool:
+        return (mem.reported and mem.received == mem.sent_to and mem.sent == mem.recv_from
+                and (mem.next_t is None or mem.next_t > now))
+
+    def on_idle(self, now: float, next_t: float | None) -> int:
+        self._take_alive(now)
+        if not self.started:
+            waited = time.monotonic() - self._t_open
+            if not self.expected <= set(self.members) and waited < self.start_timeout_s:
+                return IDLE
+            missing = sorted(self.expected - set(self.members))
+            if missing:
+                log.warning("lockstep: starting without %s (not up after %.0f s)",
+                            ", ".join(missing), waited)
+            self.started = True
+            self.t = now
+            for node, mem in sorted(self.members.items()):
+                self._grant(node, mem, now)
+            self._progress(now)
+            self.start_future.set_result(now)
+            return PROCEED
+        for mem in self.members.values():
+            if not self._settled(mem, now):
+                return IDLE
+        if self.held:
+            held, self.held = self.held, {}
+            for node in sorted(held, key=node_rank):
+                for s in held[node]:
+                    if self.trace:
+                        print(f"{now!r} deliver {s.key} {hash(s.payload)}", file=self.trace)
+                    self.bus.deliver(s)
+            self.releases += 1
+            return PROCEED
+        t = next_t
+        for mem in self.members.values():
+            if mem.next_t is not None and (t is None or mem.next_t < t):
+                t = mem.next_t
+        if t is None:
+            log.error("lockstep: nothing is scheduled anywhere at t = %.3f s: ending", now)
+            self._end(now, "nothing scheduled")
+            return PROCEED
+        if t > self.end_t:
+            self._end(now, "end")
+            return PROCEED
+        self.t = t
+        self.grants += 1
+        self.loop.set_time(t)
+        for node, mem in self.members.items():
+            if mem.next_t is not None and mem.next_t <= t:
+                self._grant(node, mem, t)
+        if t >= self._next_progress:
+            self._next_progress = t + self.progress_every_s
+            self._progress(t)
+        return PROCEED
+
+    async def wait_nodes_gone(self, timeout_s: float) -> None:
+        """After the end: keep our token (and the session) until the nodes have left, so that
+        none of them takes the end for the master's death."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            while (s := self._alive.get_nowait()) is not None:
+                node = s.key.rsplit("/", 1)[-1]
+                (self.alive.add if s.payload == b"+" else self.alive.discard)(node)
+            if not (self.alive & (self.expected | set(self.members))):
+                return
+            await asyncio.to_thread(time.sleep, 0.02)
+
+    def _end(self, now: float, reason: str) -> None:
+        for node, mem in sorted(self.members.items()):
+            self._grant(node, mem, now, end=True, reason=reason)
+        self._progress(now, end=True, reason=reason)
+        self.finish(reason)
+
+
+__all__ = ["EMULATOR", "EXIT_MASTER_GONE", "LOCKSTEP_PRIORITY", "LockstepBus", "LockstepLoop",
+           "MasterClock", "NodeClock", "lockstep_qos", "node_rank"]
