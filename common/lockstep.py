@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import logging
 import math
 import os
@@ -138,6 +139,11 @@ class LockstepLoop(VirtualTimeLoop):
         self._clock_resolution = 1e-9
         self.coordinator: Coordinator | None = None
 
+    def _run_once(self) -> None:
+        # asyncio's own iteration: it always selects, and our selector is where time moves
+        # (VirtualTimeLoop's fast path would advance time by itself).
+        asyncio.base_events.BaseEventLoop._run_once(self)  # type: ignore[attr-defined]
+
     def next_timer(self) -> float | None:
         """The exact time of the earliest live timer (asyncio pops cancelled heads before
         it selects, so the head is live but for a cancel from another thread)."""
@@ -177,7 +183,7 @@ class LockstepBus(ZenohBus):
         self.inbox_expr = inbox
         self._inbox_pat = validate_keyexpr(inbox)
         self._local: list[tuple[QueueSubscription, list[list[str]]]] = []
-        self._inbox_zsub = self.session.declare_subscriber(
+        self._inbox_zsub: Any = self.session.declare_subscriber(
             inbox, self._inbox_callback, allowed_origin=zenoh.Locality.REMOTE)
 
     @classmethod
@@ -260,10 +266,8 @@ class LockstepBus(ZenohBus):
         z = getattr(self, "_inbox_zsub", None)
         self._inbox_zsub = None
         if z is not None:
-            try:
+            with contextlib.suppress(zenoh.ZError):
                 z.undeclare()
-            except zenoh.ZError:
-                pass
         super()._undeclare_all()
 
 
@@ -525,8 +529,10 @@ class MasterClock(Coordinator):
         self.bus.put(self.keys.clock_grant(node), g.encode())
 
     def _progress(self, t: float, *, end: bool = False, reason: str | None = None) -> None:
-        events = sorted([[n, "dropped", t] for n, t in self.dropped]
-                        + [[n, "joined", t] for n, t in self.joined_late], key=lambda e: e[2])
+        events: list[Any] = sorted(
+            [(tt, n, "dropped") for n, tt in self.dropped]
+            + [(tt, n, "joined") for n, tt in self.joined_late])
+        events = [[n, what, tt] for tt, n, what in events]
         g = m.ClockGrant(t=t, seq=self.seq, end=end, reason=reason,
                          truth=dict(sorted(self.truth.items())) if end else None,
                          events=events if end else None)

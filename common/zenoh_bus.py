@@ -28,8 +28,10 @@ Semantics, compared with :class:`~common.bus.InProcessBus`:
   router (a few milliseconds across processes; at once within one session);
 - a list subscription declares one Zenoh subscriber per expression feeding one queue; a key
   matched by several of the expressions is delivered once (as in the in-process bus);
-- from one session, samples of one priority arrive in the order they were put, across keys too;
-  samples of different priorities (see the table) may overtake each other;
+- from one session, samples of one priority arrive in the order they were put, across keys too,
+  at one subscriber; samples of different priorities (see the table) may overtake each other,
+  and two subscribers of one session get their samples through separate callbacks, in no
+  defined order between them (what lockstep needs of order is in ``common/lockstep.py``);
 - ``get()`` on a closed subscription ends iteration (``StopAsyncIteration``), ``get_timeout()``
   raises :class:`~common.bus.BusClosed`, exactly as on the in-process bus;
 - ``put`` after ``close()`` is ignored; ``subscribe`` after ``close()`` raises ``BusClosed``;

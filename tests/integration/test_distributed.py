@@ -32,8 +32,9 @@ FLEET = "t"
 def test_short_mission_per_behaviour(behaviour: str, tmp_path: Path) -> None:
     cfg = load(None, {"behaviour": behaviour, "agents": 2, "duration_s": 120, "fleet": FLEET,
                       "output.figure": False})
-    met = run_distributed(cfg, tmp_path, time_scale=20.0, start_delay_s=5.0)
+    met = run_distributed(cfg, tmp_path)  # lockstep: the same result on an idle or busy machine
     d = met["distributed"]
+    assert d["clock"] == "lockstep"
     assert d["nodes"] == ["agent1", "agent2", "emulator", "floater"]
     assert set(d["exit_codes"].values()) == {0}, d["exit_codes"]  # every process stopped cleanly
     rows = (tmp_path / "trajectory.csv").read_text().splitlines()

@@ -20,7 +20,7 @@ from common import messages as m
 from common.config import load
 from common.keys import Keys
 from common.zenoh_bus import make_config
-from hsurf.launcher import LaunchError, Launcher, connect_endpoint, run_distributed
+from hsurf.launcher import Launcher, LaunchError, connect_endpoint, run_distributed
 
 FLEET = "ls"
 
