@@ -372,6 +372,8 @@ class Medium:
         position: Callable[[str], tuple[float, float]],
         velocity: Callable[[str], tuple[float, float]],
         faults: Any = None,
+        *,
+        max_payload_bytes: int = MAX_PAYLOAD_BYTES,
     ) -> None:
         profile.validate()
         if not nodes:
@@ -387,7 +389,9 @@ class Medium:
         self._events: list[tuple[float, int, str, Any]] = []
         self._seq = 0
         self._now = -math.inf
-        self._max_airtime = max(profile.ping_airtime_s, profile.data_airtime(MAX_PAYLOAD_BYTES))
+        # A modem whose packets hold more (the Micro-Modem's multi-frame packets) raises it.
+        self.max_payload_bytes = max_payload_bytes
+        self._max_airtime = max(profile.ping_airtime_s, profile.data_airtime(max_payload_bytes))
         self.counters: dict[str, int] = dict.fromkeys(_COUNTERS, 0)
         # Injected faults (acoustic_channel_emulator/faults.py FaultPlan), None: none.
         self.faults = faults
@@ -432,6 +436,7 @@ class Medium:
         dst: str | None = None,
         payload: bytes = b"",
         timeout_s: float | None = None,
+        airtime_s: float | None = None,
     ) -> list[Output]:
         """A host's request to ``node``'s modem at time ``t``.
 
@@ -449,7 +454,7 @@ class Medium:
         if kind not in REQUEST_KINDS:
             raise ValueError(f"request kind {kind!r} unknown: allowed {REQUEST_KINDS}")
         out = self.advance(t)
-        out.extend(self._request(t, node, kind, dst, bytes(payload), timeout_s))
+        out.extend(self._request(t, node, kind, dst, bytes(payload), timeout_s, airtime_s))
         return out
 
     # -- requests ------------------------------------------------------------------------------
@@ -460,14 +465,15 @@ class Medium:
 
     def _request(
         self, t: float, node: str, kind: str, dst: str | None, payload: bytes,
-        timeout_s: float | None = None,
+        timeout_s: float | None = None, airtime_s: float | None = None,
     ) -> list[Output]:
         m = self._modems[node]
-        if len(payload) > MAX_PAYLOAD_BYTES:
+        if len(payload) > self.max_payload_bytes:
             return self._error(
                 t,
                 node,
-                f"bad request: {kind} payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}",
+                f"bad request: {kind} payload of {len(payload)} bytes exceeds "
+                f"{self.max_payload_bytes}",
                 "bad_requests",
             )
         if kind == "reply":
@@ -496,7 +502,8 @@ class Medium:
             airtime = self.profile.ping_airtime_s
             payload = b""
         else:
-            airtime = self.profile.data_airtime(len(payload))
+            airtime = (self.profile.data_airtime(len(payload)) if airtime_s is None
+                       else max(0.0, airtime_s))
             if kind == "broadcast":
                 dst = None
         out = [Output(node, "status", ModemStatus(state="busy", t=t, reason=f"tx {kind}"))]

@@ -39,7 +39,7 @@ import time
 import tty
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -240,8 +240,14 @@ class DeviceHub:
     def __init__(self, clock: Clock, world: World, profile: ChannelProfile,
                  rng: np.random.Generator) -> None:
         self.clock, self.world, self.profile = clock, world, profile
-        self.medium = Medium(profile, world.nodes, rng, world.position, world.velocity)
+        # Micro-Modem packets hold up to 8 frames of 256 bytes.
+        self.medium = Medium(profile, world.nodes, rng, world.position, world.velocity,
+                             max_payload_bytes=mm.MAX_FRAME_BYTES * 8)
         self._handlers: dict[str, Callable[[Output], None]] = {}
+        self.modems: dict[str, _ModemDevice] = {}
+        # How an emulated modem framed what it sent (Micro-Modem rate, frames, kind), keyed by
+        # (sender, payload): the water carries bytes, the receiving modem needs the framing.
+        self.packet_meta: _Bounded = _Bounded(256)
         self._wake: asyncio.Event | None = None
         self._stopped = False
         self.requests = 0
@@ -264,11 +270,12 @@ class DeviceHub:
         return now
 
     def request(self, node: str, kind: str, dst: str | None = None, payload: bytes = b"",
-                timeout_s: float | None = None) -> list[Output]:
+                timeout_s: float | None = None, airtime_s: float | None = None) -> list[Output]:
         now = self._now()
         self._dispatch(self.medium.advance(now))
         self.requests += 1
-        out = self.medium.request(now, node, kind, dst=dst, payload=payload, timeout_s=timeout_s)
+        out = self.medium.request(now, node, kind, dst=dst, payload=payload, timeout_s=timeout_s,
+                                  airtime_s=airtime_s)
         if self._wake is not None:
             self._wake.set()
         return out
@@ -292,6 +299,24 @@ class DeviceHub:
         if self._wake is not None:
             self._wake.set()
 
+    def later(self, dt_s: float, fn: Callable[[], None]) -> asyncio.TimerHandle:
+        """Call ``fn`` after ``dt_s`` simulated seconds."""
+        return asyncio.get_running_loop().call_later(self.clock.loop_seconds(dt_s), fn)
+
+
+class _Bounded(dict):  # type: ignore[type-arg]
+    """A dict that forgets its oldest entries beyond ``size``."""
+
+    def __init__(self, size: int) -> None:
+        super().__init__()
+        self.size = size
+
+    def __setitem__(self, key: Any, value: Any) -> None:
+        self.pop(key, None)
+        super().__setitem__(key, value)
+        while len(self) > self.size:
+            del self[next(iter(self))]
+
 
 def _hhmmss() -> str:
     return time.strftime("%H%M%S", time.gmtime())
@@ -312,6 +337,7 @@ class _ModemDevice(abc.ABC):
         self._answering = 0
         endpoint.set_receiver(self.receive)
         hub.attach(node, self._output)
+        hub.modems[node] = self
 
     def inject(self, data: bytes) -> None:
         """Raw bytes to the host (tests: garbled lines)."""
@@ -439,28 +465,121 @@ class S2CModemDevice(_ModemDevice):
         self._send(s2c.RecvIm(self.addresses[src], dst, ack, dur, -50, 200, velocity, data))
 
 
+class _Uart:
+    """The modem's serial output at its baud rate: each write reaches the host when its last
+    byte would have left a UART (10 bits a byte, one write after the other), so the host sees
+    the serial latency a real modem has (a 40-byte sentence takes 21 ms at 19200 baud)."""
+
+    def __init__(self, endpoint: Endpoint, clock: Clock, baudrate: int | None) -> None:
+        self.endpoint, self.clock, self.baudrate = endpoint, clock, baudrate
+        self._busy_until = -math.inf
+
+    def write(self, data: bytes) -> None:
+        if not self.baudrate:
+            self.endpoint.write(data)
+            return
+        now = self.clock.now()
+        end = max(now, self._busy_until) + len(data) * 10.0 / self.baudrate
+        self._busy_until = end
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:  # no loop (a unit test building a device): write at once
+            self.endpoint.write(data)
+            return
+        loop.call_later(self.clock.loop_seconds(end - now), self.endpoint.write, data)
+
+
+@dataclass
+class _Downlink:
+    """A cycle this modem transmits: its frames are collected one CADRQ at a time."""
+
+    cycle: mm.CycleInit
+    frames: list[bytes] = field(default_factory=list)
+    acks: list[bool] = field(default_factory=list)  # CCTXD's ACK flag of each frame
+    timer: asyncio.TimerHandle | None = None
+
+
 class MicroModemModemDevice(_ModemDevice):
-    """A WHOI Micro-Modem (NMEA interface), for one simulated node."""
+    """A WHOI Micro-Modem (NMEA interface, legacy packets), for one simulated node.
 
-    FRAME_BYTES: ClassVar[dict[int, int]] = {0: 32, 1: 64, 2: 64, 3: 256, 4: 256, 5: 256, 6: 32}
+    What it does, from the Micro-Modem Software Interface Guide as WHOI's own host library
+    (``acomms``) and Goby's ``MMDriver`` use it (``tests/conformance`` drives it with acomms):
 
-    def __init__(self, *a: Any, **kw: Any) -> None:
+    * ``$CCCFQ`` / ``$CCCFG``: the configuration parameters in :attr:`DEFAULTS` (``SRC`` is
+      the modem's address; setting it re-addresses the modem), answered by ``$CACFG``;
+      ``ALL``/``TOP`` list them all; ``$CCALQ`` -> ``$CAALQ``. Unknown parameters and
+      sentences get ``$CAERR``.
+    * ``$CCMPC``: ``$CAMPC`` echo, ``$CATXP``/``$CATXF`` around the ping, then
+      ``$CAMPR,<replier>,<us>,<one-way s>`` and ``$CACST``; the pinged modem says ``$CAMPA``.
+    * ``$CCCYC`` with ADR1 = us: ``$CACYC`` echo, ``$CADRQ`` for every frame of the rate
+      (:data:`~common.protocols.micromodem.RATES`; rate 0 first sends its cycle-init
+      mini-packet), each answered by ``$CCTXD`` (``$CATXD`` echo), then ``$CATXP,<bytes>`` and
+      ``$CATXF,<bytes>``; no ``$CCTXD`` within ``DTO`` s -> ``$CAERR,...,DATA_TIMEOUT,<frame>``.
+      ACK=1: the receiver acknowledges and the sender reports ``$CAACK`` per frame.
+    * ``$CCCYC`` with ADR2 = us and ADR1 another modem: an uplink request (a cycle-init
+      mini-packet); ADR1's modem then asks its host for the data (``$CACYC``, ``$CADRQ``) and
+      sends it to us.
+    * ``$CCMUC``: a 13-bit mini-packet, ``$CAMUC`` echo, ``$CAMUA`` at the receiver.
+    * Every reception: ``$CARXP`` (``RXP,1``), ``$CACYC`` with the true rate, frames and ack,
+      ``$CARXD`` per frame, ``$CACST`` (``CST,1``) with the Doppler speed, SNR, data quality
+      factor and bad frames.
+    * ``$CAREV,...,AUV,<version>`` every :attr:`REV_PERIOD_S` s while ``REV,1``.
+
+    Timing is the channel profile's: data packets take its data airtime (whatever the rate),
+    pings, mini-packets, cycle inits and acknowledgements its ping airtime. What the model does
+    not know, it makes up plainly: SNR falls 20 dB a decade of range from 30 dB at 10 m, the
+    data quality factor follows the SNR, a delivered packet has no bad frames.
+    """
+
+    VERSION = "0.93.0.52"
+    REV_PERIOD_S = 10.0  # "the classic CAREV period" (acomms messageparams.Casst)
+    MINI_BYTES = 2  # a mini-packet, ping or cycle init on air: 13 bits
+    DECODE_S = 0.2  # from CARXP to the decoded frames
+    DEFAULTS: ClassVar[dict[str, str]] = {
+        "SRC": "0", "CST": "1", "REV": "1", "RXP": "1", "XST": "0", "DTO": "5", "TAT": "50",
+        "ASD": "0", "PCM": "0", "AGC": "1", "BR1": "3", "CTO": "10", "MOD": "0", "NRV": "0",
+        "DOP": "1", "POW": "-100",
+    }
+
+    def __init__(self, *a: Any, baudrate: int | None = 19200, **kw: Any) -> None:
         super().__init__(*a, **kw)
         self.codec = mm.MicroModemDevice()
-        self._cycles: deque[mm.CycleInit] = deque()
+        self.uart = _Uart(self.endpoint, self.hub.clock, baudrate)
+        self.config = dict(self.DEFAULTS, SRC=str(self.address),
+                           TAT=str(round(self.hub.profile.turnaround_s * 1000)))
+        self._downlink: _Downlink | None = None
+        self._ping_dest: int | None = None
+        self._stopped = asyncio.Event()
 
+    # -- output ---------------------------------------------------------------------------
     def _send(self, ev: mm.Event) -> None:
-        self.endpoint.write(self.codec.send(ev))
+        self.uart.write(self.codec.send(ev))
 
-    def _err(self, module: str, reason: str) -> None:
-        self._send(mm.ModemError(_hhmmss(), module, f"1,{reason}"))
+    def _err(self, module: str, reason: str, num: int = 1) -> None:
+        self._send(mm.ModemError(_hhmmss(), module, f"{num},{reason}"))
+
+    def _on(self, name: str) -> bool:
+        return self.config.get(name, "0") not in ("0", "")
 
     def reboot(self) -> None:
         """The modem restarts: everything in flight is forgotten, ``$CAREV ... INIT``."""
-        self._cycles.clear()
+        self._abort_downlink()
         self.codec = mm.MicroModemDevice()
-        self._send(mm.Revision(_hhmmss(), "INIT", "0.93.0.52"))
+        self._send(mm.Revision(_hhmmss(), "INIT", self.VERSION))
 
+    async def run(self) -> None:
+        """The periodic ``$CAREV`` (while ``REV`` is on)."""
+        while not self._stopped.is_set():
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(self._stopped.wait(),
+                                       self.hub.clock.loop_seconds(self.REV_PERIOD_S))
+            if not self._stopped.is_set() and self._on("REV"):
+                self._send(mm.Revision(_hhmmss(), "AUV", self.VERSION))
+
+    def stop(self) -> None:
+        self._stopped.set()
+
+    # -- host commands ----------------------------------------------------------------------
     def receive(self, data: bytes) -> None:
         self.codec.receive_data(data)
         for ev in self.codec.events():
@@ -470,53 +589,250 @@ class MicroModemModemDevice(_ModemDevice):
         st = next((o.message for o in out if o.node == self.node and o.kind == "status"), None)
         return st if isinstance(st, m.ModemStatus) else None
 
+    def _refused(self, module: str, out: list[Output]) -> bool:
+        st = self._status_of(out)
+        if st is not None and st.state == "error":
+            self._err(module, st.reason)
+            return True
+        return False
+
     def _command(self, ev: mm.DeviceEvent) -> None:
-        if isinstance(ev, mm.Ping):
-            dst = self.nodes.get(ev.dest)
-            if dst is None or ev.src != self.address:
-                self._err("CCMPC", "bad address")
-                return
-            st = self._status_of(self.hub.request(self.node, "ping", dst,
-                                                  timeout_s=self.ping_timeout_s))
-            if st is not None and st.state == "error":
-                self._err("CCMPC", st.reason)
-                return
-            self._tx_kinds.append("ping")
-            self._send(mm.Echo("CAMPC", (str(ev.src), str(ev.dest))))
+        if isinstance(ev, mm.ConfigQuery):
+            self._config_query(ev.name)
+        elif isinstance(ev, mm.ConfigSet):
+            self._config_set(ev.name, ev.value)
+        elif isinstance(ev, mm.ApiQuery):
+            self._send(mm.ApiLevel("uMMemulated", 11))
+        elif isinstance(ev, mm.Ping):
+            self._ping(ev)
         elif isinstance(ev, mm.CycleInit):
-            if ev.src != self.address or (ev.dest != mm.BROADCAST and ev.dest not in self.nodes):
-                self._err("CCCYC", "bad address")
-                return
-            self._cycles.append(ev)
-            self._send(ev)  # $CACYC
-            nbytes = self.FRAME_BYTES.get(ev.rate, 32)
-            self._send(mm.DataRequest(_hhmmss(), ev.src, ev.dest, ev.ack, nbytes, 1))
+            self._cycle(ev)
         elif isinstance(ev, mm.TxData):
-            cyc = next((c for c in self._cycles if c.dest == ev.dest), None)
-            if cyc is None:
-                self._err("CCTXD", "no cycle for this data")
-                return
-            self._cycles.remove(cyc)
-            if ev.dest == mm.BROADCAST:
-                kind, dst = "broadcast", None
-            else:
-                kind, dst = "unicast", self.nodes[ev.dest]
-            st = self._status_of(self.hub.request(self.node, kind, dst, ev.data))
-            if st is not None and st.state == "error":
-                self._err("CCTXD", st.reason)
-                return
-            self._tx_kinds.append(kind)
-            self._send(mm.Echo("CATXD", (str(ev.src), str(ev.dest), "0", ev.data.hex().upper())))
+            self._txd(ev)
         elif isinstance(ev, mm.MiniPacket):
-            self._err("CCMUC", "mini-packets are not emulated")
+            self._mini(ev)
         elif isinstance(ev, mm.UnknownSentence):
-            self._err(ev.address, "unknown sentence")
+            self._err("NMEA", f"unknown sentence {ev.address}", 3)
         elif isinstance(ev, mm.ErrorEvent):
             self.errors.record(f"host_{ev.kind}", self.node, ev.detail)
+            self._err("NMEA", f"bad sentence: {ev.kind}", 2)
+
+    def _config_query(self, name: str) -> None:
+        if name.upper() in ("ALL", "TOP"):
+            for k, v in self.config.items():
+                self._send(mm.Config(k, v))
+        elif name.lower() == "info":
+            self._send(mm.Config("info.firmware_version", self.VERSION))
+        elif name.upper() in self.config:
+            self._send(mm.Config(name.upper(), self.config[name.upper()]))
+        else:
+            self._err("CCCFQ", f"unknown parameter {name}")
+
+    def _config_set(self, name: str, value: str) -> None:
+        key = name.upper()
+        if key not in self.config:
+            self._err("CCCFG", f"unknown parameter {name}")
+            return
+        if not value.lstrip("-").isdigit():
+            self._err("CCCFG", f"bad value {value!r} for {key}")
+            return
+        if key == "SRC":
+            addr = int(value)
+            if not 1 <= addr <= mm.MAX_ADDRESS:
+                self._err("CCCFG", f"SRC {value} not in 1..{mm.MAX_ADDRESS}")
+                return
+            owner = self.nodes.get(addr)
+            if owner is not None and owner != self.node:
+                self._err("CCCFG", f"SRC {value} is the address of {owner}")
+                return
+            self._readdress(addr)
+        self.config[key] = str(int(value))
+        self._send(mm.Config(key, self.config[key]))
+
+    def _readdress(self, addr: int) -> None:
+        # Every emulated modem of the hub learns the new address (they share one water).
+        for dev in self.hub.modems.values():
+            dev.addresses[self.node] = addr
+            dev.nodes = {a: n for n, a in dev.addresses.items()}
+        self.address = addr
+
+    def _ping(self, ev: mm.Ping) -> None:
+        dst = self.nodes.get(ev.dest)
+        if dst is None or ev.src != self.address or dst == self.node:
+            self._err("CCMPC", "bad address")
+            return
+        if self._refused("CCMPC", self.hub.request(self.node, "ping", dst,
+                                                   timeout_s=self.ping_timeout_s)):
+            return
+        self._ping_dest = ev.dest
+        self._tx_kinds.append("ping")
+        self._send(mm.Echo("CAMPC", (str(ev.src), str(ev.dest))))
+        self._send(mm.TxStarted(self.MINI_BYTES))
+
+    def _cycle(self, ev: mm.CycleInit) -> None:
+        if ev.rate not in mm.RATES:
+            self._err("CCCYC", f"bad rate {ev.rate}")
+            return
+        if not 1 <= ev.npkts <= mm.RATES[ev.rate][1]:
+            self._err("CCCYC", f"rate {ev.rate} carries 1..{mm.RATES[ev.rate][1]} frames")
+            return
+        if ev.src == self.address:  # a downlink: we send
+            if ev.dest != mm.BROADCAST and (ev.dest not in self.nodes or ev.dest == ev.src):
+                self._err("CCCYC", "bad address")
+                return
+            if ev.ack and ev.dest == mm.BROADCAST:
+                self._err("CCCYC", "a broadcast cannot be acknowledged")
+                return
+            if self._downlink is not None:
+                self._err("CCCYC", "busy: cycle in progress")
+                return
+            self._send(ev)  # $CACYC
+            self._start_downlink(ev)
+        elif ev.dest == self.address and ev.src in self.nodes:  # an uplink request
+            self._send(ev)
+            kind = "unicast"
+            meta = {"kind": "ci", "rate": ev.rate, "ack": ev.ack, "npkts": ev.npkts}
+            payload = bytes([0xC1, ev.rate, ev.npkts])
+            self.hub.packet_meta[(self.node, payload)] = meta
+            if self._refused("CCCYC", self.hub.request(
+                    self.node, kind, self.nodes[ev.src], payload,
+                    airtime_s=self.hub.profile.ping_airtime_s)):
+                return
+            self._tx_kinds.append(f"ci:{self.MINI_BYTES}")
+            self._send(mm.TxStarted(self.MINI_BYTES))
+        else:
+            self._err("CCCYC", "bad address")
+
+    def _start_downlink(self, cyc: mm.CycleInit) -> None:
+        self._downlink = _Downlink(cyc)
+        if cyc.rate == 0:
+            # FH-FSK: the cycle init goes out as a mini-packet of its own before the data.
+            self._send(mm.TxStarted(self.MINI_BYTES))
+            self.hub.later(self.hub.profile.ping_airtime_s, self._ci_sent)
+        else:
+            self._request_frame()
+
+    def _ci_sent(self) -> None:
+        if self._downlink is not None:
+            self._send(mm.TxFinished(self.MINI_BYTES))
+            self._request_frame()
+
+    def _request_frame(self) -> None:
+        d = self._downlink
+        assert d is not None
+        c = d.cycle
+        k = len(d.frames) + 1
+        self._send(mm.DataRequest(_hhmmss(), c.src, c.dest, c.ack, mm.RATES[c.rate][0], k))
+        if d.timer is not None:
+            d.timer.cancel()
+        d.timer = self.hub.later(float(self.config["DTO"]), lambda: self._data_timeout(d, k))
+
+    def _data_timeout(self, d: _Downlink, k: int) -> None:
+        if self._downlink is not d or len(d.frames) + 1 != k:
+            return
+        self._send(mm.ModemError(_hhmmss(), "DATA_TIMEOUT", str(k)))
+        if d.frames:
+            self._transmit(d)
+        else:
+            self._abort_downlink()
+
+    def _abort_downlink(self) -> None:
+        d, self._downlink = self._downlink, None
+        if d is not None and d.timer is not None:
+            d.timer.cancel()
+
+    def _txd(self, ev: mm.TxData) -> None:
+        d = self._downlink
+        if d is None or ev.src != d.cycle.src or ev.dest != d.cycle.dest:
+            self._err("CCTXD", "no cycle for this data")
+            return
+        if not ev.data:  # the host has nothing more: send what it gave
+            if d.frames:
+                self._transmit(d)
+            else:
+                self._abort_downlink()
+            return
+        size = mm.RATES[d.cycle.rate][0]
+        if len(ev.data) > size:
+            self._err("CCTXD", f"frame of {len(ev.data)} bytes, rate {d.cycle.rate} holds "
+                               f"{size}")
+            return
+        d.frames.append(ev.data)
+        d.acks.append(ev.ack or d.cycle.ack)
+        self._send(mm.Echo("CATXD", (str(ev.src), str(ev.dest), str(int(ev.ack)),
+                                     ev.data.hex().upper())))
+        if len(d.frames) < d.cycle.npkts:
+            self._request_frame()
+        else:
+            self._transmit(d)
+
+    def _transmit(self, d: _Downlink) -> None:
+        if d.timer is not None:
+            d.timer.cancel()
+        self._downlink = None
+        c = d.cycle
+        payload = b"".join(d.frames)
+        self.hub.packet_meta[(self.node, payload)] = {
+            "kind": "data", "rate": c.rate, "ack": c.ack, "acks": list(d.acks),
+            "frames": [len(f) for f in d.frames]}
+        if c.dest == mm.BROADCAST:
+            kind, dst = "broadcast", None
+        else:
+            kind, dst = "unicast", self.nodes[c.dest]
+        if self._refused("CCTXD", self.hub.request(self.node, kind, dst, payload)):
+            return
+        self._tx_kinds.append(f"data:{len(payload)}")
+        self._send(mm.TxStarted(len(payload)))
+
+    def _mini(self, ev: mm.MiniPacket) -> None:
+        if ev.src != self.address or (ev.dest != mm.BROADCAST and ev.dest not in self.nodes):
+            self._err("CCMUC", "bad address")
+            return
+        payload = ev.data.to_bytes(2, "big")
+        self.hub.packet_meta[(self.node, payload)] = {"kind": "mini"}
+        kind, dst = (("broadcast", None) if ev.dest == mm.BROADCAST
+                     else ("unicast", self.nodes[ev.dest]))
+        if self._refused("CCMUC", self.hub.request(self.node, kind, dst, payload,
+                                                   airtime_s=self.hub.profile.ping_airtime_s)):
+            return
+        self._tx_kinds.append(f"mini:{self.MINI_BYTES}")
+        self._send(mm.Echo("CAMUC", (str(ev.src), str(ev.dest), f"{ev.data:04X}")))
+        self._send(mm.TxStarted(self.MINI_BYTES))
 
     def _tx_ended(self, kind: str) -> None:
-        if kind != "ping":
-            self.endpoint.write(encode_sentence("CATXF", ("1",)))
+        what, _, n = kind.partition(":")
+        if what in ("ping", "ack"):
+            # The acknowledgement too: acomms waits for its CATXF (WaitingForMinipacketTxf).
+            self._send(mm.TxFinished(self.MINI_BYTES))
+        elif what in ("data", "mini", "ci"):
+            self._send(mm.TxFinished(int(n)))
+
+    # -- receptions -------------------------------------------------------------------------
+    def _stats(self, src: int, dest: int, rate: int, ptype: int, nframes: int,
+               peer: str, doppler_mps: float | None) -> mm.CycleStats:
+        x0, y0 = self.hub.world.position(self.node)
+        x1, y1 = self.hub.world.position(peer)
+        d = max(10.0, math.hypot(x1 - x0, y1 - y0))
+        snr = max(-10.0, min(30.0, 30.0 - 20.0 * math.log10(d / 10.0)))
+        dqf = int(max(0, min(255, round(40 + 7 * snr))))
+        now = time.time()
+        toa = time.strftime("%Y%m%d%H%M%S", time.gmtime(now)) + f".{int(now % 1 * 1e6):06d}"
+        # The channel's Doppler is positive when the two separate; the modem's Doppler speed
+        # is positive when they come closer (a compression of the signal).
+        dop = 0.0 if doppler_mps is None else -doppler_mps
+        return mm.CycleStats(mode=mm.RX_GOOD, toa=toa, rate=rate, src=src, dest=dest,
+                             packet_type=ptype, nframes=nframes, bad_frames=0,
+                             snr_in_db=snr, snr_out_db=max(0.0, snr - 2.0),
+                             mse_db=-min(20.0, max(0.0, snr - 5.0)), dqf=dqf,
+                             doppler_mps=dop, snr_rss=int(max(0, min(255, 100 + 3 * snr))))
+
+    def _cst(self, *a: Any) -> None:
+        if self._on("CST"):
+            self._send(self._stats(*a))
+
+    def _rxp(self, ptype: int) -> None:
+        if self._on("RXP"):
+            self._send(mm.RxStarted(ptype))
 
     def _event(self, o: Output) -> None:
         msg = o.message
@@ -524,20 +840,81 @@ class MicroModemModemDevice(_ModemDevice):
             assert isinstance(msg, m.RangeEvent)
             if not msg.timeout and msg.peer in self.addresses:
                 assert msg.travel_time_s is not None
-                self._send(mm.PingReply(self.address, self.addresses[msg.peer],
-                                        msg.travel_time_s / 2))
+                src = self.addresses[msg.peer]
+                # (No CARXP: a modem says it when the answer begins, an airtime before this; sent
+                # now it would only delay CAMPR on the line.)
+                # SRC is the modem that replied, DEST us (the one that pinged).
+                self._send(mm.PingReply(src, self.address, msg.travel_time_s / 2))
+                self._cst(src, self.address, 0, mm.PACKET_FSK_MINI, 1, msg.peer, None)
         elif o.kind == "ping":
             assert isinstance(msg, m.PingEvent)
             if msg.src in self.addresses:
-                self._send(mm.PingReceived(self.addresses[msg.src], self.address))
+                src = self.addresses[msg.src]
+                self._send(mm.PingReceived(src, self.address))
+                self._cst(src, self.address, 0, mm.PACKET_FSK_MINI, 1, msg.src, None)
         elif o.kind in ("unicast", "broadcast"):
             assert isinstance(msg, m.UnicastEvent | m.BroadcastEvent)
             if msg.src not in self.addresses or not msg.payload:
                 return
             src = self.addresses[msg.src]
             dest = self.address if o.kind == "unicast" else mm.BROADCAST
-            self._send(mm.CycleInit(src, dest, 1, False, 1))
-            self._send(mm.ReceivedData(src, dest, False, 1, msg.payload))
+            meta = self.hub.packet_meta.get((msg.src, msg.payload))
+            if meta is None:  # from a modem that sent no frame layout: 64-byte frames
+                meta = {"kind": "data", "rate": 1, "ack": False,
+                        "frames": [len(msg.payload[i:i + 64])
+                                   for i in range(0, len(msg.payload), 64)]}
+            self._received(msg.src, src, dest, msg.payload, meta, msg.doppler_mps)
+
+    def _received(self, peer: str, src: int, dest: int, payload: bytes, meta: dict[str, Any],
+                  doppler: float | None) -> None:
+        kind = meta["kind"]
+        if kind == "mini":
+            self._rxp(mm.PACKET_FSK_MINI)
+            self._send(mm.MiniPacket(src, dest, int.from_bytes(payload[:2], "big") & mm.MAX_MINI))
+            self._cst(src, dest, 0, mm.PACKET_FSK_MINI, 1, peer, doppler)
+        elif kind == "ack":
+            for k in meta["frames"]:
+                self._send(mm.Acknowledgement(src, self.address, k, True))
+        elif kind == "ci":
+            # An uplink request: our host is asked for data to ``src``.
+            self._rxp(mm.PACKET_FSK_MINI)
+            cyc = mm.CycleInit(self.address, src, int(meta["rate"]), bool(meta["ack"]),
+                               int(meta["npkts"]))
+            self._send(cyc)  # $CACYC naming us as the source
+            self._cst(src, dest, 0, mm.PACKET_FSK_MINI, 1, peer, doppler)
+            if self._downlink is None:
+                self._start_downlink(cyc)
+        else:
+            rate, ack, sizes = int(meta["rate"]), bool(meta["ack"]), list(meta["frames"])
+            acks = list(meta.get("acks", [ack] * len(sizes)))
+            ptype = mm.PACKET_FSK if rate == 0 else mm.PACKET_PSK
+            self._rxp(ptype)
+            # A real modem says CARXP when the packet starts and decodes it after its airtime;
+            # the medium reports it at its end, so the decoded frames follow CARXP a little
+            # later (hosts such as acomms attach their frame queues on CARXP).
+            self.hub.later(self.DECODE_S, lambda: self._decoded(
+                peer, src, dest, rate, ack, acks, sizes, ptype, payload, doppler))
+
+    def _decoded(self, peer: str, src: int, dest: int, rate: int, ack: bool, acks: list[bool],
+                 sizes: list[int], ptype: int, payload: bytes, doppler: float | None) -> None:
+        self._send(mm.CycleInit(src, dest, rate, ack, len(sizes)))
+        at = 0
+        for k, n in enumerate(sizes, 1):
+            self._send(mm.ReceivedData(src, dest, acks[k - 1], k, payload[at:at + n]))
+            at += n
+        self._cst(src, dest, rate, ptype, len(sizes), peer, doppler)
+        wanted = [k for k, a in enumerate(acks, 1) if a]
+        if wanted and dest == self.address:
+            self._acknowledge(peer, wanted)
+
+    def _acknowledge(self, peer: str, frames: list[int]) -> None:
+        payload = bytes([0xAC, *frames])
+        self.hub.packet_meta[(self.node, payload)] = {"kind": "ack", "frames": frames}
+        out = self.hub.request(self.node, "unicast", peer, payload,
+                               airtime_s=self.hub.profile.ping_airtime_s)
+        st = self._status_of(out)
+        if st is None or st.state != "error":
+            self._tx_kinds.append("ack")
 
 
 # -- the ESP32 low-level controller -------------------------------------------------------------

@@ -61,6 +61,7 @@ class ModemSection:
     ping_timeout_s: float = 3.2
     airtime_s: float = 1.0
     airtime_per_byte_s: float = 0.0
+    reply_airtime_s: float = 0.0
     command_timeout_s: float = 2.0
     doppler: bool = True
 
@@ -224,7 +225,7 @@ def validate(cfg: NodeConfig, expect_kind: str | None = None) -> None:
     _check_port("modem", md.driver, md.port, md.baudrate)
     for name in ("sound_speed_mps", "ping_timeout_s", "command_timeout_s"):
         _positive(f"modem.{name}", getattr(md, name))
-    for name in ("airtime_s", "airtime_per_byte_s"):
+    for name in ("airtime_s", "airtime_per_byte_s", "reply_airtime_s"):
         if getattr(md, name) < 0:
             raise ConfigError(f"modem.{name}", getattr(md, name), "must be >= 0")
     if md.driver != "sim":
@@ -365,6 +366,7 @@ def driver_services(cfg: NodeConfig, bus: Any, clock: Any, keys: Any) -> list[An
             url=md.port or "", baudrate=md.baudrate, book=book,
             sound_speed_mps=md.sound_speed_mps, ping_timeout_s=md.ping_timeout_s,
             airtime_s=md.airtime_s, airtime_per_byte_s=md.airtime_per_byte_s,
+            reply_airtime_s=md.reply_airtime_s,
             command_timeout_s=md.command_timeout_s, doppler=md.doppler, backoff=_backoff(cfg))
         out.append(modem_driver_class(md.driver)(bus, clock, keys, cfg.name, settings))
     vh = cfg.vehicle

@@ -67,6 +67,7 @@ def prepare(cfg: ScenarioConfig, out: Path, listen: str, modem: str) -> dict[str
                       "ping_timeout_s": profile.ping_timeout_s,
                       "airtime_s": profile.data_airtime_s,
                       "airtime_per_byte_s": profile.data_airtime_per_byte_s,
+                      "reply_airtime_s": profile.ping_airtime_s,
                       "doppler": profile.doppler, "addresses": book},
             "reconnect": {"initial_s": 0.05, "max_s": 1.0},
         }

@@ -115,6 +115,9 @@ class ModemSettings:
     # Waited beyond a ping's listen window for the modem's report to cross the serial line
     # (the S2C needs one more command, AT?T, after the acknowledgement).
     ping_margin_s: float = 0.1
+    # Airtime of a ping's answer, from the start of the answer to its end at our modem: the
+    # range is dated at the start of the answer (when the pinged modem replied).
+    reply_airtime_s: float = 0.0
     doppler: bool = True  # publish the modem's Doppler speed (doppler_mps) where it gives one
     backoff: Backoff = field(default_factory=Backoff)
 

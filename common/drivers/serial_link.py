@@ -114,6 +114,13 @@ class SerialLink:
     def stop(self) -> None:
         self._stopped.set()
 
+    def reopen(self) -> None:
+        """Close the open port; :meth:`run` reports it lost and opens it again (a driver whose
+        device has gone silent)."""
+        w = self._writer
+        if w is not None:
+            w.close()
+
     async def _open(self) -> tuple[asyncio.StreamReader, asyncio.StreamWriter]:
         import serial_asyncio  # pyserial-asyncio; imported here so that sim-only nodes need none
 

@@ -14,7 +14,13 @@ sentence                       command               meaning
 ``$CCCYC,0,SRC,DEST,R,ACK,N``  :class:`CycleInit`    start a data cycle (rate R, N frames)
 ``$CCTXD,SRC,DEST,ACK,HEX``    :class:`TxData`       the data of one frame (answers CADRQ)
 ``$CCMUC,SRC,DEST,HHHH``       :class:`MiniPacket`   a 13-bit mini-packet
+``$CCCFQ,NAME``                :class:`ConfigQuery`  read a configuration parameter
+``$CCCFG,NAME,VALUE``          :class:`ConfigSet`    write a configuration parameter
+``$CCALQ,0``                   :class:`ApiQuery`     ask the NMEA API level
 =============================  ====================  =======================================
+
+A ``$CCCYC`` whose ADR1 is another modem is an *uplink* request: ADR1 is asked to send its data
+to ADR2 (us).
 
 Modem -> host (:class:`MicroModemParser` events)
 =================================================
@@ -31,7 +37,18 @@ sentence                               event                      meaning
 ``$CAACK,SRC,DEST,F#,ACK``             :class:`Acknowledgement`   frame F# acknowledged
 ``$CAMUA,SRC,DEST,HHHH``               :class:`MiniPacket`        a received mini-packet
 ``$CACYC,CMD,SRC,DEST,R,ACK,N``        :class:`CycleInit`         a cycle starts (ours or not)
-``$CAREV,HHMMSS,IDENT,VERSION``        :class:`Revision`          ``INIT``: the modem rebooted
+``$CAREV,HHMMSS,IDENT,VERSION``        :class:`Revision`          periodic (``AUV``); ``INIT``:
+                                                                  the modem rebooted
+``$CACFG,NAME,VALUE``                  :class:`Config`            a parameter's value (the
+                                                                  answer to CCCFQ and CCCFG)
+``$CAALQ,APP,LEVEL``                   :class:`ApiLevel`          the NMEA API level
+``$CATXP,N`` / ``$CATXF,N``            :class:`TxStarted` /       a transmission of N bytes
+                                       :class:`TxFinished`        starts / ended
+``$CARXP,TYPE``                        :class:`RxStarted`         a packet is being received
+``$CACST,6,...`` (or version 0)        :class:`CycleStats`        receive statistics: rate,
+                                                                  frames, bad frames, SNR, data
+                                                                  quality factor, Doppler
+``$CAMSG,TYPE,N``                      :class:`Notice`            ``BAD_CRC``, ``PACKET_TIMEOUT``
 ``$CAERR,HHMMSS,MODULE,NUM,MESSAGE``   :class:`ModemError`        the modem reports an error
 ``$CATXD`` / ``$CAMPC`` / ``$CAMUC``   :class:`Echo`              echo of our command
 anything else                          :class:`UnknownSentence`   counted in ``unknown``
@@ -81,8 +98,15 @@ __all__ = [
     "BROADCAST",
     "MAX_ADDRESS",
     "MAX_FRAME_BYTES",
+    "RATES",
     "Acknowledgement",
+    "ApiLevel",
+    "ApiQuery",
+    "Config",
+    "ConfigQuery",
+    "ConfigSet",
     "CycleInit",
+    "CycleStats",
     "DataRequest",
     "Echo",
     "ErrorEvent",
@@ -91,13 +115,17 @@ __all__ = [
     "MicroModemParser",
     "MiniPacket",
     "ModemError",
+    "Notice",
     "Ping",
     "PingReceived",
     "PingReply",
     "ReceivedData",
     "RemoteProtocolError",
     "Revision",
+    "RxStarted",
     "TxData",
+    "TxFinished",
+    "TxStarted",
     "UnknownSentence",
     "encode_command",
     "encode_event",
@@ -151,7 +179,38 @@ class MiniPacket:
     data: int
 
 
-Command = Ping | CycleInit | TxData | MiniPacket
+@dataclass(frozen=True, slots=True)
+class ConfigQuery:
+    """``$CCCFQ,NAME``: read parameter ``name`` (``ALL`` / ``TOP``: every one)."""
+
+    name: str
+
+
+@dataclass(frozen=True, slots=True)
+class ConfigSet:
+    """``$CCCFG,NAME,VALUE``: write a parameter (the modem echoes ``$CACFG``)."""
+
+    name: str
+    value: str
+
+
+@dataclass(frozen=True, slots=True)
+class ApiQuery:
+    """``$CCALQ,0``: the NMEA API level."""
+
+
+Command = Ping | CycleInit | TxData | MiniPacket | ConfigQuery | ConfigSet | ApiQuery
+
+# Rates of the Micro-Modem's legacy packets: (frame bytes, frames per packet), as in WHOI's
+# acomms (messageparams.Rates) and Goby's MMDriver: FH-FSK, BCH 128:8, DSS 1/15 (64 B),
+# DSS 1/7, BCH 64:10, Hamming 14:9, DSS 1/15 (32 B).
+RATES: dict[int, tuple[int, int]] = {
+    0: (32, 1), 1: (64, 3), 2: (64, 3), 3: (256, 2), 4: (256, 2), 5: (256, 8), 6: (32, 6),
+}
+
+# $CACST packet types and receive modes (Goby's mm_driver.proto PacketType / ReceiveMode).
+PACKET_FSK, PACKET_FSK_MINI, PACKET_PSK, PACKET_PSK_MINI = 1, 2, 3, 4
+RX_GOOD, RX_BAD_CRC, RX_PACKET_TIMEOUT = 0, 1, 2
 
 
 # -- events (modem -> host) ---------------------------------------------------------------------
@@ -230,6 +289,88 @@ class ModemError:
 
 
 @dataclass(frozen=True, slots=True)
+class Config:
+    """``$CACFG,NAME,VALUE``: the value of one configuration parameter."""
+
+    name: str
+    value: str
+
+
+@dataclass(frozen=True, slots=True)
+class ApiLevel:
+    """``$CAALQ,APP,LEVEL``."""
+
+    app: str
+    level: int
+
+
+@dataclass(frozen=True, slots=True)
+class TxStarted:
+    """``$CATXP,N``: the modem starts transmitting N bytes."""
+
+    nbytes: int
+
+
+@dataclass(frozen=True, slots=True)
+class TxFinished:
+    """``$CATXF,N``: the modem ended a transmission of N bytes."""
+
+    nbytes: int
+
+
+@dataclass(frozen=True, slots=True)
+class RxStarted:
+    """``$CARXP,TYPE``: the modem detected an incoming packet."""
+
+    packet_type: int
+
+
+@dataclass(frozen=True, slots=True)
+class Notice:
+    """``$CAMSG,TYPE,N``: ``BAD_CRC`` (frame N was lost), ``PACKET_TIMEOUT`` ..."""
+
+    kind: str
+    number: int
+
+
+@dataclass(frozen=True, slots=True)
+class CycleStats:
+    """``$CACST``: statistics of one reception (version 6 of firmware 0.93.0.52+, or 0).
+
+    ``toa`` is the time of arrival on the modem's clock (``YYYYMMDDhhmmss.ffffff`` for
+    version 6); ``doppler_mps`` the radial speed measured on the packet, m/s, positive when the
+    two modems come closer (a Doppler *compression*); ``dqf`` the data quality factor 0..255.
+    """
+
+    mode: int
+    toa: str
+    rate: int
+    src: int
+    dest: int
+    packet_type: int
+    nframes: int
+    bad_frames: int
+    snr_in_db: float
+    snr_out_db: float
+    mse_db: float
+    dqf: int
+    doppler_mps: float
+    version: int = 6
+    clock_mode: int = 0
+    mfd_peak: int = 0
+    mfd_pow: int = 0
+    mfd_ratio: int = 0
+    spl: int = 0
+    agn: int = 0
+    psk_error: int = 0
+    snr_rss: int = 0
+    snr_sym_db: float = 0.0
+    noise: int = 0
+    carrier_hz: int = 25000
+    bandwidth_hz: int = 5000
+
+
+@dataclass(frozen=True, slots=True)
 class Echo:
     """The modem's echo of a host command (``CATXD``, ``CAMPC``, ``CAMUC``)."""
 
@@ -248,9 +389,13 @@ class UnknownSentence:
 
 Event = (
     PingReceived | PingReply | DataRequest | ReceivedData | Acknowledgement | MiniPacket
-    | CycleInit | Revision | ModemError | Echo | UnknownSentence | ErrorEvent
+    | CycleInit | Revision | ModemError | Echo | UnknownSentence | ErrorEvent | Config
+    | ApiLevel | TxStarted | TxFinished | RxStarted | Notice | CycleStats
 )
-DeviceEvent = Ping | CycleInit | TxData | MiniPacket | UnknownSentence | ErrorEvent
+DeviceEvent = (
+    Ping | CycleInit | TxData | MiniPacket | ConfigQuery | ConfigSet | ApiQuery
+    | UnknownSentence | ErrorEvent
+)
 
 
 # -- field helpers -------------------------------------------------------------------------------
@@ -270,13 +415,20 @@ def _int(text: str, name: str) -> int:
     return int(text)
 
 
+def _sint(text: str, name: str) -> int:
+    body = text[1:] if text[:1] in "+-" else text
+    if not body.isascii() or not body.isdigit():
+        raise RemoteProtocolError("bad_field", f"{name} = {text!r} is not a whole number")
+    return int(text)
+
+
 def _flag(text: str, name: str) -> bool:
     if text not in ("0", "1"):
         raise RemoteProtocolError("bad_field", f"{name} = {text!r} is not 0 or 1")
     return text == "1"
 
 
-_DECIMAL = re.compile(r"-?(\d+(\.\d*)?|\.\d+)")
+_DECIMAL = re.compile(r"[-+]?(\d+(\.\d*)?|\.\d+)")
 
 
 def _float(text: str, name: str) -> float:
@@ -370,6 +522,67 @@ def _echo(s: Sentence) -> Echo:
     return Echo(s.address, s.fields)
 
 
+def _cacfg(s: Sentence) -> Config:
+    f = _need(s, 1)
+    return Config(f[0], ",".join(f[1:]))
+
+
+def _caalq(s: Sentence) -> ApiLevel:
+    f = _need(s, 2)
+    return ApiLevel(f[0], _int(f[1], "LEVEL"))
+
+
+def _count(s: Sentence) -> int:
+    # Old firmware sends the bare sentence: no byte count.
+    return _int(s.fields[0], "N") if s.fields and s.fields[0] else 0
+
+
+def _catxp(s: Sentence) -> TxStarted:
+    return TxStarted(_count(s))
+
+
+def _catxf(s: Sentence) -> TxFinished:
+    return TxFinished(_count(s))
+
+
+def _carxp(s: Sentence) -> RxStarted:
+    return RxStarted(_sint(s.fields[0], "TYPE") if s.fields and s.fields[0] else -1)
+
+
+def _camsg(s: Sentence) -> Notice:
+    f = (*s.fields, "", "")
+    n = f[1]
+    return Notice(f[0], _sint(n, "N") if n.lstrip("+-").isdigit() else 0)
+
+
+def _cacst(s: Sentence) -> CycleStats:
+    f = s.fields
+    version = _int(f[0], "VERSION") if f else 0
+    if version >= 6:
+        g = _need(s, 30)[1:]  # from MODE on
+    else:
+        # Version 0 (firmware before 0.93.0.52): no version field, no clock mode in front of
+        # the matched-filter fields (WHOI acomms cyclestats.py, Goby mm_driver.cpp).
+        g = _need(s, 29)
+        version = 0
+    try:
+        return CycleStats(
+            mode=_sint(g[0], "MODE"), toa=g[1], clock_mode=_sint(g[2], "CLK"),
+            mfd_peak=_sint(g[3], "MFD_PEAK"), mfd_pow=_sint(g[4], "MFD_POW"),
+            mfd_ratio=_sint(g[5], "MFD_RATIO"), spl=_sint(g[6], "SPL"), agn=_sint(g[7], "AGN"),
+            rate=_sint(g[12], "RATE"), src=_int(g[13], "SRC"), dest=_int(g[14], "DEST"),
+            psk_error=_sint(g[15], "PSK_ERROR"), packet_type=_sint(g[16], "TYPE"),
+            nframes=_int(g[17], "NFRAMES"), bad_frames=_int(g[18], "NBAD"),
+            snr_rss=_sint(g[19], "SNR_RSS"), snr_in_db=_float(g[20], "SNR_IN"),
+            snr_out_db=_float(g[21], "SNR_OUT"), snr_sym_db=_float(g[22], "SNR_SYM"),
+            mse_db=_float(g[23], "MSE"), dqf=_int(g[24], "DQF"),
+            doppler_mps=_float(g[25], "DOP"), noise=_sint(g[26], "NOISE"),
+            carrier_hz=_int(g[27], "CARRIER"), bandwidth_hz=_int(g[28], "BW"), version=version,
+        )
+    except IndexError:
+        raise RemoteProtocolError("short_sentence", f"CACST has {len(f)} fields") from None
+
+
 # -- host -> modem (parsed by the device side) ---------------------------------------------------
 
 
@@ -386,6 +599,27 @@ def _cctxd(s: Sentence) -> TxData:
 def _ccmuc(s: Sentence) -> MiniPacket:
     f = _need(s, 3)
     return MiniPacket(_int(f[0], "SRC"), _int(f[1], "DEST"), _mini(f[2]))
+
+
+def _cccfq(s: Sentence) -> ConfigQuery:
+    return ConfigQuery(_need(s, 1)[0])
+
+
+def _cccfg(s: Sentence) -> ConfigSet:
+    f = _need(s, 2)
+    return ConfigSet(f[0], ",".join(f[1:]))
+
+
+def _ccalq(s: Sentence) -> ApiQuery:
+    return ApiQuery()
+
+
+def _cctxd_any(s: Sentence) -> TxData:
+    # The device side also accepts an empty frame: hosts send one to say "no more data"
+    # (Goby's MMDriver answers a CADRQ it has nothing for with a blank CCTXD).
+    f = _need(s, 3)
+    data = _hex(f[3], "HEX") if len(f) > 3 else b""
+    return TxData(_int(f[0], "SRC"), _int(f[1], "DEST"), _flag(f[2], "ACK"), data)
 
 
 class _Parser:
@@ -423,7 +657,8 @@ class MicroModemParser(_Parser):
     _handlers: ClassVar[dict[str, Callable[[Sentence], object]]] = {
         "CAMPA": _campa, "CAMPR": _campr, "CADRQ": _cadrq, "CARXD": _carxd, "CAACK": _caack,
         "CAMUA": _camua, "CACYC": _cycle, "CAREV": _carev, "CAERR": _caerr,
-        "CATXD": _echo, "CAMPC": _echo, "CAMUC": _echo,
+        "CATXD": _echo, "CAMPC": _echo, "CAMUC": _echo, "CACFG": _cacfg, "CAALQ": _caalq,
+        "CATXP": _catxp, "CATXF": _catxf, "CARXP": _carxp, "CACST": _cacst, "CAMSG": _camsg,
     }
 
     def next_event(self) -> Event | None:
@@ -441,7 +676,8 @@ class MicroModemDevice(_Parser):
     """Device side, for fake modems: host bytes in, :data:`Command` s out."""
 
     _handlers: ClassVar[dict[str, Callable[[Sentence], object]]] = {
-        "CCMPC": _ccmpc, "CCCYC": _cycle, "CCTXD": _cctxd, "CCMUC": _ccmuc,
+        "CCMPC": _ccmpc, "CCCYC": _cycle, "CCTXD": _cctxd_any, "CCMUC": _ccmuc,
+        "CCCFQ": _cccfq, "CCCFG": _cccfg, "CCALQ": _ccalq,
     }
 
     def next_event(self) -> DeviceEvent | None:
@@ -506,6 +742,12 @@ def encode_command(cmd: Command) -> bytes:
         if not 0 <= cmd.data <= MAX_MINI:
             raise LocalProtocolError(f"mini-packet {cmd.data:#x} exceeds 13 bits")
         return encode_sentence("CCMUC", (cmd.src, cmd.dest, f"{cmd.data:04X}"))
+    if isinstance(cmd, ConfigQuery):
+        return encode_sentence("CCCFQ", (cmd.name,))
+    if isinstance(cmd, ConfigSet):
+        return encode_sentence("CCCFG", (cmd.name, cmd.value))
+    if isinstance(cmd, ApiQuery):
+        return encode_sentence("CCALQ", (0,))
     raise LocalProtocolError(f"not a Micro-Modem command: {cmd!r}")
 
 
@@ -535,6 +777,31 @@ def encode_event(ev: Event) -> bytes:
         return encode_sentence("CAREV", (ev.time, ev.ident, *ev.version.split(",")))
     if isinstance(ev, ModemError):
         return encode_sentence("CAERR", (ev.time, ev.module, *ev.message.split(",")))
+    if isinstance(ev, Config):
+        return encode_sentence("CACFG", (ev.name, ev.value))
+    if isinstance(ev, ApiLevel):
+        return encode_sentence("CAALQ", (ev.app, ev.level))
+    if isinstance(ev, TxStarted):
+        return encode_sentence("CATXP", (ev.nbytes,))
+    if isinstance(ev, TxFinished):
+        return encode_sentence("CATXF", (ev.nbytes,))
+    if isinstance(ev, RxStarted):
+        return encode_sentence("CARXP", (ev.packet_type,))
+    if isinstance(ev, Notice):
+        return encode_sentence("CAMSG", (ev.kind, ev.number))
+    if isinstance(ev, CycleStats):
+        return encode_sentence("CACST", _cst_fields(ev))
     if isinstance(ev, Echo | UnknownSentence):
         return encode_sentence(ev.address, ev.fields)
     raise LocalProtocolError(f"no sentence for {ev!r}")
+
+
+def _cst_fields(c: CycleStats) -> tuple[object, ...]:
+    body = (c.mfd_peak, c.mfd_pow, c.mfd_ratio, c.spl, c.agn, 0, 0, 0, 0, c.rate, c.src, c.dest,
+            c.psk_error, c.packet_type, c.nframes, c.bad_frames, c.snr_rss,
+            f"{c.snr_in_db:.1f}", f"{c.snr_out_db:.1f}", f"{c.snr_sym_db:.1f}",
+            f"{c.mse_db:.1f}", c.dqf, f"{c.doppler_mps:.2f}", c.noise, c.carrier_hz,
+            c.bandwidth_hz)
+    if c.version >= 6:
+        return (c.version, c.mode, c.toa, c.clock_mode, *body)
+    return (c.mode, c.toa, c.clock_mode, *body)

@@ -205,9 +205,9 @@ def test_revision_init_means_reboot() -> None:
 
 def test_unknown_sentences_are_counted_apart_from_errors() -> None:
     p = MicroModemParser()
-    p.receive_data(with_cs("CAXST,1") + with_cs("CAXST,2") + with_cs("CACST,1"))
+    p.receive_data(with_cs("CAXST,1") + with_cs("CAXST,2") + with_cs("CASHF,1"))
     assert [type(e) for e in p.events()] == [UnknownSentence] * 3
-    assert p.unknown == Counter(CAXST=2, CACST=1)
+    assert p.unknown == Counter(CAXST=2, CASHF=1)
     assert not p.errors
 
 
@@ -298,11 +298,11 @@ def test_a_fake_modem_and_the_host_parser_talk() -> None:
 
 def test_the_modem_side_treats_other_commands_as_unknown() -> None:
     dev = MicroModemDevice()
-    dev.receive_data(with_cs("CCCFG,SRC,1") + with_cs("CCTXD,1,2,1,XYZ1"))
+    dev.receive_data(with_cs("CCPDT,1,1,1,1,1000,1,0,0,0") + with_cs("CCTXD,1,2,1,XYZ1"))
     events = list(dev.events())
-    assert isinstance(events[0], UnknownSentence) and events[0].address == "CCCFG"
+    assert isinstance(events[0], UnknownSentence) and events[0].address == "CCPDT"
     assert isinstance(events[1], ErrorEvent) and events[1].kind == "bad_hex"
-    assert dev.unknown == Counter(CCCFG=1) and dev.errors == Counter(bad_hex=1)
+    assert dev.unknown == Counter(CCPDT=1) and dev.errors == Counter(bad_hex=1)
 
 
 # -- properties ---------------------------------------------------------------------------------
