@@ -40,7 +40,17 @@ TRUTH_READERS = ("emulator", "recorder", "observer")
 OPERATOR_USERS = ("operator",)
 VIEWER_USERS = ("viewer",)
 ROLE_FIELD = "hsurf/role"  # a credential file's role, for the dashboard (not a Zenoh setting)
-DASHBOARD_ROLES = {"operator": "operator", "viewer": "viewer", "observer": "observer"}
+
+
+def credential_role(user: str) -> str:
+    """The role (hsurf.access.ROLES) of a user ``write_credentials`` makes."""
+    if user in OPERATOR_USERS:
+        return "operator"
+    if user in VIEWER_USERS:
+        return "viewer"
+    if user.startswith("agent"):
+        return "agent"
+    return {FLOATER: "floater", "observer": "observer"}.get(user, "service")
 
 
 def access_control(fleet: str, agents: list[str], *, operators: tuple[str, ...] | list[str] = (
@@ -120,8 +130,7 @@ def write_credentials(zdir: Path, fleet: str, nodes: list[str]) -> dict[str, Pat
     for u in users:
         f = zdir / f"{u}.json"
         d = {"transport/auth/usrpwd/user": u, "transport/auth/usrpwd/password": pw[u]}
-        if u in DASHBOARD_ROLES:  # what hsurf monitor's page offers (docs/operators.md)
-            d[ROLE_FIELD] = DASHBOARD_ROLES[u]
+        d[ROLE_FIELD] = credential_role(u)  # what hsurf monitor's page offers
         f.write_text(json.dumps(d, indent=1) + "\n")
         f.chmod(0o600)
         files[u] = f
@@ -280,7 +289,9 @@ async def _record(launcher: Launcher, epoch: float, progress: Any,
         if record is not None:  # every bus sample of the run, from before t = 0
             from hsurf.recording import McapRecorder
 
-            mcap = McapRecorder(bus, keys, record, epoch=epoch, clock=clock)
+            # Lockstep: fleet time is virtual, the newest t seen is the clock of untimed samples.
+            mcap = McapRecorder(bus, keys, record, epoch=epoch,
+                                clock=None if launcher.clock == "lockstep" else clock)
             mcap_task = asyncio.create_task(mcap.run())
         alive = bus.subscribe_alive(keys.alive("**"))
         rec = TruthRecorder(bus, keys)

@@ -13,8 +13,9 @@ import pytest
 
 from common.config import ConfigError
 from common.zenoh_bus import ZenohBus
-from hsurf.launcher import ROLE_FIELD, free_tcp_port
+from hsurf.launcher import ROLE_FIELD, free_tcp_port, write_credentials
 from hsurf.monitor.server import dashboard_role
+from hsurf.monitor.view import FleetView
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -79,6 +80,13 @@ async def test_the_role_comes_from_the_credentials_and_cannot_be_widened(
     assert dashboard_role({ROLE_FIELD: "observer"}, None, "o.json") == "observer"
     assert dashboard_role({ROLE_FIELD: "operator"}, "viewer", "o.json") == "viewer"
     assert dashboard_role({}, None, None) == "operator"  # no credentials: an open router
+    files = write_credentials(tmp_path / "zenoh", "x", ["floater", "agent1", "emulator"])
+    roles = {u: json.loads(f.read_text()).get(ROLE_FIELD) for u, f in files.items()}
+    assert roles == {"floater": "floater", "agent1": "agent", "emulator": "service",
+                     "recorder": "service", "observer": "observer", "operator": "operator",
+                     "viewer": "viewer", "router": None}
+    watching = {u for u, r in roles.items() if r and not FleetView("x", role=r).can_command}
+    assert watching == set(roles) - {"operator", "router"}  # only an operator's page commands
     with pytest.raises(ConfigError, match="a viewer's"):
         dashboard_role({ROLE_FIELD: "viewer"}, "operator", "v.json")
     creds = tmp_path / "viewer.json"

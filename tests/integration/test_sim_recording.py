@@ -8,6 +8,7 @@ import json
 from collections import defaultdict
 from pathlib import Path
 
+import pytest
 from jsonschema import Draft202012Validator
 from mcap.reader import make_reader
 
@@ -16,11 +17,13 @@ from hsurf.launcher import run_distributed
 from hsurf.schemas import FOXGLOVE_SCHEMAS
 
 
+@pytest.mark.parametrize("clock", ["lockstep", "scaled"])
 def test_a_recorded_distributed_run_conforms_and_ends_with_every_node_offline(
-        tmp_path: Path) -> None:
+        clock: str, tmp_path: Path) -> None:
     cfg = load(None, {"agents": 1, "duration_s": 60, "fleet": "rec", "output.figure": False})
     mcap = tmp_path / "run.mcap"
-    run_distributed(cfg, tmp_path, time_scale=20.0, record=mcap)
+    run_distributed(cfg, tmp_path, time_scale=20.0 if clock == "scaled" else None, clock=clock,
+                    record=mcap)
     judges = {f"foxglove.{n}": Draft202012Validator(json.loads(
         (FOXGLOVE_SCHEMAS / f"{n}.json").read_text())) for n in ("LocationFix", "SceneUpdate")}
     alive: dict[str, list[bool]] = defaultdict(list)
