@@ -59,21 +59,11 @@ Wrong checksums, garbled, truncated or overlong lines, bad numbers and non-hex d
 kinds; this module adds ``short_sentence``, ``bad_field``, ``bad_hex``); unknown sentences are
 counted in ``unknown`` by address and are not errors. Parsing always goes on.
 
-Mapping to the modem keys (``docs/keys.md``)
-============================================
+Mapping to the modem keys
+=========================
 
-* ``tx/ping {dst}`` -> ``$CCMPC,<ours>,<dst>``. ``$CAMPR`` -> ``rx/range {peer, range_m =
-  c * TRAVELTIME, travel_time_s = 2 * TRAVELTIME}`` (the key carries the two-way time, the
-  sentence the one-way time; the peer is whichever of SRC/DEST is not our address). No
-  ``$CAMPR`` within the ping's ``timeout_s`` -> ``rx/range {peer, timeout: true}``.
-* ``$CAMPA`` -> ``rx/ping {src: SRC}``.
-* ``tx/unicast {dst, payload}`` -> ``$CCCYC,0,<ours>,<dst>,R,1,1``; on ``$CADRQ`` ->
-  ``$CCTXD,<ours>,<dst>,1,<hex>``. ``tx/broadcast`` the same with DEST 0 and ACK 0. Rate 0 frames
-  hold 32 bytes only: the driver picks a rate whose frames hold the 64-byte packets.
-* ``$CARXD`` -> ``rx/unicast`` (DEST = ours) or ``rx/broadcast`` (DEST = 0), ``src: SRC``.
-* ``status``: busy from ``$CCCYC`` / ``$CCMPC`` to the reply or timeout, ``error`` with the
-  message on ``$CAERR``, ``error`` ``modem rebooted`` on ``$CAREV ... INIT`` (the driver then
-  reconfigures the modem).
+:mod:`common.drivers.micromodem` (the driver) and ``docs/drivers.md`` (with what judged each
+sentence: WHOI's ``acomms`` and Goby's ``MMDriver``).
 """
 
 from __future__ import annotations

@@ -11,6 +11,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from splitting import assert_split_invariant, feed
 
+from common.protocols import micromodem as mm
 from common.protocols.micromodem import (
     BROADCAST,
     MAX_FRAME_BYTES,
@@ -228,6 +229,9 @@ COMMANDS: list[Any] = [
     TxData(5, 6, False, bytes(MAX_FRAME_BYTES)),
     MiniPacket(1, 3, 0x1FFF),
     MiniPacket(1, BROADCAST, 0),
+    mm.ConfigQuery("SRC"),
+    mm.ConfigSet("SRC", "3"),
+    mm.ApiQuery(),
 ]
 
 
@@ -278,6 +282,16 @@ EVENTS: list[Any] = [
     Revision("000011", "INIT", "0.93.0.30"),
     ModemError("120000", "DSP", "BAD_CRC"),
     Echo("CAMPC", ("1", "3")),
+    mm.Config("SRC", "1"),
+    mm.Config("ALL", ""),
+    mm.ApiLevel("uMM", 11),
+    mm.TxStarted(192),
+    mm.TxFinished(2),
+    mm.RxStarted(3),
+    mm.Notice("BAD_CRC", 2),
+    mm.CycleStats(mode=0, toa="20260101120000.250000", rate=1, src=2, dest=1, packet_type=3,
+                  nframes=3, bad_frames=1, snr_in_db=12.5, snr_out_db=10.0, mse_db=-9.5,
+                  dqf=180, doppler_mps=-0.3),
 ]
 
 
@@ -294,6 +308,32 @@ def test_a_fake_modem_and_the_host_parser_talk() -> None:
     assert cmd == Ping(1, 3)
     host.receive_data(modem.send(Echo("CAMPC", ("1", "3"))) + modem.send(PingReply(3, 1, 0.5)))
     assert list(host.events()) == [Echo("CAMPC", ("1", "3")), PingReply(3, 1, 0.5)]
+
+
+def test_cacst_of_a_real_modem_as_goby_logged_it() -> None:
+    # Version 0 (firmware before 0.93.0.52), from Goby's mm_driver.proto comment.
+    p = MicroModemParser()
+    p.receive_data(with_cs("CACST,0,223413.0000,0,1440,25,0175,0166,75,01,01,01,03,1,007,006,0,"
+                           "3,3,0,146,03,04,-100,-1,000,-1.2,45,10000,2000"))
+    (cst,) = p.events()
+    assert isinstance(cst, mm.CycleStats) and cst.version == 0
+    assert (cst.rate, cst.src, cst.dest, cst.packet_type, cst.nframes, cst.bad_frames) == \
+        (1, 7, 6, mm.PACKET_PSK, 3, 0)
+    assert (cst.snr_in_db, cst.dqf, cst.doppler_mps, cst.carrier_hz) == (3.0, 0, -1.2, 10000)
+
+
+def test_cacst_version_6_is_what_acomms_reads() -> None:
+    from acomms.cyclestats import CycleStats as AcommsCycleStats
+    from acomms.micromodem import Message
+
+    c = mm.CycleStats(mode=0, toa="20260101120000.250000", rate=5, src=2, dest=1,
+                      packet_type=3, nframes=8, bad_frames=0, snr_in_db=12.5, snr_out_db=10.0,
+                      mse_db=-9.5, dqf=180, doppler_mps=0.42)
+    theirs = AcommsCycleStats.from_nmea_msg(Message(encode_event(c).decode()))
+    assert (theirs["rate_num"], theirs["src"], theirs["dest"], theirs["num_frames"],
+            theirs["bad_frames_num"], theirs["dqf"], theirs["dop"], theirs["snr_in"]) == \
+        (5, 2, 1, 8, 0, 180, 0.42, 12.5)
+    assert theirs["toa"].microsecond == 250000
 
 
 def test_the_modem_side_treats_other_commands_as_unknown() -> None:
