@@ -14,6 +14,10 @@
 #   service that starts later joins at the current simulated time. Every docker compose command
 #   interpolates the whole file, so stopping needs a value too: HSURF_EPOCH=0 docker compose down
 # HSURF_TIME_SCALE (default 1): simulated seconds per wall second, the same for every service.
+# HSURF_CLOCK (default scaled): `lockstep` runs every service on virtual time granted by the
+#   emulator instead (deterministic, as fast as the CPUs allow; epoch and time scale are then
+#   ignored, give HSURF_EPOCH=0): the emulator waits for the floater and every agent, runs the
+#   scenario's duration_s and every service exits 0 at the end. docs/distributed.md.
 # HSURF_FLEET (default sim): the <fleet> of every key, hsurf/<fleet>/...
 #
 # Every client connects to the router by its service name (tcp/router:7447): multicast scouting
@@ -63,28 +67,28 @@ services:
     command: [emulator, scenarios/compose.toml, --connect, tcp/router:7447,
               --fleet, "${HSURF_FLEET:-sim}",
               --epoch, "${HSURF_EPOCH:?HSURF_EPOCH, the Unix time of simulated t = 0, is required}",
-              --time-scale, "${HSURF_TIME_SCALE:-1}"]
+              --time-scale, "${HSURF_TIME_SCALE:-1}", --clock, "${HSURF_CLOCK:-scaled}"]
 
   floater:
     <<: *hsurf-node
     command: [floater, scenarios/compose.toml, --connect, tcp/router:7447,
               --fleet, "${HSURF_FLEET:-sim}",
               --epoch, "${HSURF_EPOCH:?HSURF_EPOCH, the Unix time of simulated t = 0, is required}",
-              --time-scale, "${HSURF_TIME_SCALE:-1}"]
+              --time-scale, "${HSURF_TIME_SCALE:-1}", --clock, "${HSURF_CLOCK:-scaled}"]
 
   agent1:
     <<: *hsurf-node
     command: [agent, scenarios/compose.toml, --id, "1", --connect, tcp/router:7447,
               --fleet, "${HSURF_FLEET:-sim}",
               --epoch, "${HSURF_EPOCH:?HSURF_EPOCH, the Unix time of simulated t = 0, is required}",
-              --time-scale, "${HSURF_TIME_SCALE:-1}"]
+              --time-scale, "${HSURF_TIME_SCALE:-1}", --clock, "${HSURF_CLOCK:-scaled}"]
 
   agent2:
     <<: *hsurf-node
     command: [agent, scenarios/compose.toml, --id, "2", --connect, tcp/router:7447,
               --fleet, "${HSURF_FLEET:-sim}",
               --epoch, "${HSURF_EPOCH:?HSURF_EPOCH, the Unix time of simulated t = 0, is required}",
-              --time-scale, "${HSURF_TIME_SCALE:-1}"]
+              --time-scale, "${HSURF_TIME_SCALE:-1}", --clock, "${HSURF_CLOCK:-scaled}"]
 
   # To add an agent, copy this block: rename it agent4, `--id, "4"`, and raise `agents`.
   agent3:
@@ -92,4 +96,4 @@ services:
     command: [agent, scenarios/compose.toml, --id, "3", --connect, tcp/router:7447,
               --fleet, "${HSURF_FLEET:-sim}",
               --epoch, "${HSURF_EPOCH:?HSURF_EPOCH, the Unix time of simulated t = 0, is required}",
-              --time-scale, "${HSURF_TIME_SCALE:-1}"]
+              --time-scale, "${HSURF_TIME_SCALE:-1}", --clock, "${HSURF_CLOCK:-scaled}"]

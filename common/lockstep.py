@@ -163,6 +163,7 @@ class LockstepLoop(VirtualTimeLoop):
 # -- the bus ---------------------------------------------------------------------------------
 
 _INBOX = object()  # marks inbox samples in ZenohBus's hand-over buffer
+_INBOX_GRANTED = object()  # an inbox sample with a grant attached
 _BARRIER_SECTIONS = ("modem", "vehicle")
 
 
@@ -198,8 +199,9 @@ class LockstepBus(ZenohBus):
             return
         c = self.coordinator
         route = lockstep_route(key) if c is not None else None
+        grant = None
         if route is not None and not route[1]:
-            c.before_send(route[0])  # type: ignore[union-attr]
+            grant = c.before_send(route[0])  # type: ignore[union-attr]
         pub = self._publishers.get(key)
         if pub is None:
             validate_keyexpr(key)
@@ -207,7 +209,10 @@ class LockstepBus(ZenohBus):
             pub = self.session.declare_publisher(key, congestion_control=cc, priority=prio,
                                                  express=express)
             self._publishers[key] = pub
-        pub.put(payload)
+        if grant is None:
+            pub.put(payload)
+        else:  # the grant rides on the sample: one message fewer per instant
+            pub.put(payload, attachment=grant)
         self.published += 1
         if route is not None:
             c.on_sent(route[0], route[1])  # type: ignore[union-attr]
@@ -240,7 +245,12 @@ class LockstepBus(ZenohBus):
         super()._on_sub_close(sub)
 
     def _inbox_callback(self, zs: zenoh.Sample) -> None:  # Zenoh's thread
-        self._hand_over(_INBOX, Sample(str(zs.key_expr), zs.payload.to_bytes()))  # type: ignore[arg-type]
+        smp = Sample(str(zs.key_expr), zs.payload.to_bytes())
+        att = zs.attachment
+        if att is None:
+            self._hand_over(_INBOX, smp)  # type: ignore[arg-type]
+        else:  # a grant riding on the sample
+            self._hand_over(_INBOX_GRANTED, (smp, att.to_bytes()))  # type: ignore[arg-type]
 
     def _drain(self) -> None:
         self._wake_pending = False
@@ -252,6 +262,11 @@ class LockstepBus(ZenohBus):
             if sub is _INBOX:
                 if c is not None:
                     c.on_arrived(sample)
+            elif sub is _INBOX_GRANTED:
+                if c is not None:
+                    pair: tuple[Sample, bytes] = sample  # type: ignore[assignment]
+                    c.on_grant(pair[1])
+                    c.on_arrived(pair[0])
             else:
                 sub.push(sample)
 
@@ -307,8 +322,13 @@ class Coordinator:
         bus.coordinator = self
         loop.coordinator = self
 
-    def before_send(self, node: str) -> None:
-        """The master is about to put a barrier sample addressed to ``node``."""
+    def before_send(self, node: str) -> bytes | None:
+        """The master is about to put a barrier sample addressed to ``node``: the grant to
+        attach to it, if the node has not been granted the present yet."""
+        return None
+
+    def on_grant(self, payload: bytes) -> None:
+        """A grant reached this process (on its own key or attached to a sample)."""
 
     def on_sent(self, node: str, to_master: bool) -> None:
         """A barrier sample was put (``to_master``: a node's, else the master's to ``node``)."""
@@ -348,6 +368,7 @@ class NodeClock(Coordinator):
         self._join_sent = -math.inf
         self.master_seen = False
         self.discarded = 0
+        self._granted_once = False
 
     def on_sent(self, node: str, to_master: bool) -> None:
         if to_master:
@@ -355,28 +376,32 @@ class NodeClock(Coordinator):
 
     def on_arrived(self, sample: Sample) -> None:
         if sample.key == self._k_grant:
-            try:
-                g = m.decode(m.ClockGrant, sample.payload, sample.key)
-            except m.MessageError as e:
-                log.warning("%s: bad clock grant: %s", self.node, e)
-                return
-            if not self.joined.done():
-                # Before it joins, a node drops what reached it ahead of its first grant: the
-                # master did not count it (a restarted node hears the emulator before it joins).
-                self.discarded += len(self.inbox)
-                self.inbox.clear()
-                self.arrived = self.received = g.sent
-            elif g.sent != self.arrived and not g.end:
-                self.order_errors += 1
-                log.error("%s: grant t = %.6f after %d samples, %d arrived", self.node, g.t,
-                          g.sent, self.arrived)
-            self.inbox.append(g)
+            self.on_grant(sample.payload)
             return
         route = lockstep_route(sample.key)
         if route is None or route[1]:
             return  # not a barrier sample for us (e.g. the Floater's GPS telemetry)
         self.arrived += 1
         self.inbox.append(sample)
+
+    def on_grant(self, payload: bytes) -> None:
+        try:
+            g = m.decode(m.ClockGrant, payload, self._k_grant)
+        except m.MessageError as e:
+            log.warning("%s: bad clock grant: %s", self.node, e)
+            return
+        if not self._granted_once:
+            # Before its first grant, a node drops what reached it: the master did not count it
+            # (a restarted node hears the emulator before the master knows it is back).
+            self._granted_once = True
+            self.discarded += len(self.inbox)
+            self.inbox.clear()
+            self.arrived = self.received = g.sent
+        elif g.sent != self.arrived and not g.end:
+            self.order_errors += 1
+            log.error("%s: grant t = %.6f after %d samples, %d arrived", self.node, g.t,
+                      g.sent, self.arrived)
+        self.inbox.append(g)
 
     def _report(self, now: float, next_t: float | None, join: bool) -> None:
         r = m.ClockReport(node=self.node, t=now, next_t=next_t, sent=self.sent,
@@ -493,10 +518,11 @@ class MasterClock(Coordinator):
         self._alive = bus.subscribe_alive(keys.alive("*"))
 
     # counting (barrier samples, by the node of their key)
-    def before_send(self, node: str) -> None:
+    def before_send(self, node: str) -> bytes | None:
         mem = self.members.get(node)
         if mem is not None and mem.granted < self.t:
-            self._grant(node, mem, self.t)
+            return self._grant_payload(node, mem, self.t)
+        return None
 
     def on_sent(self, node: str, to_master: bool) -> None:
         mem = self.members.get(node)
@@ -519,14 +545,18 @@ class MasterClock(Coordinator):
         elif key.startswith(self._report_prefix) and key.endswith("/report"):
             self._take_report(sample)
 
-    def _grant(self, node: str, mem: _Member, t: float, *, end: bool = False,
-               reason: str | None = None) -> None:
+    def _grant_payload(self, node: str, mem: _Member, t: float, *, end: bool = False,
+                       reason: str | None = None) -> bytes:
         self.seq += 1
         mem.granted = t
         if self.trace:
             print(f"{t!r} grant {node} {self.seq}", file=self.trace)
-        g = m.ClockGrant(t=t, seq=self.seq, sent=mem.sent_to, end=end, reason=reason)
-        self.bus.put(self.keys.clock_grant(node), g.encode())
+        return m.ClockGrant(t=t, seq=self.seq, sent=mem.sent_to, end=end, reason=reason).encode()
+
+    def _grant(self, node: str, mem: _Member, t: float, *, end: bool = False,
+               reason: str | None = None) -> None:
+        self.bus.put(self.keys.clock_grant(node),
+                     self._grant_payload(node, mem, t, end=end, reason=reason))
 
     def _progress(self, t: float, *, end: bool = False, reason: str | None = None) -> None:
         events: list[Any] = sorted(

@@ -306,7 +306,8 @@ async def _serve_lockstep(opts: NodeOptions, cfg: ScenarioConfig, stopped: async
             log.error("%s: service failed: %r", opts.node, r)
         if os.environ.get("HSURF_LOCKSTEP_STATS"):
             print(f"lockstep: {opts.node}: {reason} after {coord.grants} grants, CPU "
-                  f"{time.process_time():.2f} s, order errors {coord.order_errors}",
+                  f"{time.process_time():.2f} s (main thread {time.thread_time():.2f} s), "
+                  f"order errors {coord.order_errors}",
                   file=sys.stderr, flush=True)
         if isinstance(coord, MasterClock):
             await coord.wait_nodes_gone(3.0)

@@ -247,6 +247,20 @@ def test_epoch_and_time_scale_are_shared_and_from_the_environment() -> None:
     assert "HSURF_EPOCH=$(($(date +%s)+15)) docker compose up" in COMPOSE.read_text()
 
 
+def test_clock_is_shared_and_from_the_environment() -> None:
+    router = router_name(commands())
+    for env, want in (({}, "scaled"), ({"HSURF_CLOCK": "lockstep"}, "lockstep")):
+        cmds = commands({**ENV, **env})
+        nodes = {n: a for n, a in cmds.items() if n != router}
+        assert {only(a, "--clock", n) for n, a in nodes.items()} == {want}
+    lockstep = commands({**ENV, "HSURF_CLOCK": "lockstep"})
+    for name in ("emulator", "agent1"):
+        p = run_check(lockstep[name])
+        assert p.returncode == 0, p.stderr
+        assert "lockstep virtual time" in p.stdout, p.stdout
+    assert "HSURF_CLOCK" in COMPOSE.read_text() and "lockstep" in COMPOSE.read_text()
+
+
 def test_agent_ids_are_one_to_n_and_match_the_scenario() -> None:
     cmds = commands()
     agents = by_kind(cmds, "agent")
