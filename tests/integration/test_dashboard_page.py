@@ -47,10 +47,10 @@ def mission(t: float, shape: str) -> bytes:
     return m.Mission(t=t, behaviour="heb-fencing", shape=shape).encode()
 
 
-def fleet_on(bus: InProcessBus) -> None:
+def fleet_on(bus: InProcessBus, t0: float = 0.0) -> None:
     """Two agents south-west and south-east of the Floater for 300 s, on a 30 m circle."""
     for i in range(301):
-        t = float(i)
+        t = t0 + i
         bus.put(K.sim_truth("floater"), m.Truth(t=t, x=0.0, y=0.0, psi=0.0).encode())
         bus.put(K.sim_truth("agent1"), m.Truth(t=t, x=-20.0 + 0.02 * i, y=-22.0, psi=1.0).encode())
         bus.put(K.sim_truth("agent2"), m.Truth(t=t, x=-25.0, y=18.0 - 0.02 * i, psi=4.0).encode())
@@ -59,15 +59,16 @@ def fleet_on(bus: InProcessBus) -> None:
                 str(a): {"active": True, "range_m": 30.0, "range_rate_mps": 0.0, "age_s": 0.5,
                          "success_rate": 1.0, "attempts": i + 1, "successes": i + 1,
                          "misses": 0} for a in (1, 2)}).encode())
-    bus.put(K.floater_mission(), mission(300.0, "circle:30"))
+    bus.put(K.floater_mission(), mission(t0 + 300.0, "circle:30"))
 
 
 @pytest_asyncio.fixture(loop_scope="module")
 async def dashboard(request: pytest.FixtureRequest) -> AsyncIterator[tuple[Monitor, InProcessBus]]:
+    role, t0 = getattr(request, "param", ("operator", 0.0))
     bus = InProcessBus()
-    mon = Monitor(bus, K, role=getattr(request, "param", "operator"), port=0, push_hz=8.0)
+    mon = Monitor(bus, K, role=role, port=0, push_hz=8.0)
     await mon.start()
-    fleet_on(bus)
+    fleet_on(bus, t0)
     try:
         yield mon, bus
     finally:
@@ -143,7 +144,7 @@ async def test_the_map_refits_to_a_new_boundary_unless_locked(
         await page.close()
 
 
-@pytest.mark.parametrize("dashboard", ["viewer"], indirect=True)
+@pytest.mark.parametrize("dashboard", [("viewer", 0.0)], indirect=True)
 async def test_a_viewer_page_offers_no_command_at_all(
         dashboard: tuple[Monitor, InProcessBus], browser: Any) -> None:
     mon, _ = dashboard
@@ -195,4 +196,23 @@ async def test_a_refused_value_is_highlighted_not_resent_and_not_a_bad_input(
         assert page.js_errors == []
     finally:
         commands.close()
+        await page.close()
+
+
+@pytest.mark.parametrize("dashboard", [("observer", 1_765_000_000.0)], indirect=True)
+async def test_on_hardware_the_fleet_time_reads_as_utc_clock_time(
+        dashboard: tuple[Monitor, InProcessBus], browser: Any) -> None:
+    """On hardware t is Unix time: the header, the track marks and the plots say 05:46:40, not
+    1765000000 s. An observer's page watches only, as a viewer's."""
+    mon, _ = dashboard
+    page = await live(browser, mon.url)
+    try:
+        assert await page.inner_text("#time") == "05:51:40"  # t0 + 300 s, UTC
+        assert (await page.inner_text("#time-unit")).strip() == "UTC"
+        ticks = [tk["text"] for tk in (await page.evaluate("window.hsurfMap"))["ticks"]]
+        assert ticks and all(len(t) == 8 and t[2] == ":" and t[5] == ":" for t in ticks), ticks
+        assert not await page.is_visible("#command-panel")
+        assert await page.inner_text("#role") == "observer: watching only"
+        assert page.js_errors == []
+    finally:
         await page.close()

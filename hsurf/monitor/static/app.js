@@ -15,6 +15,10 @@ function fmt(v, nd) {
 function signed(v, nd, pos, neg, unit) {  // 3.0 S, never -3.0 N
   return `${fmt(Math.abs(v), nd)}${unit || ""} ${v < 0 ? neg : pos}`;
 }
+// Fleet time: simulated seconds, or Unix seconds on hardware (shown as UTC clock time).
+const UNIX_T = 1e9;
+function clock(t) { return new Date(t * 1000).toISOString().slice(11, 19); }
+function tLabel(t) { return t > UNIX_T ? clock(t) : `${Math.round(t)} s`; }
 function pct(v) { return v === null || v === undefined ? "—" : (100 * v).toFixed(0) + " %"; }
 function el(tag, attrs, text) {
   const e = document.createElement(tag);
@@ -88,7 +92,9 @@ function render() {
   role.textContent = s.can_command ? s.role : `${s.role}: watching only`;
   role.className = "badge " + (s.can_command ? "good" : "");
   role.dataset.role = s.role;
-  $("time").textContent = fmt(s.t, 1);
+  const unix = s.t !== null && s.t > UNIX_T;
+  $("time").textContent = unix ? clock(s.t) : fmt(s.t, 1);
+  $("time-unit").textContent = unix ? " UTC" : " s";
   $("cycle").textContent = fmt(s.schedule.cycle_s, 2);
   const f = s.floater;
   $("floater").textContent = (f.alive === false ? "GONE" : f.alive ? "up" : "?")
@@ -194,7 +200,7 @@ function renderEvents() {
   for (let i = store.events.length - 1; i >= 0 && i >= store.events.length - 200; i--) {
     const [t, level, text] = store.events[i];
     const li = el("li", { class: level });
-    li.appendChild(el("span", { class: "t" }, t === null ? "" : `t=${fmt(t, 1)}`));
+    li.appendChild(el("span", { class: "t" }, t === null ? "" : t > UNIX_T ? clock(t) : `t=${fmt(t, 1)}`));
     li.appendChild(document.createTextNode(text));
     ol.appendChild(li);
   }
@@ -305,7 +311,7 @@ function drawMap() {
         next = Math.floor(t / tickS) * tickS + tickS;
         const px = X(y), py = Y(x);
         ctx.beginPath(); ctx.arc(px, py, 2.6, 0, 2 * Math.PI); ctx.fill();
-        const text = `${Math.round(t)} s`;
+        const text = tLabel(t);
         const r = { x: px + 4, y: py - 12, w: ctx.measureText(text).width, h: 10 };
         if (!tickLabels.some((q) => overlaps(q, r))) {  // a crowded mark keeps its dot only
           ctx.fillStyle = "#34404c"; ctx.fillText(text, px + 4, py - 3); ctx.fillStyle = a.color;
@@ -399,7 +405,7 @@ function drawPlot(cv, data, unit, zeroLine) {
   }
   const ts = niceStep((t1 - t0) * 1.2);
   const tnd = ts < 1 ? 1 : 0;
-  for (let t = Math.ceil(t0 / ts) * ts; t <= t1; t += ts) ctx.fillText(`${t.toFixed(tnd)} s`, X(t) - 10, H - 6);
+  for (let t = Math.ceil(t0 / ts) * ts; t <= t1; t += ts) ctx.fillText(t > UNIX_T ? clock(t) : `${t.toFixed(tnd)} s`, X(t) - (t > UNIX_T ? 22 : 10), H - 6);
   if (zeroLine) { ctx.strokeStyle = "#12263a"; ctx.beginPath(); ctx.moveTo(L, Y(0)); ctx.lineTo(W - R, Y(0)); ctx.stroke(); }
   for (const [node, pts] of Object.entries(data)) {
     if (pts.length < 1) continue;
