@@ -486,7 +486,7 @@ def cmd_record(a: argparse.Namespace) -> int:
             with contextlib.suppress(asyncio.TimeoutError):
                 await asyncio.wait_for(stop.wait(), a.duration)
         finally:
-            rec.close()
+            await rec.aclose()
             await asyncio.gather(task, return_exceptions=True)
             await bus.close()
         print(f"hsurf record: {sum(rec.counts.values())} messages on {len(rec.counts)} keys "

@@ -63,6 +63,7 @@ class FoxgloveV1Server:
         self.clients: dict[web.WebSocketResponse, _Client] = {}
         self._runner: web.AppRunner | None = None
         self._tasks: set[asyncio.Task[None]] = set()
+        self._closing: asyncio.Task[None] | None = None
         self.session_id = uuid.uuid4().hex
         self.app = web.Application()
         self.app.add_routes([web.get("/", self._ws)])
@@ -158,18 +159,27 @@ class FoxgloveV1Server:
         return ws
 
     def close(self) -> None:
-        """Stop serving (from the loop's thread; the sockets close as the loop goes on)."""
-        for t in list(self._tasks):
-            t.cancel()
-        if self._runner is not None:
-            runner, self._runner = self._runner, None
+        """Stop serving, from the loop's thread without waiting (:meth:`aclose` waits)."""
+        if self._closing is None:
             with contextlib.suppress(RuntimeError):
-                task = asyncio.get_running_loop().create_task(runner.cleanup())
-                self._tasks.add(task)
+                self._closing = asyncio.get_running_loop().create_task(self._shutdown())
 
     async def aclose(self) -> None:
         self.close()
-        await asyncio.gather(*self._tasks, return_exceptions=True)
+        if self._closing is not None:
+            await asyncio.gather(self._closing, return_exceptions=True)
+
+    async def _shutdown(self) -> None:
+        # Clients first (a connected Lichtblick must not hold the shutdown), then the site.
+        for t in list(self._tasks):
+            t.cancel()
+        for ws in list(self.clients):
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(ws.close(code=1001, message=b"server stopping"), 1.0)
+        if self._runner is not None:
+            runner, self._runner = self._runner, None
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(runner.cleanup(), 2.0)
 
 
 async def serve_v1(host: str, port: int, *, name: str = "hsurf") -> FoxgloveV1Server:

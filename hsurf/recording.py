@@ -471,6 +471,12 @@ class McapRecorder:
         if self.lichtblick is not None:
             self.lichtblick.close()
 
+    async def aclose(self) -> None:
+        """:meth:`close`, then wait until the live ``foxglove.websocket.v1`` server is down."""
+        self.close()
+        if self.lichtblick is not None:
+            await self.lichtblick.aclose()
+
 
 # ---------------------------------------------------------------------------------- reading
 

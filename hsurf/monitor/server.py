@@ -303,7 +303,7 @@ async def serve_monitor(*, connect: list[str], fleet: str, listen: str = "127.0.
     finally:
         await mon.stop()
         if recorder is not None:
-            recorder.close()
+            await recorder.aclose()
             if rec_task is not None:
                 await asyncio.gather(rec_task, return_exceptions=True)
         await bus.close()

@@ -73,7 +73,7 @@ async def test_a_lichtblick_client_connects_lists_channels_and_receives_data(
     finally:
         stop.set()
         await feed
-        rec.close()
+        await rec.aclose()
         await asyncio.wait_for(task, 10.0)
 
 
@@ -90,5 +90,17 @@ async def test_the_v1_server_refuses_a_client_without_its_subprotocol() -> None:
             assert msg.type in (aiohttp.WSMsgType.CLOSE, aiohttp.WSMsgType.CLOSED)
             assert ws.close_code == 1002
     finally:
-        rec.close()
-        await asyncio.sleep(0)
+        await rec.aclose()
+
+
+async def test_the_v1_server_stops_with_a_client_still_connected() -> None:
+    rec = McapRecorder(InProcessBus(), K, None, lichtblick="127.0.0.1:0", epoch=EPOCH)
+    await rec.start_live()
+    assert rec.lichtblick is not None
+    async with aiohttp.ClientSession(timeout=aiohttp.ClientTimeout(total=10)) as s, \
+            s.ws_connect(f"ws://127.0.0.1:{rec.lichtblick.port}",
+                         protocols=["foxglove.websocket.v1"]) as ws:
+        assert json.loads((await ws.receive(timeout=10.0)).data)["op"] == "serverInfo"
+        await asyncio.wait_for(rec.aclose(), 10.0)  # the open socket does not hold it
+        msg = await ws.receive(timeout=10.0)
+        assert msg.type in (aiohttp.WSMsgType.CLOSE, aiohttp.WSMsgType.CLOSED)
