@@ -1,11 +1,14 @@
-"""``hsurf sim`` against ``hsurf run``: the same scenario and seed at several time scales.
+"""``hsurf sim`` against ``hsurf run``: the same scenario and seed, lockstep or scaled clocks.
 
-For each swarm size and time scale, runs the distributed simulation (every service its own
-process over Zenoh) and the one-process virtual-time run of the same scenario, and reports the
+For each swarm size and clock (``lockstep``, or a time scale), runs the distributed simulation
+(every service its own process over Zenoh) and the one-process virtual-time run of the same
+scenario side by side, ``--repeats`` times each, and reports median wall times (the lockstep run
+including start-up, and the start-up alone: every process up and joined), their ratio, the
 metrics side by side, the number of range updates each agent got (a time scale the machine cannot
 hold shows up first as fewer updates: the TDMA slots stretch), and the CPU share and peak
 resident memory of every process (read from /proc while it runs).
 
+    python benchmarks/bench_distributed.py --agents 3,10,30 --scales lockstep --duration 1000
     python benchmarks/bench_distributed.py --agents 3 --scales 1,10,20,50 --duration 300
 """
 
@@ -87,7 +90,9 @@ def compare(a: dict[str, Any], b: dict[str, Any], keys: tuple[str, ...]) -> dict
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--agents", default="3")
-    ap.add_argument("--scales", default="1,10,20,50")
+    ap.add_argument("--scales", default="lockstep",
+                    help="comma-separated: lockstep and/or time scales, e.g. lockstep,10,20")
+    ap.add_argument("--repeats", type=int, default=1, help="runs per row (medians reported)")
     ap.add_argument("--duration", type=float, default=300.0)
     ap.add_argument("--behaviour", default="heb-milling")
     ap.add_argument("--seed", type=int, default=1)
@@ -98,19 +103,30 @@ def main() -> None:
     for n in [int(x) for x in a.agents.split(",")]:
         cfg = load(None, {"agents": n, "behaviour": a.behaviour, "duration_s": a.duration,
                           "seed": a.seed, "output.figure": False})
-        virt = run_scenario(cfg).metrics
-        v_ranges = statistics.median(v["successes"] for v in virt["counters"]["schedule"].values())
-        for scale in [float(x) for x in a.scales.split(",")]:
-            watch = ProcWatch()
-            with tempfile.TemporaryDirectory() as d:
+        for clock in a.scales.split(","):
+            scale = None if clock == "lockstep" else float(clock)
+            walls, virt_walls, startups = [], [], []
+            for _ in range(a.repeats):
                 t0 = time.monotonic()
-                dist = run_distributed(cfg, Path(d), time_scale=scale, figure=False,
-                                       ready=watch.start)
-                wall = time.monotonic() - t0
-                watch.stop()
+                virt = run_scenario(cfg).metrics  # side by side: same load on the machine
+                virt_walls.append(time.monotonic() - t0)
+                watch = ProcWatch()
+                with tempfile.TemporaryDirectory() as d:
+                    t0 = time.monotonic()
+                    dist = run_distributed(cfg, Path(d), time_scale=scale, figure=False,
+                                           ready=watch.start)
+                    walls.append(time.monotonic() - t0)
+                    watch.stop()
+                startups.append(dist["distributed"]["alive_after_s"])
+            v_ranges = statistics.median(
+                v["successes"] for v in virt["counters"]["schedule"].values())
             rel = compare(dist["run"], virt["run"], keys)
+            wall, vwall = statistics.median(walls), statistics.median(virt_walls)
             row = {
-                "agents": n, "time_scale": scale, "wall_s": round(wall, 1),
+                "agents": n, "clock": clock, "wall_s": round(wall, 1),
+                "run_wall_s": round(vwall, 1), "ratio": round(wall / vwall, 2),
+                "startup_s": round(statistics.median(startups), 2),
+                "walls": [round(w, 1) for w in walls],
                 "virtual": {k: virt["run"].get(k) for k in keys},
                 "distributed": {k: dist["run"].get(k) for k in keys},
                 "rel_diff": {k: round(v, 3) for k, v in rel.items()},
@@ -121,21 +137,24 @@ def main() -> None:
                 "processes": {k: {"cpu_pct": round(100 * v["cpu_s"] / max(v["wall_s"], 1e-9), 1),
                                   "rss_max_mb": round(v["rss_max_mb"], 1)}
                               for k, v in sorted(watch.stats.items())},
+                "load_avg_1min": round(os.getloadavg()[0], 1),
             }
             rows.append(row)
             print(json.dumps(row), flush=True)
-    print("\n| agents | time scale | wall (s) | " + " | ".join(f"{k} run / sim" for k in keys)
-          + " | max rel. diff | ranges per agent run / sim |")
-    print("|---|---|---|" + "---|" * len(keys) + "---|---|")
+    print("\n| agents | clock | hsurf sim wall (s) | start-up (s) | hsurf run wall (s) | ratio | "
+          + " | ".join(f"{k} run / sim" for k in keys)
+          + " | max rel. diff | ranges per agent run / sim | load |")
+    print("|---|---|---|---|---|---|" + "---|" * len(keys) + "---|---|---|")
     for r in rows:
         cells = [f"{r['virtual'][k]:.3g} / {r['distributed'][k]:.3g}" for k in keys]
         worst = max((abs(v) for v in r["rel_diff"].values()), default=0.0)
-        print(f"| {r['agents']} | {r['time_scale']:g} | {r['wall_s']} | " + " | ".join(cells)
+        print(f"| {r['agents']} | {r['clock']} | {r['wall_s']} | {r['startup_s']} | "
+              f"{r['run_wall_s']} | {r['ratio']} | " + " | ".join(cells)
               + f" | {100 * worst:.0f}% | {r['ranges_per_agent_run']} / "
-              f"{r['ranges_per_agent_sim']} |")
-    print("\nper process (last size, last scale): CPU % of one core, peak RSS MB")
+              f"{r['ranges_per_agent_sim']} | {r['load_avg_1min']} |")
+    print("\nper process (last repeat): CPU % of one core, peak RSS MB")
     for r in rows:
-        print(r["agents"], r["time_scale"], json.dumps(r["processes"]))
+        print(r["agents"], r["clock"], json.dumps(r["processes"]))
 
 
 if __name__ == "__main__":
