@@ -66,6 +66,7 @@ log = logging.getLogger("hsurf.lockstep")
 
 EMULATOR = "emulator"  # the time master's node name (its liveliness token alive/emulator)
 EXIT_MASTER_GONE = 3
+REPEAT_REPORT_S = 2.0  # wall seconds a blocked node waits before it repeats its report
 
 _CC = zenoh.CongestionControl
 # One priority for everything a lockstep process publishes (see the module doc): FIFO across
@@ -369,6 +370,7 @@ class NodeClock(Coordinator):
         self.master_seen = False
         self.discarded = 0
         self._granted_once = False
+        self._reported_at = -math.inf
 
     def on_sent(self, node: str, to_master: bool) -> None:
         if to_master:
@@ -390,9 +392,10 @@ class NodeClock(Coordinator):
         except m.MessageError as e:
             log.warning("%s: bad clock grant: %s", self.node, e)
             return
-        if not self._granted_once:
+        if not self._granted_once or g.reason == "join":
             # Before its first grant, a node drops what reached it: the master did not count it
-            # (a restarted node hears the emulator before the master knows it is back).
+            # (a restarted node hears the emulator before the master knows it is back); a join
+            # grant also sets both counts to the master's.
             self._granted_once = True
             self.discarded += len(self.inbox)
             self.inbox.clear()
@@ -449,8 +452,12 @@ class NodeClock(Coordinator):
                 self._report(now, None, True)
             return IDLE
         state = (next_t, self.sent, self.received)
-        if state != self._last:
+        wall = time.monotonic()
+        # The same report again after a long wait: a master that dropped us (a cut link whose
+        # lease ran out) takes it as a rejoin once our token is back.
+        if state != self._last or wall - self._reported_at > REPEAT_REPORT_S:
             self._last = state
+            self._reported_at = wall
             self._report(now, next_t, False)
         return IDLE
 
@@ -510,7 +517,7 @@ class MasterClock(Coordinator):
         self.discarded = 0
         self.truth_prefix = keys.sim_truth_all()[:-1]
         self.progress_every_s = (progress_every_s if progress_every_s is not None
-                                 else max(1.0, end_t / 200) if math.isfinite(end_t) else 1.0)
+                                 else max(1.0, min(end_t / 200, 5.0)))
         self._next_progress = 0.0
         self._t_open = time.monotonic()
         self._k_progress = keys.clock_progress()
@@ -586,7 +593,10 @@ class MasterClock(Coordinator):
         now = self.t
         mem = self.members.get(r.node)
         if mem is None or mem.incarnation != r.incarnation:
-            if not r.join:
+            # A new incarnation joins; a known one we dropped comes back once its token is back
+            # (its link was cut for longer than the lease), at the present.
+            back = mem is None and self.started and r.node in self.alive
+            if not (r.join or back):
                 return  # a stale report of a dropped incarnation
             if mem is not None:
                 self._drop(r.node, now, "restarted")
@@ -599,11 +609,11 @@ class MasterClock(Coordinator):
                 log.warning("lockstep: %s joins at t = %.3f s", r.node, now)
                 if self.on_join is not None:
                     self.on_join(r.node, now)
-                self._grant(r.node, mem, now)  # tells it the present
+                self._grant(r.node, mem, now, reason="join")  # tells it the present
             return
         if r.join:
-            if self.started:
-                self._grant(r.node, mem, now)  # our answer crossed its repeated join: again
+            if self.started:  # our answer crossed its repeated join: again
+                self._grant(r.node, mem, now, reason="join")
             return
         if r.sent != mem.recv_from:
             self.order_errors += 1
