@@ -287,3 +287,28 @@ def test_an_unfinished_recording_reads_up_to_its_last_complete_chunk(
     cut.write_bytes(data[: len(data) // 2])  # the recorder lost power half way
     n = sum(1 for _ in read_mcap(cut))
     assert 0 < n < sum(1 for _ in read_mcap(recorded[0]))
+
+
+def test_on_hardware_the_floater_s_gps_fix_is_its_location_with_a_covariance(
+        tmp_path: Path) -> None:
+    """Hardware: no truth, t is Unix time already; the Floater's receiver fix goes to the map
+    with a covariance from its HDOP, on Foxglove's schema, at its own time."""
+    path = tmp_path / "gps.mcap"
+    keys = Keys("f1")
+    rec = McapRecorder(InProcessBus(), keys, path)  # no epoch given: t is Unix time
+    t = 1_765_000_000.25
+    rec.record(keys.floater_gps(), m.GpsFix(t=t, x=0.0, y=0.0, lat=43.71, lon=10.31, hdop=1.2,
+                                            course_rad=0.5, source="serial").encode())
+    rec.record(keys.floater_gps(), m.GpsFix(t=t + 1, x=1.0, y=0.0, lat=43.71001, lon=10.31,
+                                            source="serial").encode())
+    rec.close()
+    fixes = [r for r in read_mcap(path) if r.topic == keys.foxglove_map("floater")]
+    judge = Draft202012Validator(json.loads((FOXGLOVE_SCHEMAS / "LocationFix.json").read_text()))
+    assert len(fixes) == 2 and all(not list(judge.iter_errors(f.data)) for f in fixes)
+    first, second = (f.data for f in fixes)
+    assert first["position_covariance_type"] == 1  # APPROXIMATED, from the HDOP
+    assert first["position_covariance"][0] == pytest.approx((1.2 * 2.5) ** 2)
+    assert second["position_covariance_type"] == 0  # no HDOP: UNKNOWN
+    assert (first["latitude"], first["longitude"]) == (43.71, 10.31)
+    assert fixes[0].log_time_ns == first["timestamp"]["sec"] * 10**9 + first["timestamp"]["nsec"]
+    assert abs(fixes[0].log_time_ns / 1e9 - t) < 1e-6
