@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+from collections.abc import Callable
 
 import msgpack
 import numpy as np
@@ -146,6 +147,7 @@ class VehicleSimService:
         truth_dt_s: float = 0.5,
         depth_m: float = 1.0,
         cmd_timeout_s: float = 3.0,
+        state_heartbeat_s: float | None = None,
     ) -> None:
         self.bus, self.clock, self.keys, self.world = bus, clock, keys, world
         self.state_dt = 1.0 / state_rate_hz
@@ -156,6 +158,21 @@ class VehicleSimService:
         self.stopper = Stopper()
         self._state_keys = {n: keys.vehicle_state(n) for n in world.agents}
         self._truth_keys = {n: keys.sim_truth(n) for n in world.nodes}
+        # State on change: a sample equal to the previous one (a steady heading) is sent only
+        # as a heartbeat every ``state_heartbeat_s``; the last sample of a steady run is sent
+        # late, just before the first changed one. The agent's heading history is piecewise
+        # linear between samples (agent/heading_history.py), so the interior samples of a
+        # constant run carry nothing: it sees the same headings at the same times with a
+        # fraction of the messages. The heartbeat stays within the history's 1 s hold.
+        # None: every sample at ``state_rate_hz`` (what the ESP32 link does).
+        self.state_heartbeat_s = state_heartbeat_s
+        # The ground truth goes to ``sim/truth/<node>``, or, when the recorder runs in this
+        # process, to ``truth_sink(t, [(node, x, y, psi, u, v), ...])`` (no encoding, no bus).
+        self.truth_sink: Callable[[float, list[tuple[str, float, float, float, float, float]]],
+                                  None] | None = None
+        self._sent: dict[str, tuple[float, float, float]] = {}  # node -> (t, heading, thrust)
+        self._held: dict[str, tuple[float, float, float]] = {}  # the last sample not sent
+        self.states_skipped = 0
 
     def _apply(self, key: str, payload: bytes) -> None:
         try:
@@ -170,13 +187,31 @@ class VehicleSimService:
         self.world.set_command(node, cmd.surge_n, cmd.heading_rad)
 
     def _publish_state(self, t: float) -> None:
+        plant, index, hb = self.world.plant, self.world.index, self.state_heartbeat_s
         for n, key in self._state_keys.items():
-            i = self.world.index[n]
-            st = m.VehicleState(t=t, heading_rad=self.world.heading(n), depth_m=self.depth_m,
-                                thrust_n=float(self.world.plant.surge_n[i]))
-            self.bus.put(key, st.encode())
+            i = index[n]
+            sample = (t, float(plant.psi[i]), float(plant.surge_n[i]))
+            if hb is not None:
+                sent = self._sent.get(n)
+                if sent is not None and sample[1:] == sent[1:] and t - sent[0] < hb - _EPS:
+                    self._held[n] = sample
+                    self.states_skipped += 1
+                    continue
+                held = self._held.pop(n, None)
+                if held is not None and sample[1:] != held[1:]:
+                    self._put_state(key, held)  # the end of the steady run, late
+                self._sent[n] = sample
+            self._put_state(key, sample)
+
+    def _put_state(self, key: str, sample: tuple[float, float, float]) -> None:
+        t, heading, thrust = sample
+        st = m.VehicleState(t=t, heading_rad=heading, depth_m=self.depth_m, thrust_n=thrust)
+        self.bus.put(key, st.encode())
 
     def _publish_truth(self, t: float) -> None:
+        if self.truth_sink is not None:  # in-process run: straight to its recorder
+            self.truth_sink(t, [(n, *self.world.truth(n)) for n in self._truth_keys])
+            return
         for n, key in self._truth_keys.items():
             x, y, psi, u, v = self.world.truth(n)
             self.bus.put(key, m.Truth(t=t, x=x, y=y, psi=psi, u=u, v=v).encode())

@@ -7,8 +7,11 @@ process makes those evaluations exact and free, vectorises the integration over 
 keeps ground truth physically out of the agents' processes: an agent's controller only ever sees
 its own modem messages and its own heading and depth from the vehicle link.
 
-The world integrates lazily: ``advance_to(t)`` runs the plant (Eqs. 12-15) from its last time to
-``t`` in sub-steps of at most ``dt``; positions between steps are exactly the explicit-Euler path.
+The world integrates lazily: ``advance_to(t)`` only moves the world's time; the plant (Eqs. 12-15)
+is run from its last time to the world's time, in sub-steps of at most ``dt``, when something
+reads or commands it (a position, a heading, the truth, a command), for the whole swarm at once.
+Events that read nothing (most receptions) cost no integration; positions between steps are
+exactly the explicit-Euler path.
 
 The Floater (beyond the paper's still beacon) starts at ``floater_xy`` and either moves at the
 constant ``floater_velocity`` or follows ``floater_waypoints``: ``(t, x, y)`` points, ``t`` in
@@ -44,8 +47,9 @@ class World:
     ) -> None:
         self.agents = list(agents)
         self.index = {n: i for i, n in enumerate(self.agents)}
-        self.plant = Plant(params, x, y, psi)
+        self._plant = Plant(params, x, y, psi)
         self.t = t0
+        self._t_plant = t0  # the plant's state is at this time (<= self.t)
         self._t0 = t0
         self._floater0 = floater_xy
         self.floater_velocity = floater_velocity
@@ -62,10 +66,17 @@ class World:
         return [FLOATER, *self.agents]
 
     def advance_to(self, t: float) -> None:
-        dt = t - self.t
-        if dt > 0:
-            self.plant.advance(dt)
+        if t - self.t > 0:
             self.t = t
+
+    @property
+    def plant(self) -> Plant:
+        """The plant at the world's time (integrated on first use since it last moved)."""
+        dt = self.t - self._t_plant
+        if dt > 0:
+            self._plant.advance(dt)
+            self._t_plant = self.t
+        return self._plant
 
     def _leg(self, dt: float) -> tuple[tuple[float, float], tuple[float, float]]:
         """Position and velocity along the waypoints ``dt`` seconds after the start."""
@@ -116,9 +127,10 @@ class World:
     def cut_stale_thrust(self, timeout_s: float) -> list[str]:
         """The low-level controller stops the thrusters when commands stop (ESP32 failsafe)."""
         cut = []
+        p = self._plant  # commands only: no integration unless a thrust is cut
         for i, n in enumerate(self.agents):
-            if self.t - self.last_cmd_t[i] > timeout_s and self.plant.surge_n[i] != 0.0:
-                self.plant.set_command(i, 0.0, float(self.plant.heading_cmd[i]))
+            if self.t - self.last_cmd_t[i] > timeout_s and p.surge_n[i] != 0.0:
+                self.plant.set_command(i, 0.0, float(p.heading_cmd[i]))
                 cut.append(n)
         return cut
 

@@ -212,7 +212,7 @@ class QueueSubscription:
         self._waiter = fut
         handle = None
         if timeout is not None:
-            handle = loop.call_later(timeout, _wake, fut)
+            handle = loop.call_at(loop.time() + timeout, _wake, fut)  # = call_later
         try:
             await fut
         finally:

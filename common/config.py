@@ -92,6 +92,9 @@ class VehicleConfig:
     current_x_mps: float = 0.0
     current_y_mps: float = 0.0
     state_rate_hz: float = 5.0  # vehicle-link telemetry rate (heading, depth)
+    # Simulated link: a steady sample is repeated only this often (0: every sample; see
+    # VehicleSimService). At most 1 s, the agent's heading-history hold.
+    state_heartbeat_s: float = 0.8
     wave_velocity_mps: float = 0.0  # amplitude of the wave orbital velocity (agent/plant.py)
     wave_period_s: float = 4.0
     wave_direction_deg: float = 0.0  # where the waves travel to (compass)
@@ -331,6 +334,7 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
     _num("vehicle.current_x_mps", v.current_x_mps, lo=-5.0, hi=5.0)
     _num("vehicle.current_y_mps", v.current_y_mps, lo=-5.0, hi=5.0)
     _num("vehicle.state_rate_hz", v.state_rate_hz, lo=0.01, hi=100.0)
+    _num("vehicle.state_heartbeat_s", v.state_heartbeat_s, lo=0.0, hi=1.0)
     _num("vehicle.wave_velocity_mps", v.wave_velocity_mps, lo=0.0, hi=5.0)
     _num("vehicle.wave_period_s", v.wave_period_s, lo=0.1, hi=60.0)
     _num("vehicle.wave_direction_deg", v.wave_direction_deg, lo=-360.0, hi=360.0)

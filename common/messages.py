@@ -32,13 +32,9 @@ class Message:
     kind: ClassVar[str] = "message"
 
     def to_dict(self) -> dict[str, Any]:
-        out: dict[str, Any] = {}
-        for name, _hint, _req in _plan(type(self)):
-            v = getattr(self, name)
-            if v is None:
-                continue  # optional fields are absent rather than nil
-            out[name] = v
-        return out
+        names, values = _getter(type(self))
+        # optional fields are absent rather than nil
+        return {n: v for n, v in zip(names, values(self), strict=True) if v is not None}
 
     def encode(self) -> bytes:
         return msgpack.packb(self.to_dict(), use_bin_type=True)
@@ -59,6 +55,22 @@ def _plan(cls: type) -> list[tuple[str, Any, bool]]:
         ]
         _PLAN[cls] = p
     return p
+
+
+_GETTERS: dict[type, tuple[tuple[str, ...], Any]] = {}
+
+
+def _getter(cls: type) -> tuple[tuple[str, ...], Any]:
+    """Field names and one ``attrgetter`` of all of them, per message class (encode hot path)."""
+    g = _GETTERS.get(cls)
+    if g is None:
+        import operator
+
+        names = tuple(name for name, _h, _r in _plan(cls))
+        get = operator.attrgetter(*names)
+        g = (names, get if len(names) > 1 else (lambda o, get=get: (get(o),)))
+        _GETTERS[cls] = g
+    return g
 
 
 _SCALARS = {float: (int, float), int: (int,), bool: (bool,), str: (str,), bytes: (bytes,)}

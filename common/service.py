@@ -5,7 +5,9 @@ from __future__ import annotations
 import asyncio
 import logging
 from collections import Counter
+from collections.abc import Coroutine
 from dataclasses import dataclass, field
+from typing import Any
 
 from common.bus import BusClosed, Sample, Subscription
 from common.clock import Clock
@@ -31,10 +33,13 @@ class ErrorLog:
         return sum(self.counts.values())
 
 
-async def next_sample(sub: Subscription, clock: Clock, deadline: float | None) -> Sample | None:
-    """The next sample, or None once simulated time reaches ``deadline``; BusClosed if closed."""
+def next_sample(sub: Subscription, clock: Clock,
+                deadline: float | None) -> Coroutine[Any, Any, Sample | None]:
+    """Await it: the next sample, or None once simulated time reaches ``deadline``; BusClosed
+    if closed. (A plain function returning the subscription's wait: one coroutine frame less
+    per wait, the hottest path of a virtual-time run.)"""
     timeout = None if deadline is None else clock.loop_seconds(deadline - clock.now())
-    return await sub.get_timeout(timeout)
+    return sub.get_timeout(timeout)
 
 
 class Stopper:

@@ -68,6 +68,11 @@ class TruthRecorder:
         node = key.rsplit("/", 1)[-1]
         self.rows.setdefault(node, []).append((tr.t, tr.x, tr.y, tr.psi, tr.u, tr.v))
 
+    def take(self, t: float, rows: list[tuple[str, float, float, float, float, float]]) -> None:
+        """Truth handed over in-process (``VehicleSimService.truth_sink``), the same values."""
+        for node, x, y, psi, u, v in rows:
+            self.rows.setdefault(node, []).append((t, x, y, psi, u, v))
+
     def drain(self) -> None:
         while (s := self.sub.get_nowait()) is not None:
             self._take(s.key, s.payload)
@@ -187,6 +192,7 @@ def emulator_services(cfg: ScenarioConfig, bus: Bus, clock: Clock, keys: Keys, w
     emulator = EmulatorService(bus, clock, keys, world, profile, rng,
                                faults=FaultPlan(list(cfg.faults), seed=cfg.seed))
     vehicles = VehicleSimService(bus, clock, keys, world, state_rate_hz=cfg.vehicle.state_rate_hz,
+                                 state_heartbeat_s=cfg.vehicle.state_heartbeat_s or None,
                                  truth_dt_s=cfg.output.trajectory_dt_s,
                                  depth_m=cfg.controller.depth_m)
     return emulator, vehicles
@@ -229,6 +235,7 @@ class Swarm:
         world = build_world(cfg, clock.now())
         emulator, vehicles = emulator_services(cfg, bus, clock, keys, world, profile)
         recorder = TruthRecorder(bus, keys)
+        vehicles.truth_sink = recorder.take
         floater = floater_service(cfg, bus, clock, keys, profile)
         agents = [agent_service(cfg, bus, clock, keys, i, profile)
                   for i in range(1, cfg.agents + 1)]
@@ -250,6 +257,10 @@ class Swarm:
                 while (now := self.clock.now()) < t_end:
                     await self.clock.sleep_until(min(t_end, now + step))
                     progress(self.clock.now() - (t_end - duration_s))
+            # Services due at t_end too (e.g. the truth sample at t_end) run before the stop,
+            # whatever order asyncio gives timers of equal time.
+            for _ in range(3):
+                await asyncio.sleep(0)
             for t in tasks[1:]:
                 if t.done() and t.exception() is not None:
                     raise t.exception()  # type: ignore[misc]
