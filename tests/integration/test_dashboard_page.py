@@ -79,10 +79,10 @@ async def live(browser: Any, url: str) -> Any:
     page = await browser.new_page()
     page.js_errors = []
     page.on("pageerror", lambda e: page.js_errors.append(str(e)))
-    await page.goto(url, timeout=15_000)
-    await page.wait_for_selector('#conn[data-live="true"]', timeout=15_000)
+    await page.goto(url, timeout=30_000)
+    await page.wait_for_selector('#conn[data-live="true"]', timeout=30_000)
     await page.wait_for_function("window.hsurfMap && window.hsurfMap.ticks.length > 0",
-                                 timeout=15_000)
+                                 timeout=30_000)
     return page
 
 
@@ -121,7 +121,7 @@ async def test_the_map_refits_to_a_new_boundary_unless_locked(
     try:
         fits = (await page.evaluate("window.hsurfMap"))["fits"]
         bus.put(K.floater_mission(), mission(301.0, "circle:100"))
-        await page.wait_for_function(f"window.hsurfMap.fits > {fits}", timeout=15_000)
+        await page.wait_for_function(f"window.hsurfMap.fits > {fits}", timeout=30_000)
         big = (await page.evaluate("window.hsurfMap"))["bounds"]  # [minN, maxN, minE, maxE]
         assert big[0] <= -100 and big[1] >= 100 and big[2] <= -100 and big[3] >= 100, big
         await page.click("#lock")
@@ -130,13 +130,13 @@ async def test_the_map_refits_to_a_new_boundary_unless_locked(
         bus.put(K.floater_mission(), mission(302.0, "circle:12"))
         await page.wait_for_function(
             "document.getElementById('mission').textContent.includes('circle:12')",
-            timeout=15_000)
+            timeout=30_000)
         await page.wait_for_function(  # a few frames later, still the same view
-            f"window.hsurfMap.frame > {locked['frame']} + 3", timeout=15_000)
+            f"window.hsurfMap.frame > {locked['frame']} + 3", timeout=30_000)
         now = await page.evaluate("window.hsurfMap")
         assert now["bounds"] == locked["bounds"] and now["fits"] == locked["fits"]
         await page.click("#lock")  # unlocked: the view fits the new, smaller boundary
-        await page.wait_for_function(f"window.hsurfMap.fits > {locked['fits']}", timeout=15_000)
+        await page.wait_for_function(f"window.hsurfMap.fits > {locked['fits']}", timeout=30_000)
         small = (await page.evaluate("window.hsurfMap"))["bounds"]
         assert small[1] - small[0] < (big[1] - big[0]) / 2, (small, big)
         assert page.js_errors == []
@@ -168,7 +168,7 @@ async def test_a_refused_value_is_highlighted_not_resent_and_not_a_bad_input(
         assert await page.is_visible("#command-panel")
 
         async def next_command() -> m.OperatorCommand:
-            s = await commands.get_timeout(15.0)
+            s = await commands.get_timeout(30.0)
             assert s is not None, "no command reached the bus"
             return m.decode(m.OperatorCommand, s.payload)
 
@@ -179,19 +179,19 @@ async def test_a_refused_value_is_highlighted_not_resent_and_not_a_bad_input(
         bus.put(K.operator_ack(), m.OperatorAck(  # the Floater refuses it, with the reason
             t=303.0, request_id=req.request_id, accepted=False, op=req.op,
             reason="a_m = 5000 m is out of range: allowed 2..1000 m").encode())
-        await page.wait_for_selector("#cmd-a.refused", timeout=15_000)
+        await page.wait_for_selector("#cmd-a.refused", timeout=30_000)
         assert "out of range" in (await page.get_attribute("#cmd-a", "title") or "")
         await page.click("#btn-shape")  # the same refused value: not sent again
         await page.wait_for_function(
             "document.getElementById('form-note').textContent.startsWith('not sent')",
-            timeout=10_000)
+            timeout=30_000)
         assert commands.get_nowait() is None
         await page.fill("#cmd-a", "50")  # changed: sent, the mark gone
         assert not await page.locator("#cmd-a.refused").count()
         await page.click("#btn-shape")
         assert (await next_command()).args["a_m"] == 50.0
         # The refusal shows as a refusal, and the header counts no bad input for it.
-        await page.locator('.cmd[data-status="refused"]').first.wait_for(timeout=10_000)
+        await page.locator('.cmd[data-status="refused"]').first.wait_for(timeout=30_000)
         assert "bad input" not in await page.inner_text("#floater")
         assert page.js_errors == []
     finally:

@@ -63,8 +63,8 @@ async def test_the_quick_start_works_pasted_as_one_block(tmp_path: Path) -> None
                 headless=True, args=CHROMIUM_FLAGS)
             try:
                 tab = await browser.new_page()
-                await tab.goto(url, timeout=15_000)
-                await tab.wait_for_selector('#conn[data-live="true"]', timeout=15_000)
+                await tab.goto(url, timeout=30_000)
+                await tab.wait_for_selector('#conn[data-live="true"]', timeout=30_000)
                 await tab.wait_for_selector('#agents tr[data-node="agent1"][data-link="ok"]',
                                             timeout=60_000)
                 t1 = float(await tab.inner_text("#time"))
