@@ -370,43 +370,75 @@ class _ModemDevice(abc.ABC):
 
 
 class S2CModemDevice(_ModemDevice):
-    """An EvoLogics S2C in command mode, for one simulated node."""
+    """An EvoLogics S2C, in command mode or data mode, for one simulated node.
 
-    def __init__(self, *a: Any, **kw: Any) -> None:
+    In data mode (``mode="data"``, the S2C's default) every line it sends is framed
+    ``+++AT<command>:<len>:<body>`` and a host line without the escape ``+++`` would be raw
+    data for the acoustic link (not emulated: counted, ignored). In command mode it answers a
+    command given behind the escape in frames too, as a modem would. ``AT*SENDPBM`` loads a
+    piggy-back message that rides the next acknowledgement of a ping (the medium's ``reply``)
+    and comes out at the pinger as ``RECVPBM`` just before its ``DELIVEREDIM``. Lines go out at
+    ``baudrate`` (19200 on a serial line; none over TCP, port 9200 on a real S2C).
+    """
+
+    def __init__(self, *a: Any, mode: str = "command", baudrate: int | None = 19200,
+                 **kw: Any) -> None:
         super().__init__(*a, **kw)
+        if mode not in ("command", "data"):
+            raise ValueError(f"S2C mode {mode!r}: allowed command, data")
+        self.data_mode = mode == "data"
         self.codec = s2c.S2CDevice()
+        if isinstance(self.endpoint, TcpEndpoint):
+            baudrate = None
+        self.uart = _Uart(self.endpoint, self.hub.clock, baudrate)
         self.extended = False
         self.last_us = 0
         self._ping_dest: int | None = None
+        self.raw_data = 0
 
-    def _send(self, ev: s2c.Event) -> None:
-        self.endpoint.write(self.codec.send(ev))
+    def _send(self, ev: s2c.Event, answers: str | None = None) -> None:
+        """``ev`` to the host; ``answers``: the command it answers (None: a notification)."""
+        line = self.codec.send(ev)
+        framed = self.data_mode or (answers is not None and self.codec.escaped)
+        if framed:
+            line = s2c.frame(line, s2c.FRAME_NAME.get(answers, answers) if answers else "")
+        self.uart.write(line)
 
     def receive(self, data: bytes) -> None:
         self.codec.receive_data(data)
         for ev in self.codec.events():
+            if self.data_mode and not self.codec.escaped:
+                self.raw_data += 1  # data mode: bytes without the escape go to the water
+                self.errors.record("raw_data_not_emulated", self.node, ev)
+                continue
             self._command(ev)
 
     def _command(self, ev: s2c.DeviceEvent) -> None:
         if isinstance(ev, s2c.SendIm):
             self._sendim(ev)
+        elif isinstance(ev, s2c.SendPbm):
+            if ev.dest not in self.nodes or self.nodes[ev.dest] == self.node:
+                self._send(s2c.Error("WRONG ADDRESS"), "SENDPBM")
+                return
+            self.hub.request(self.node, "reply", payload=ev.data)
+            self._send(s2c.Ok(), "SENDPBM")
         elif isinstance(ev, s2c.QueryPropagationTime):
-            self._send(s2c.PropagationTime(self.last_us))
+            self._send(s2c.PropagationTime(self.last_us), "?T")
         elif isinstance(ev, s2c.QueryAddress):
-            self._send(s2c.Address(self.address))
+            self._send(s2c.Address(self.address), "?AL")
         elif isinstance(ev, s2c.SetAddress):
             if ev.address != self.address:
                 self.errors.record("address_mismatch", self.node, ev.address)
-            self._send(s2c.Ok())
+            self._send(s2c.Ok(), "!AL")
         elif isinstance(ev, s2c.UnknownLine):
             if ev.line == b"AT@ZX1":
                 self.extended = True
-                self._send(s2c.Ok())
+                self._send(s2c.Ok(), "@ZX")
             else:
-                self._send(s2c.Error("UNKNOWN COMMAND"))
+                self._send(s2c.Error("UNKNOWN COMMAND"), ev.line[2:12].decode("ascii", "replace"))
         elif isinstance(ev, s2c.ErrorEvent):
             self.errors.record(f"host_{ev.kind}", self.node, ev.detail)
-            self._send(s2c.Error("WRONG FORMAT"))
+            self._send(s2c.Error("WRONG FORMAT"), "")
 
     def _sendim(self, ev: s2c.SendIm) -> None:
         if ev.dest == s2c.BROADCAST:
@@ -414,7 +446,7 @@ class S2CModemDevice(_ModemDevice):
         else:
             dst = self.nodes.get(ev.dest)
             if dst is None or dst == self.node:
-                self._send(s2c.Error("WRONG ADDRESS"))
+                self._send(s2c.Error("WRONG ADDRESS"), "SENDIM")
                 return
             kind = "ping" if ev.ack else "unicast"
         if kind == "ping":
@@ -425,18 +457,21 @@ class S2CModemDevice(_ModemDevice):
         st = next((o.message for o in out if o.node == self.node and o.kind == "status"), None)
         if isinstance(st, m.ModemStatus) and st.state == "error":
             reason = st.reason.split(":", 1)[-1].strip()
-            self._send(s2c.Busy(reason) if st.reason.startswith("busy") else s2c.Error(reason))
+            self._send(s2c.Busy(reason) if st.reason.startswith("busy") else s2c.Error(reason),
+                       "SENDIM")
             return
         if kind == "ping":
             self._ping_dest = ev.dest
         self._tx_kinds.append(kind)
-        self._send(s2c.Ok())
+        self._send(s2c.Ok(), "SENDIM")
 
     def _tx_ended(self, kind: str) -> None:
         if self.extended:
             airtime = (self.hub.profile.ping_airtime_s if kind == "ping"
                        else self.hub.profile.data_airtime_s)
-            self.endpoint.write(b"SENDEND,%d,im,%d,0\r\n" % (self.address, int(airtime * 1e6)))
+            # SENDEND,addr,type,usec,dur (evins' sendend_extract)
+            self._send(s2c.UnknownLine(b"SENDEND,%d,im,%d,0" % (self.address,
+                                                                 int(airtime * 1e6))))
 
     def _event(self, o: Output) -> None:
         msg = o.message
@@ -448,6 +483,11 @@ class S2CModemDevice(_ModemDevice):
             else:
                 assert msg.travel_time_s is not None
                 self.last_us = round(msg.travel_time_s / 2 * 1e6)
+                if msg.payload and 1 <= len(msg.payload) <= s2c.MAX_IM_BYTES:
+                    # The acknowledgement carried the peer's piggy-back message.
+                    dur = int(self.hub.profile.ping_airtime_s * 1e6)
+                    self._send(s2c.RecvPbm(dest, self.address, dur, -50, 200, 0.0,
+                                           msg.payload))
                 self._send(s2c.DeliveredIm(dest))
         elif o.kind == "ping":
             assert isinstance(msg, m.PingEvent)
@@ -1133,6 +1173,7 @@ class DeviceEntry:
     kind: str
     path: str | None = None
     tcp: str | None = None
+    mode: str | None = None  # s2c: "command" (default) or "data"
 
     def endpoint(self) -> Endpoint:
         if self.path is not None:
@@ -1189,7 +1230,8 @@ class DeviceServer:
             await ep.start()
             dev: Any
             if e.kind in MODEM_DEVICES:
-                dev = MODEM_DEVICES[e.kind](self.hub, e.node, self.addresses, ep)
+                kw = {"mode": e.mode} if e.mode else {}
+                dev = MODEM_DEVICES[e.kind](self.hub, e.node, self.addresses, ep, **kw)
             elif e.kind == "esp32":
                 dev = Esp32Device(self.world, e.node, self.clock, ep)
             else:

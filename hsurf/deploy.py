@@ -64,6 +64,7 @@ class ModemSection:
     reply_airtime_s: float = 0.0
     command_timeout_s: float = 2.0
     doppler: bool = True
+    data_mode: bool = False  # EvoLogics S2C data mode (+++AT framing)
 
 
 @dataclass(frozen=True)
@@ -366,7 +367,7 @@ def driver_services(cfg: NodeConfig, bus: Any, clock: Any, keys: Any) -> list[An
             url=md.port or "", baudrate=md.baudrate, book=book,
             sound_speed_mps=md.sound_speed_mps, ping_timeout_s=md.ping_timeout_s,
             airtime_s=md.airtime_s, airtime_per_byte_s=md.airtime_per_byte_s,
-            reply_airtime_s=md.reply_airtime_s,
+            reply_airtime_s=md.reply_airtime_s, data_mode=md.data_mode,
             command_timeout_s=md.command_timeout_s, doppler=md.doppler, backoff=_backoff(cfg))
         out.append(modem_driver_class(md.driver)(bus, clock, keys, cfg.name, settings))
     vh = cfg.vehicle

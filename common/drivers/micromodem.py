@@ -150,6 +150,7 @@ class MicroModemDriver(SerialModemDriver):
                 self.errors.counts["reply_not_carried"] += 1
             return
         if kind == "ping":
+            self._release(None)  # a range still awaiting its status goes out now, without it
             p = self.start_ping(msg.dst, msg.timeout_s)
             if p is None:
                 return
@@ -315,10 +316,14 @@ class MicroModemDriver(SerialModemDriver):
         tt = ev.travel_time_s
         t = self._t_line - self._line_len * self._byte_s() - self.settings.reply_airtime_s - tt
         rng = self.settings.sound_speed_mps * tt
-        if self._reply_expected():
-            # Hold the range for the status mini-packet that follows the answer: it leaves the
-            # pinged modem right after its answer and takes one mini-packet airtime and tt.
-            window = self.settings.reply_airtime_s + 2 * tt + self.status_margin_s
+        window = min(self.settings.reply_airtime_s + 2 * tt + self.status_margin_s,
+                     p.deadline - self.now() - 0.01)
+        if self._reply_expected() and window > 0:
+            # Hold the range for the status mini-packet that follows the answer (it leaves the
+            # pinged modem right after its answer and takes one mini-packet airtime and tt), but
+            # never past the ping's own deadline: the scheduler waits no longer than that.
+            if p.timer is not None:
+                p.timer.cancel()
             timer = self.later(window, lambda: self._release(None))
             self._held = (p, rng, t, tt, timer)
             return

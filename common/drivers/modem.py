@@ -118,6 +118,8 @@ class ModemSettings:
     # Airtime of a ping's answer, from the start of the answer to its end at our modem: the
     # range is dated at the start of the answer (when the pinged modem replied).
     reply_airtime_s: float = 0.0
+    # EvoLogics data mode: every AT command behind the escape "+++", every modem line framed.
+    data_mode: bool = False
     doppler: bool = True  # publish the modem's Doppler speed (doppler_mps) where it gives one
     backoff: Backoff = field(default_factory=Backoff)
 
@@ -131,6 +133,7 @@ class _Ping:
     address: int
     timer: asyncio.TimerHandle | None = None
     t_delivered: float | None = None
+    deadline: float = float("inf")  # when the driver gives the ping up (clock time)
 
 
 class SerialModemDriver(abc.ABC):
@@ -202,6 +205,13 @@ class SerialModemDriver(abc.ABC):
         self.published[kind] += 1
         self.bus.put(self._rx_keys[kind], msg.encode())
 
+    def byte_time_s(self) -> float:
+        """A byte's time on the serial line (10 bits; nothing over TCP)."""
+        url = self.settings.url
+        if url.startswith("socket://") or self.settings.baudrate <= 0:
+            return 0.0
+        return 10.0 / self.settings.baudrate
+
     def device_error(self, kind: str, detail: object) -> None:
         """A line or frame from the modem that was dropped (counted, the first few logged)."""
         self.errors.record(f"device_{kind}", self.settings.url, detail)
@@ -225,13 +235,14 @@ class SerialModemDriver(abc.ABC):
             return None
         wait = self.settings.ping_timeout_s if timeout_s is None else max(0.0, timeout_s)
         wait += self.settings.ping_margin_s
-        p = _Ping(dst, addr)
+        p = _Ping(dst, addr, deadline=self.now() + wait)
         p.timer = self.later(wait, lambda: self.end_ping(p, None, why="no answer in its window"))
         self._ping = p
         return p
 
     def end_ping(self, p: _Ping, range_m: float | None, *, t: float | None = None,
-                 travel_time_s: float | None = None, why: str = "failed") -> None:
+                 travel_time_s: float | None = None, why: str = "failed",
+                 payload: bytes | None = None) -> None:
         """Resolve ping ``p``: a range, or a timeout (``range_m`` None, counted by ``why``)."""
         if self._ping is not p:
             return
@@ -244,7 +255,8 @@ class SerialModemDriver(abc.ABC):
             self.publish("range", m.RangeEvent(peer=p.dst, t=self.now(), timeout=True))
         else:
             self.publish("range", m.RangeEvent(peer=p.dst, t=self.now() if t is None else t,
-                                               range_m=range_m, travel_time_s=travel_time_s))
+                                               range_m=range_m, travel_time_s=travel_time_s,
+                                               payload=payload))
         self._ping_ended(p)
 
     def _ping_ended(self, p: _Ping) -> None:  # noqa: B027  (optional hook, default: nothing)

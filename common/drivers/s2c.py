@@ -8,7 +8,10 @@ The mapping of the modem keys to AT commands is the codec's (``common/protocols/
   ``FAILEDIM``, a refused command, or no ``DELIVEREDIM`` within the ping's ``timeout_s`` give
   ``rx/range {timeout: true}``.
 * ``tx/unicast`` / ``tx/broadcast``: ``AT*SENDIM,<len>,<dst or 255>,noack,<payload>``.
-* ``tx/reply``: the S2C's acknowledgements carry no data; counted and ignored.
+* ``tx/reply`` (an agent's status): ``AT*SENDPBM,<len>,<floater>,<data>``, a piggy-back
+  message that the modem sends with its next acknowledgement of the Floater's ping; the
+  Floater's modem reports it as ``RECVPBM`` before ``DELIVEREDIM`` and the driver puts it in
+  the range's payload. No extra transmission: it costs the cycle a few bytes of the ack.
 * ``RECVIM`` -> ``rx/broadcast`` (dst 255) or ``rx/unicast`` (dst ours) with ``doppler_mps`` =
   the ``velocity`` field; an acknowledged ``RECVIM`` addressed to us is a ping we answered ->
   ``rx/ping``.
@@ -17,7 +20,14 @@ The mapping of the modem keys to AT commands is the codec's (``common/protocols/
   after the packet's configured airtime; ``error`` ``busy: <reason>`` on ``BUSY``, ``bad
   request: <reason>`` on ``ERROR``, ``no answer from modem`` when a command goes unanswered.
 
-At every (re)connection the driver sets the modem's address (``AT!AL<n>``) from the address book.
+At every (re)connection the driver sets the modem's address (``AT!AL<n>``) from the address
+book and reads it back (``AT?AL``): another address is ``status error address mismatch``.
+With ``data_mode`` it speaks the S2C's data mode (``+++AT`` framing, ``common/protocols/s2c.py``);
+it reads framed and bare lines alike. ``ERROR EFAULT`` / ``ERROR OVERLOAD`` (the modem's own
+faults) are ``status error modem fault: ...``.
+
+A range is dated when the peer acknowledged: the ``DELIVEREDIM`` line's arrival, minus its time
+on the serial line, minus the acknowledgement's airtime (``reply_airtime_s``), minus ``us``.
 """
 
 from __future__ import annotations
@@ -29,6 +39,7 @@ from typing import Any
 
 from common import messages as m
 from common.drivers.modem import AddressError, SerialModemDriver, _Ping
+from common.keys import FLOATER
 from common.protocols import s2c
 
 PROBE = b"R"
@@ -60,7 +71,11 @@ class S2CDriver(SerialModemDriver):
     kind = "s2c"
 
     def _reset(self) -> None:
-        self.codec = s2c.S2CCodec()
+        self.codec = s2c.S2CCodec(data_mode=self.settings.data_mode)
+        self._t_line = 0.0
+        self._line_len = 0
+        self._pbm: dict[int, bytes] = {}  # piggy-back messages heard, by sender
+        self.address_confirmed = False
         for p in getattr(self, "_pending", ()):
             if p.timer is not None:
                 p.timer.cancel()
@@ -86,18 +101,28 @@ class S2CDriver(SerialModemDriver):
     def _on_connect(self) -> None:
         self._reset()
         # Extended notifications (SENDEND), answered OK or ERROR; the codec has no command
-        # for it, so its answer is queued by hand.
-        self.codec._pending.append("@ZX")
+        # class for it.
+        data = self.codec.send_raw(b"AT@ZX1\n", "@ZX")
         p = _Pending("@ZX")
         p.timer = self.later(self.settings.command_timeout_s, lambda: self._no_answer(p))
         self._pending.append(p)
-        self.write(b"AT@ZX1\n")
+        self.write(data)
         self._send(s2c.SetAddress(self.address), "!AL")
+        self._send(s2c.QueryAddress(), "?AL")
 
     # -- requests -----------------------------------------------------------------------------
     def _request(self, kind: str, msg: Any) -> None:
         if kind == "reply":
-            self.errors.counts["reply_not_carried"] += 1
+            if self.node == FLOATER or not 1 <= len(msg.payload) <= s2c.MAX_IM_BYTES:
+                self.errors.counts["reply_not_carried"] += 1
+                return
+            try:
+                floater = self.book.address(FLOATER)
+            except AddressError:
+                self.errors.counts["reply_not_carried"] += 1
+                return
+            # The status rides the acknowledgement of the Floater's next ping.
+            self._send(s2c.SendPbm(floater, bytes(msg.payload)), "pbm")
             return
         if kind == "ping":
             p = self.start_ping(msg.dst, msg.timeout_s)
@@ -205,9 +230,17 @@ class S2CDriver(SerialModemDriver):
             self.end_ping(p.ping, None, why=reason)
 
     def _on_bytes(self, data: bytes) -> None:
-        self.codec.receive_data(data)
-        for ev in self.codec.events():
-            self._event(ev)
+        now, bt = self.now(), self.byte_time_s()
+        start = 0
+        while start < len(data):  # line by line, each dated by the bytes after it
+            end = data.find(b"\n", start)
+            end = len(data) if end < 0 else end + 1
+            self._t_line = now - (len(data) - end) * bt
+            self._line_len = end - start
+            self.codec.receive_data(data[start:end])
+            for ev in self.codec.events():
+                self._event(ev)
+            start = end
 
     def _event(self, ev: s2c.Event) -> None:
         if isinstance(ev, s2c.Ok | s2c.Busy | s2c.Error):
@@ -215,7 +248,10 @@ class S2CDriver(SerialModemDriver):
         elif isinstance(ev, s2c.DeliveredIm):
             p = self._ping
             if p is not None and ev.dest == p.address and p.t_delivered is None:
-                p.t_delivered = self.now()
+                # When the acknowledgement began: its line's arrival, less the line's time on
+                # the serial line and the acknowledgement's airtime (the travel time follows).
+                p.t_delivered = (self._t_line - self._line_len * self.byte_time_s()
+                                 - self.settings.reply_airtime_s)
                 # Delivered: the range is coming; only the answer to AT?T can time out now.
                 if p.timer is not None:
                     p.timer.cancel()
@@ -235,9 +271,23 @@ class S2CDriver(SerialModemDriver):
                 return
             one_way = ev.us * 1e-6
             r = s2c.ranging_from_propagation_time(ev.us, self.settings.sound_speed_mps)
-            self.end_ping(p, r, t=p.t_delivered - one_way, travel_time_s=2 * one_way)
+            self.end_ping(p, r, t=p.t_delivered - one_way, travel_time_s=2 * one_way,
+                          payload=self._pbm.pop(p.address, None))
         elif isinstance(ev, s2c.Address):
-            self._pop()
+            q = self._pop()
+            if q is not None and q.what == "?AL":
+                if ev.address == self.address:
+                    self.address_confirmed = True
+                else:
+                    self.errors.counts["address_mismatch"] += 1
+                    self.status("error", f"address mismatch: the modem is {ev.address}, the "
+                                         f"configuration says {self.address}")
+        elif isinstance(ev, s2c.RecvPbm):
+            if ev.dst == self.address and self.peer(ev.src) is not None:
+                self._pbm[ev.src] = ev.data
+        elif isinstance(ev, s2c.Fault):
+            self.errors.counts["modem_fault"] += 1
+            self.status("error", f"modem fault: {ev.reason}")
         elif isinstance(ev, s2c.RecvIm):
             self._received(ev)
         elif isinstance(ev, s2c.UnknownLine):

@@ -1,4 +1,4 @@
-"""Sans-I/O codec of the EvoLogics S2C modems' AT command interface (command mode).
+"""Sans-I/O codec of the EvoLogics S2C modems' AT command interface, command and data mode.
 
 Host -> modem commands end with ``\\n``; modem -> host lines end with ``\\r\\n`` (a bare ``\\n`` is
 accepted too). Broadcast address: ``255`` (:data:`BROADCAST`). Instant messages carry 1 to 64
@@ -13,7 +13,23 @@ host -> modem                          command                        synchronou
 ``AT?T``                               :class:`QueryPropagationTime`  an integer: microseconds
 ``AT?AL``                              :class:`QueryAddress`          an integer: the address
 ``AT!AL<n>``                           :class:`SetAddress`            ``OK``
+``AT*SENDPBM,<len>,<dest>,<data>``     :class:`SendPbm`               ``OK`` (the piggy-back message
+                                                                      rides the modem's next
+                                                                      acknowledgement to ``dest``)
 =====================================  =============================  =============================
+
+Data mode
+=========
+
+An S2C in data mode (its default, and what EvoLogics' own framework, ``evins``, speaks:
+``src/role_at.erl``) sends raw bytes acoustically and takes AT commands only behind the
+escape ``+++``: the host writes ``+++AT...\n``; the modem frames every line it sends as
+``+++AT<command>:<len>:<body>\r\n``, ``<command>`` the command a synchronous answer answers
+(``+++AT*SENDIM:2:OK``, ``+++AT?T:4:1234``) and empty for a notification
+(``+++AT:45:RECVIM,6,2,3,ack,221305,-49,189,0.0026,<6 raw bytes>``), ``<len>`` the bytes of
+``<body>``. The host codec reads both modes at once (a frame starts with ``+`` where a line
+starts; command-mode lines never do) and writes ``+++`` before each command when built with
+``data_mode=True``; the device codec strips the escape and notes that the host used it.
 
 Any command may instead be answered ``BUSY <reason>`` or ``ERROR <reason>``.
 
@@ -25,8 +41,13 @@ modem -> host line                                         event
 ``ERROR <reason>``                                         :class:`Error`
 ``DELIVEREDIM,<dest>``                                     :class:`DeliveredIm`
 ``FAILEDIM,<dest>``                                        :class:`FailedIm`
-``RECVIM,<len>,<src>,<dst>,ack|noack,<duration_us>,``      :class:`RecvIm`
-``<rssi>,<integrity>,<velocity>,<data>``
+``RECVIM,[p<pid>,]<len>,<src>,<dst>,ack|noack,``           :class:`RecvIm`
+``<duration_us>,<rssi>,<integrity>,<velocity>,<data>``
+``RECVPBM,<len>,<src>,<dst>,<duration_us>,<rssi>,``         :class:`RecvPbm`
+``<integrity>,<velocity>,<data>``
+``ERROR EFAULT`` / ``ERROR OVERLOAD``                       :class:`Fault` (asynchronous: it
+                                                           answers no command, as ``evins``
+                                                           reads it)
 ``<integer>``                                              :class:`PropagationTime` or
                                                            :class:`Address`, whichever query is
                                                            pending
@@ -112,20 +133,24 @@ __all__ = [
     "Error",
     "ErrorEvent",
     "FailedIm",
+    "Fault",
     "LocalProtocolError",
     "Ok",
     "PropagationTime",
     "QueryAddress",
     "QueryPropagationTime",
     "RecvIm",
+    "RecvPbm",
     "RemoteProtocolError",
     "S2CCodec",
     "S2CDevice",
     "SendIm",
+    "SendPbm",
     "SetAddress",
     "UnknownLine",
     "encode_command",
     "encode_reply",
+    "frame",
     "ranging_from_propagation_time",
 ]
 
@@ -162,7 +187,16 @@ class SetAddress:
     address: int
 
 
-Command = SendIm | QueryPropagationTime | QueryAddress | SetAddress
+@dataclass(frozen=True, slots=True)
+class SendPbm:
+    """``AT*SENDPBM``: a piggy-back message for ``dest``, sent with the modem's next
+    acknowledgement of one of ``dest``'s instant messages."""
+
+    dest: int
+    data: bytes
+
+
+Command = SendIm | QueryPropagationTime | QueryAddress | SetAddress | SendPbm
 
 
 # -- events (modem -> host) ---------------------------------------------------------------------
@@ -212,6 +246,26 @@ class RecvIm:
 
 
 @dataclass(frozen=True, slots=True)
+class RecvPbm:
+    """``RECVPBM``: a piggy-back message that came with an acknowledgement."""
+
+    src: int
+    dst: int
+    duration_us: int
+    rssi: int
+    integrity: int
+    velocity_mps: float
+    data: bytes
+
+
+@dataclass(frozen=True, slots=True)
+class Fault:
+    """``ERROR EFAULT`` / ``ERROR OVERLOAD``: the modem reports a fault of its own."""
+
+    reason: str
+
+
+@dataclass(frozen=True, slots=True)
 class PropagationTime:
     """Answer to ``AT?T``: one-way propagation time in microseconds."""
 
@@ -233,10 +287,14 @@ class UnknownLine:
 
 
 Event = (
-    Ok | Busy | Error | DeliveredIm | FailedIm | RecvIm | PropagationTime | Address
-    | UnknownLine | ErrorEvent
+    Ok | Busy | Error | DeliveredIm | FailedIm | RecvIm | RecvPbm | Fault | PropagationTime
+    | Address | UnknownLine | ErrorEvent
 )
-DeviceEvent = SendIm | QueryPropagationTime | QueryAddress | SetAddress | UnknownLine | ErrorEvent
+DeviceEvent = (
+    SendIm | SendPbm | QueryPropagationTime | QueryAddress | SetAddress | UnknownLine
+    | ErrorEvent
+)
+ASYNC_FAULTS = ("EFAULT", "OVERLOAD")
 
 
 def ranging_from_propagation_time(us: float, sound_speed: float = 1500.0) -> float:
@@ -273,11 +331,28 @@ def encode_command(cmd: Command) -> bytes:
     if isinstance(cmd, SetAddress):
         _check_address("address", cmd.address, 1, BROADCAST - 1)
         return b"AT!AL%d\n" % cmd.address
+    if isinstance(cmd, SendPbm):
+        _check_address("dest", cmd.dest, 1, BROADCAST - 1)
+        if not isinstance(cmd.data, bytes | bytearray) or not 1 <= len(cmd.data) <= MAX_IM_BYTES:
+            raise LocalProtocolError(
+                f"piggy-back message of {len(cmd.data)} bytes, must be 1..{MAX_IM_BYTES}"
+            )
+        return b"AT*SENDPBM,%d,%d,%s\n" % (len(cmd.data), cmd.dest, bytes(cmd.data))
     raise LocalProtocolError(f"not an S2C command: {cmd!r}")
 
 
 _PENDING_NAME = {SendIm: "SENDIM", QueryPropagationTime: "?T", QueryAddress: "?AL",
-                 SetAddress: "!AL"}
+                 SetAddress: "!AL", SendPbm: "SENDPBM"}
+# The command field of a data-mode answer's frame (``+++AT*SENDIM:2:OK``).
+FRAME_NAME = {"SENDIM": "*SENDIM", "?T": "?T", "?AL": "?AL", "!AL": "!AL",
+              "SENDPBM": "*SENDPBM", "@ZX": "@ZX"}
+
+
+def frame(line: bytes, command: str = "") -> bytes:
+    """One modem line (``encode_reply``'s bytes) as a data-mode frame:
+    ``+++AT<command>:<len>:<body>\r\n``; ``command`` empty for a notification."""
+    body = line[:-2] if line.endswith(b"\r\n") else line.rstrip(b"\n")
+    return b"+++AT%s:%d:%s\r\n" % (command.encode("ascii"), len(body), body)
 
 
 def _reason(text: str) -> str:
@@ -307,6 +382,14 @@ def encode_reply(ev: Event) -> bytes:
             f"{ev.integrity},{ev.velocity_mps:.4f},"
         )
         return head.encode() + ev.data + b"\r\n"
+    if isinstance(ev, RecvPbm):
+        if not 1 <= len(ev.data) <= MAX_IM_BYTES:
+            raise LocalProtocolError(f"piggy-back message of {len(ev.data)} bytes")
+        head = (f"RECVPBM,{len(ev.data)},{ev.src},{ev.dst},{ev.duration_us},{ev.rssi},"
+                f"{ev.integrity},{ev.velocity_mps:.4f},")
+        return head.encode() + ev.data + b"\r\n"
+    if isinstance(ev, Fault):
+        return f"ERROR {_reason(ev.reason)}\r\n".encode()
     if isinstance(ev, PropagationTime):
         return b"%d\r\n" % ev.us
     if isinstance(ev, Address):
@@ -318,11 +401,22 @@ def encode_reply(ev: Event) -> bytes:
 
 # -- the line machine shared by both sides -------------------------------------------------------
 
-_LINE, _DATA, _TRAILER, _SKIP = range(4)
+_LINE, _DATA, _TRAILER, _SKIP, _FRAME_HEAD, _FRAME_BODY, _FRAME_END = range(7)
 _LINE_SPECIAL = re.compile(rb"[,\n]")
 _INT = re.compile(rb"-?\d+")
 _UINT = re.compile(rb"\d+")
 _DECIMAL = re.compile(rb"-?(\d+(\.\d*)?|\.\d+)")
+_FRAME = re.compile(rb"\+\+\+AT([^:]{0,16}):(\d{1,4}):")
+_FRAME_HEAD_MAX = 28  # "+++AT" + a command of up to 16 characters + ":9999:"
+
+
+def _next_frame(data: bytes) -> int | None:
+    """Where a data-mode frame (or the start of one, at the end of ``data``) begins."""
+    for i in range(len(data)):
+        tail = data[i:i + 5]
+        if data[i] == 0x2B and b"+++AT"[:len(tail)] == tail:
+            return i
+    return None
 
 
 def _printable(line: bytes) -> bool:
@@ -336,11 +430,13 @@ def _uint(text: bytes, name: str, hi: int) -> int:
 
 
 class _LineStream(abc.ABC):
-    """Lines ending in ``\\n``; one message type whose tail is ``<len>`` raw bytes."""
+    """Lines ending in ``\\n``; message types whose tail is ``<len>`` raw bytes; data-mode
+    frames ``+++AT<command>:<len>:<body>\\r\\n`` around any of them."""
 
-    _tail_prefix: ClassVar[bytes]
-    _tail_commas: ClassVar[int]
+    # prefix -> commas up to the raw data (one more after an optional ``p<pid>,`` field)
+    _tails: ClassVar[dict[bytes, int]]
     _line_shape: ClassVar[re.Pattern[bytes]]  # what a well-formed line of this side looks like
+    _frames: ClassVar[bool] = False  # this side reads data-mode frames
 
     def __init__(self, *, max_line: int = 512) -> None:
         if max_line < 32:
@@ -355,12 +451,23 @@ class _LineStream(abc.ABC):
         self._need = 0
         self._cr = False
         self._header: Any = None
+        self._fhead = bytearray()
+        self._fbody = bytearray()
+        self._fcmd = b""
+        self._inner = False
+        self.frames = 0  # data-mode frames read
+        self.frame_command: str | None = None  # the command field of the frame being read
 
     def receive_data(self, data: bytes) -> None:
         pos, n = 0, len(data)
         while pos < n:
             st = self._state
             if st == _LINE:
+                if (self._frames and not self._inner and not self._buf
+                        and data[pos] == 0x2B):  # "+": a data-mode frame starts
+                    self._state = _FRAME_HEAD
+                    self._fhead.clear()
+                    continue
                 m = _LINE_SPECIAL.search(data, pos)
                 end = n if m is None else m.start()
                 if end > pos and not self._append(data[pos:end]):
@@ -397,12 +504,73 @@ class _LineStream(abc.ABC):
                     self._state = _SKIP
                 if self._state != _TRAILER:
                     self._buf.clear()
+            elif st == _FRAME_HEAD:
+                ch = data[pos]
+                pos += 1
+                self._fhead.append(ch)
+                if ch == 0x3A and self._fhead.count(b":") == 2:  # the second ":"
+                    fm = _FRAME.fullmatch(bytes(self._fhead))
+                    if fm is None:
+                        self._error("bad_frame", bytes(self._fhead), "not +++AT<cmd>:<len>:")
+                        self._state = _SKIP
+                    else:
+                        self._fcmd = fm.group(1)
+                        self._need = int(fm.group(2))
+                        self._fbody.clear()
+                        self._state = _FRAME_BODY if self._need else _FRAME_END
+                        self._cr = False
+                elif ch == 0x0A or len(self._fhead) > _FRAME_HEAD_MAX:
+                    self._error("bad_frame", bytes(self._fhead), "not +++AT<cmd>:<len>:")
+                    self._state = _LINE if ch == 0x0A else _SKIP
+            elif st == _FRAME_BODY:
+                take = min(self._need, n - pos)
+                self._fbody += data[pos:pos + take]
+                self._need -= take
+                pos += take
+                if self._need == 0:
+                    self._state = _FRAME_END
+                    self._cr = False
+            elif st == _FRAME_END:
+                ch = data[pos]
+                pos += 1
+                if ch == 0x0D and not self._cr:
+                    self._cr = True
+                elif ch == 0x0A:
+                    self._state = _LINE
+                    self._framed(bytes(self._fcmd), bytes(self._fbody))
+                else:
+                    self._error("bad_length", bytes(self._fhead) + bytes(self._fbody),
+                                "the frame's body is not followed by the line end")
+                    # Resynchronise on the next frame inside what was taken for the body (a
+                    # wrong length must not swallow the frame after it).
+                    rest = bytes(self._fbody) + bytes([ch])
+                    at = _next_frame(rest)
+                    self._state = _SKIP if ch != 0x0A else _LINE
+                    if at is not None:
+                        self._state = _LINE
+                        self.receive_data(rest[at:])
             else:  # _SKIP
                 i = data.find(b"\n", pos)
                 if i < 0:
                     break
                 pos = i + 1
                 self._state = _LINE
+
+    def _framed(self, command: bytes, body: bytes) -> None:
+        """One data-mode frame: its body is one line of the protocol, parsed as such."""
+        self.frames += 1
+        self.frame_command = command.decode("ascii", "replace")
+        self._inner = True
+        try:
+            self.receive_data(body + b"\r\n")
+            if self._state != _LINE:  # the body was not one whole line
+                self._error("bad_frame", body[:60], "the frame's body is not one whole line")
+                self._buf.clear()
+                self._data.clear()
+                self._state = _LINE
+        finally:
+            self._inner = False
+            self.frame_command = None
 
     def next_event(self) -> Any:
         return self._out.popleft() if self._out else None
@@ -426,31 +594,43 @@ class _LineStream(abc.ABC):
         return True
 
     def _maybe_header(self) -> None:
-        idx = self._buf.find(self._tail_prefix)
-        if idx < 0 or self._buf.count(b",", idx) != self._tail_commas:
+        for prefix, commas in self._tails.items():
+            idx = self._buf.find(prefix)
+            if idx < 0:
+                continue
+            after = self._buf[idx + len(prefix):]
+            if after.startswith(b"p"):  # a protocol id (``RECVIM,p0,...``, evins)
+                commas += 1
+            if self._buf.count(b",", idx) != commas:
+                return
+            junk = bytes(self._buf[:idx])
+            if junk == b"+++":
+                self._escaped()
+            elif junk.strip():
+                self._error("garbage", junk, f"bytes before {prefix!r}")
+            header = bytes(self._buf[idx:])
+            try:
+                self._need, self._header = self._parse_header(prefix, header)
+            except RemoteProtocolError as e:
+                self._error(e.kind, header, e.detail)
+                self._buf.clear()
+                self._state = _SKIP
+                return
+            del self._buf[:idx]
+            self._data.clear()
+            self._state = _DATA
             return
-        junk = bytes(self._buf[:idx])
-        if junk.strip():
-            self._error("garbage", junk, f"bytes before {self._tail_prefix!r}")
-        header = bytes(self._buf[idx:])
-        try:
-            self._need, self._header = self._parse_header(header)
-        except RemoteProtocolError as e:
-            self._error(e.kind, header, e.detail)
-            self._buf.clear()
-            self._state = _SKIP
-            return
-        del self._buf[:idx]
-        self._data.clear()
-        self._state = _DATA
+
+    def _escaped(self) -> None:  # noqa: B027  (optional hook, default: nothing)
+        """The device side: a command came behind the data-mode escape ``+++``."""
 
     def _complete_line(self) -> None:
         line = bytes(self._buf[:-1] if self._buf.endswith(b"\r") else self._buf)
         self._buf.clear()
         if not line.strip():
             return
-        if self._tail_prefix in line:
-            self._error("truncated", line, f"line ends inside a {self._tail_prefix!r} header")
+        if any(p in line for p in self._tails):
+            self._error("truncated", line, "line ends inside a header of raw data")
             return
         if not _printable(line) or not self._line_shape.fullmatch(line):
             self._error("garbage", line, "not a modem line")
@@ -470,7 +650,7 @@ class _LineStream(abc.ABC):
 
     # overridden by each side
     @abc.abstractmethod
-    def _parse_header(self, header: bytes) -> tuple[int, Any]:
+    def _parse_header(self, prefix: bytes, header: bytes) -> tuple[int, Any]:
         """Implemented by each subclass."""
 
     @abc.abstractmethod
@@ -483,15 +663,20 @@ class _LineStream(abc.ABC):
 
 
 class S2CCodec(_LineStream):
-    """Host side: modem bytes in, :data:`Event` s out; commands in, bytes out."""
+    """Host side: modem bytes in, :data:`Event` s out; commands in, bytes out.
 
-    _tail_prefix = b"RECVIM,"
-    _tail_commas = 9
+    Reads command-mode lines and data-mode frames alike; ``data_mode`` makes :meth:`send`
+    put the escape ``+++`` before every command.
+    """
+
+    _tails: ClassVar[dict[bytes, int]] = {b"RECVIM,": 9, b"RECVPBM,": 8}
     _line_shape = re.compile(rb"[A-Z][A-Z0-9_]*([ ,].*)?|-?\d+")
+    _frames = True
 
-    def __init__(self, *, max_line: int = 512) -> None:
+    def __init__(self, *, max_line: int = 512, data_mode: bool = False) -> None:
         super().__init__(max_line=max_line)
         self._pending: deque[str] = deque()
+        self.data_mode = data_mode
 
     @property
     def pending(self) -> tuple[str, ...]:
@@ -505,7 +690,12 @@ class S2CCodec(_LineStream):
         """Encode ``command`` and remember it awaits an answer."""
         data = encode_command(command)
         self._pending.append(_PENDING_NAME[type(command)])
-        return data
+        return b"+++" + data if self.data_mode else data
+
+    def send_raw(self, line: bytes, name: str) -> bytes:
+        """A command this codec has no class for (``AT@ZX1``), awaiting an answer as ``name``."""
+        self._pending.append(name)
+        return (b"+++" if self.data_mode else b"") + line
 
     def next_event(self) -> Event | None:
         return super().next_event()
@@ -516,22 +706,29 @@ class S2CCodec(_LineStream):
     def _pop(self) -> str | None:
         return self._pending.popleft() if self._pending else None
 
-    def _parse_header(self, header: bytes) -> tuple[int, Any]:
-        f = header.split(b",")[1:9]
+    def _parse_header(self, prefix: bytes, header: bytes) -> tuple[int, Any]:
+        f = header.split(b",")[1:]
+        if f and f[0].startswith(b"p"):  # RECVIM,p<pid>,...: the protocol id is not ours
+            f = f[1:]
         n = _uint(f[0], "len", 1 << 16)
         if not 1 <= n <= MAX_IM_BYTES:
             raise RemoteProtocolError("bad_header", f"len {n} not in 1..{MAX_IM_BYTES}")
         src = _uint(f[1], "src", 255)
         dst = _uint(f[2], "dst", 255)
-        if f[3] not in (b"ack", b"noack"):
+        if prefix == b"RECVPBM,":
+            f = [*f[:3], b"noack", *f[3:]]  # no flag field: the same layout from here on
+        if f[3] not in (b"ack", b"noack", b"force"):
             raise RemoteProtocolError("bad_header", f"flag {f[3][:20]!r}")
         duration = _uint(f[4], "duration", 1 << 32)
         if not _INT.fullmatch(f[5]) or not _INT.fullmatch(f[6]) or not _DECIMAL.fullmatch(f[7]):
             raise RemoteProtocolError("bad_header", "rssi, integrity or velocity")
-        return n, (src, dst, f[3] == b"ack", duration, int(f[5]), int(f[6]), float(f[7]))
+        return n, (prefix, src, dst, f[3] == b"ack", duration, int(f[5]), int(f[6]),
+                   float(f[7]))
 
-    def _binary(self, header: Any, data: bytes) -> RecvIm:
-        src, dst, ack, duration, rssi, integrity, velocity = header
+    def _binary(self, header: Any, data: bytes) -> RecvIm | RecvPbm:
+        prefix, src, dst, ack, duration, rssi, integrity, velocity = header
+        if prefix == b"RECVPBM,":
+            return RecvPbm(src, dst, duration, rssi, integrity, velocity, data)
         return RecvIm(src, dst, ack, duration, rssi, integrity, velocity, data)
 
     def _line(self, line: bytes) -> Event | None:
@@ -540,7 +737,10 @@ class S2CCodec(_LineStream):
         if line == b"BUSY" or line.startswith(b"BUSY "):
             return Busy(line[5:].decode("ascii").strip(), self._pop())
         if line == b"ERROR" or line.startswith(b"ERROR "):
-            return Error(line[6:].decode("ascii").strip(), self._pop())
+            reason = line[6:].decode("ascii").strip()
+            if reason in ASYNC_FAULTS and not self.frame_command:
+                return Fault(reason)  # a fault of the modem's, no command's answer
+            return Error(reason, self._pop())
         for prefix, cls in ((b"DELIVEREDIM,", DeliveredIm), (b"FAILEDIM,", FailedIm)):
             if line.startswith(prefix):
                 text = line[len(prefix):]
@@ -560,11 +760,17 @@ class S2CCodec(_LineStream):
 
 
 class S2CDevice(_LineStream):
-    """Modem side, for fake modems: host bytes in, :data:`DeviceEvent` s out."""
+    """Modem side, for fake modems: host bytes in, :data:`DeviceEvent` s out.
 
-    _tail_prefix = b"AT*SENDIM,"
-    _tail_commas = 4
+    ``escaped`` tells whether the last command came behind the data-mode escape ``+++``.
+    """
+
+    _tails: ClassVar[dict[bytes, int]] = {b"AT*SENDIM,": 4, b"AT*SENDPBM,": 3}
     _line_shape = re.compile(rb"AT.*|\+\+\+.*")
+
+    def __init__(self, *, max_line: int = 512) -> None:
+        super().__init__(max_line=max_line)
+        self.escaped = False
 
     def next_event(self) -> DeviceEvent | None:
         return super().next_event()
@@ -575,19 +781,44 @@ class S2CDevice(_LineStream):
     def send(self, event: Event) -> bytes:
         return encode_reply(event)
 
-    def _parse_header(self, header: bytes) -> tuple[int, Any]:
-        f = header.split(b",")[1:4]
+    def _escaped(self) -> None:
+        self.escaped = True
+
+    def _parse_header(self, prefix: bytes, header: bytes) -> tuple[int, Any]:
+        f = header.split(b",")[1:]
+        if f and f[0].startswith(b"p"):
+            f = f[1:]
         n = _uint(f[0], "len", 1 << 16)
         if not 1 <= n <= MAX_IM_BYTES:
             raise RemoteProtocolError("bad_header", f"len {n} not in 1..{MAX_IM_BYTES}")
         dest = _uint(f[1], "dest", 255)
+        if prefix == b"AT*SENDPBM,":
+            return n, (prefix, dest, False)
         if f[2] not in (b"ack", b"noack"):
             raise RemoteProtocolError("bad_header", f"flag {f[2][:20]!r}")
-        return n, (dest, f[2] == b"ack")
+        return n, (prefix, dest, f[2] == b"ack")
 
-    def _binary(self, header: Any, data: bytes) -> SendIm:
-        dest, ack = header
+    def _binary(self, header: Any, data: bytes) -> SendIm | SendPbm:
+        prefix, dest, ack = header
+        if prefix == b"AT*SENDPBM,":
+            return SendPbm(dest, data)
         return SendIm(dest, data, ack)
+
+    def _complete_line(self) -> None:
+        # Commands come with or without the escape; a SENDIM's escape is seen by its header.
+        if self._buf.startswith(b"+++"):
+            self.escaped = True
+            del self._buf[:3]
+        elif self._buf.strip():
+            self.escaped = False
+        super()._complete_line()
+
+    def _maybe_header(self) -> None:
+        before = self.escaped
+        self.escaped = False
+        super()._maybe_header()
+        if self._state != _DATA:
+            self.escaped = before
 
     def _line(self, line: bytes) -> DeviceEvent | None:
         if line == b"AT?T":

@@ -96,16 +96,21 @@ class Rig:
         return ep
 
     async def modem(self, node: str, kind: str = "s2c", *, tcp: bool = False,
-                    doppler: bool = True) -> tuple[Any, Any]:
-        """An emulated modem of ``node`` and the real driver on its port."""
+                    doppler: bool = True, mode: str = "command") -> tuple[Any, Any]:
+        """An emulated modem of ``node`` and the real driver on its port (``mode``: the S2C's
+        command or data mode, on both sides)."""
         ep = await self.endpoint(f"{node}-modem", tcp)
-        dev_cls = S2CModemDevice if kind == "s2c" else MicroModemModemDevice
         drv_cls = S2CDriver if kind == "s2c" else MicroModemDriver
-        dev = dev_cls(self.hub, node, ADDRESSES, ep)
+        dev: Any
+        if kind == "s2c":
+            dev = S2CModemDevice(self.hub, node, ADDRESSES, ep, mode=mode)
+        else:
+            dev = MicroModemModemDevice(self.hub, node, ADDRESSES, ep)
         book = AddressBook(ADDRESSES, 255 if kind == "s2c" else 0)
         settings = ModemSettings(url=ep.url, baudrate=19200, book=book, doppler=doppler,
                                  airtime_s=self.hub.profile.data_airtime_s,
-                                 backoff=Backoff(**FAST_BACKOFF))
+                                 reply_airtime_s=self.hub.profile.ping_airtime_s,
+                                 data_mode=mode == "data", backoff=Backoff(**FAST_BACKOFF))
         drv = self.start(drv_cls(self.bus, self.clock, self.keys, node, settings))
         return dev, drv
 

@@ -378,3 +378,90 @@ def test_events_do_not_depend_on_how_the_stream_is_split(pieces: list[bytes],
         return _host_with_queries(*[QueryAddress()] * 20)
 
     assert feed(make, chunks) == feed(make, [stream])
+
+
+# -- data mode (``+++AT<command>:<len>:<body>``) -------------------------------------------------
+# Outside judges: EvoLogics' own framework, evins (src/role_at.erl: bes_split, answer_split,
+# recv_extract_helper), and traffic logged from real modems: the RECVIM frames below are a TCP
+# (port 9200) capture quoted in a public ROS 2 node for a Blueye drone's EvoLogics USBL; "ERROR
+# EFAULT" is the asynchronous fault an EvoLogics test script expects ("+++AT:12:ERROR EFAULT");
+# "+++AT!AR:2:OK" is the answer a public USBL driver (Brazilian-Institute-of-Robotics/
+# drivers-usbl_evologics) waits for; RECVIM with a protocol id ("p0") is evins' newer layout.
+
+import common.protocols.s2c as s2c  # noqa: E402
+
+LOGGED = (
+    b"+++AT:45:RECVIM,6,2,3,ack,221305,-49,189,0.0026,E\x1d\x00\xf4\xff%\r\n"
+    b"+++AT:45:RECVIM,6,2,3,ack,221305,-50,172,0.0228,E\x1d\x00\xf3\xff%\r\n"
+    b"+++AT:46:RECVIM,6,2,3,ack,221305,-49,211,-0.0095,E\x1d\x00\xf4\xff%\r\n"
+    b"+++AT:46:RECVIM,6,2,3,ack,221305,-51,132,-0.0185,E\x1d\x00\xf4\xff$\r\n"
+    b"+++AT:12:ERROR EFAULT\r\n"
+    b"+++AT:61:RECVIM,p0,18,2,3,ack,340015,-32,133,0.0534,[lat 63.44 lon 10]\r\n"
+)
+
+
+def test_logged_data_mode_frames_decode_at_every_split() -> None:
+    events = assert_split_invariant(S2CCodec, LOGGED)
+    assert events == [
+        RecvIm(2, 3, True, 221305, -49, 189, 0.0026, b"E\x1d\x00\xf4\xff%"),
+        RecvIm(2, 3, True, 221305, -50, 172, 0.0228, b"E\x1d\x00\xf3\xff%"),
+        RecvIm(2, 3, True, 221305, -49, 211, -0.0095, b"E\x1d\x00\xf4\xff%"),
+        RecvIm(2, 3, True, 221305, -51, 132, -0.0185, b"E\x1d\x00\xf4\xff$"),
+        s2c.Fault("EFAULT"),  # asynchronous: it answers no command
+        RecvIm(2, 3, True, 340015, -32, 133, 0.0534, b"[lat 63.44 lon 10]"),
+    ]
+
+
+def test_data_mode_answers_are_matched_to_their_commands() -> None:
+    codec = S2CCodec(data_mode=True)
+    assert codec.send(SetAddress(2)) == b"+++AT!AL2\n"  # the escape before every command
+    assert codec.send(QueryPropagationTime()) == b"+++AT?T\n"
+    assert codec.send(SendIm(3, b"hi", ack=True)) == b"+++AT*SENDIM,2,3,ack,hi\n"
+    stream = (b"+++AT!AL:2:OK\r\n" b"+++AT?T:4:1234\r\n" b"+++AT*SENDIM:12:BUSY BACKOFF\r\n"
+              b"+++AT:13:DELIVEREDIM,3\r\n")
+    codec.receive_data(stream)
+    assert list(codec.events()) == [Ok("!AL"), PropagationTime(1234),
+                                    Busy("BACKOFF", "SENDIM"), DeliveredIm(3)]
+    assert codec.frames == 4 and not codec.errors
+
+
+def test_command_and_data_mode_lines_mix() -> None:
+    stream = b"OK\r\n+++AT:13:DELIVEREDIM,3\r\nFAILEDIM,4\r\n"
+    events = assert_split_invariant(lambda: _host_with_queries(SendIm(3, b"x")), stream)
+    assert events == [Ok("SENDIM"), DeliveredIm(3), FailedIm(4)]
+
+
+@pytest.mark.parametrize(("bad", "kind"), [
+    (b"+++AT:5:OK\r\n", "bad_length"),  # the body is 2 bytes, not 5
+    (b"+++XY:2:OK\r\n", "bad_frame"),
+    (b"+++AT:OK\r\n", "bad_frame"),
+    (b"+++AT:3:ok!\r\n", "garbage"),  # a body that is no modem line
+])
+def test_bad_frames_are_counted_and_reading_goes_on(bad: bytes, kind: str) -> None:
+    codec = S2CCodec()
+    codec.receive_data(bad + b"+++AT:13:DELIVEREDIM,7\r\n")
+    events = list(codec.events())
+    assert events[-1] == DeliveredIm(7)
+    assert codec.errors[kind] >= 1
+
+
+def test_piggy_back_messages() -> None:
+    assert encode_command(s2c.SendPbm(1, b"st,\r\n")) == b"AT*SENDPBM,5,1,st,\r\n\n"
+    dev = S2CDevice()
+    dev.receive_data(b"+++AT*SENDPBM,5,1,st,\r\n\n")
+    assert list(dev.events()) == [s2c.SendPbm(1, b"st,\r\n")] and dev.escaped
+    line = encode_reply(s2c.RecvPbm(2, 1, 5000, -40, 190, 0.12, b"st,\r\n"))
+    assert line == b"RECVPBM,5,2,1,5000,-40,190,0.1200,st,\r\n\r\n"
+    events = assert_split_invariant(S2CCodec, s2c.frame(line) + line)
+    assert events == [s2c.RecvPbm(2, 1, 5000, -40, 190, 0.12, b"st,\r\n")] * 2
+
+
+def test_the_modem_side_notes_the_escape() -> None:
+    dev = S2CDevice()
+    dev.receive_data(b"+++AT?T\n")
+    assert list(dev.events()) == [QueryPropagationTime()] and dev.escaped
+    dev.receive_data(b"AT?AL\n")
+    assert list(dev.events()) == [QueryAddress()] and not dev.escaped
+    dev.receive_data(b"+++AT*SENDIM,1,2,ack,R\n")
+    assert list(dev.events()) == [SendIm(2, b"R", True)] and dev.escaped
+    assert s2c.frame(b"OK\r\n", "*SENDIM") == b"+++AT*SENDIM:2:OK\r\n"
