@@ -95,7 +95,7 @@ def access_control(fleet: str, agents: list[str], *, operators: tuple[str, ...] 
         rules.append({"id": "command-only", "messages": put, "flows": ["ingress"],
                       "permission": "deny",
                       "key_exprs": [f"{p}/{s}/**" for s in ("modem", "vehicle", "sim",
-                                                             "telemetry", "alive")]
+                                                             "telemetry", "alive", "clock")]
                       + [f"{p}/operator/ack"]})
         subjects.append({"id": "operators", "usernames": list(operators)})
         policies.append({"id": "operators-command", "rules": ["command-only"],
