@@ -57,7 +57,7 @@ from typing import Any
 import zenoh
 
 from common import messages as m
-from common.bus import QueueSubscription, Sample, _match, validate_keyexpr
+from common.bus import InProcessBus, QueueSubscription, Sample, _match, validate_keyexpr
 from common.clock import VirtualTimeLoop
 from common.keys import FLOATER, KeyError_, Keys, agent_id_of, lockstep_route
 from common.zenoh_bus import QoS, ZenohBus
@@ -66,6 +66,7 @@ log = logging.getLogger("hsurf.lockstep")
 
 EMULATOR = "emulator"  # the time master's node name (its liveliness token alive/emulator)
 EXIT_MASTER_GONE = 3
+RESOLUTION_S = 1e-9  # VirtualTimeLoop's clock resolution: timers closer than this run together
 REPEAT_REPORT_S = 2.0  # wall seconds a blocked node waits before it repeats its report
 
 _CC = zenoh.CongestionControl
@@ -137,7 +138,7 @@ class LockstepLoop(VirtualTimeLoop):
         sel.loop = self
         self._vt = float(start)
         self.allow_real_wait = True
-        self._clock_resolution = 1e-9
+        self._clock_resolution = RESOLUTION_S
         self.coordinator: Coordinator | None = None
 
     def _run_once(self) -> None:
@@ -612,9 +613,7 @@ class MasterClock(Coordinator):
                 self._grant(r.node, mem, now, reason="join")  # tells it the present
             return
         if r.join:
-            if self.started:  # our answer crossed its repeated join: again
-                self._grant(r.node, mem, now, reason="join")
-            return
+            return  # a repeated join (it waited for the others): our answer is on its way
         if r.sent != mem.recv_from:
             self.order_errors += 1
             log.error("lockstep: %s reports %d sent, %d arrived before the report", r.node,
@@ -633,7 +632,7 @@ class MasterClock(Coordinator):
 
     def _settled(self, mem: _Member, now: float) -> bool:
         return (mem.reported and mem.received == mem.sent_to and mem.sent == mem.recv_from
-                and (mem.next_t is None or mem.next_t > now))
+                and (mem.next_t is None or mem.next_t >= now + RESOLUTION_S))
 
     def on_idle(self, now: float, next_t: float | None) -> int:
         self._take_alive(now)
@@ -679,7 +678,8 @@ class MasterClock(Coordinator):
         self.grants += 1
         self.loop.set_time(t)
         for node, mem in self.members.items():
-            if mem.next_t is not None and mem.next_t <= t:
+            # Timers within the loop's resolution of t run at t, as in one event loop.
+            if mem.next_t is not None and mem.next_t < t + RESOLUTION_S:
                 self._grant(node, mem, t)
         if t >= self._next_progress:
             self._next_progress = t + self.progress_every_s
@@ -705,5 +705,95 @@ class MasterClock(Coordinator):
         self.finish(reason)
 
 
+# -- the lockstep order in one process ---------------------------------------------------------
+
+
+class _PhasedSelector(selectors.DefaultSelector):
+    """When the loop is idle: deliver what the bus holds, else jump to the next timer."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.loop: LockstepOrderLoop | None = None
+
+    def select(self, timeout: float | None = None) -> list[tuple[selectors.SelectorKey, int]]:
+        ready = super().select(0)
+        loop = self.loop
+        if ready or timeout == 0 or loop is None:
+            return ready
+        if loop.bus is not None and loop.bus.release():
+            return []
+        waiters, loop.idle_waiters = loop.idle_waiters, []
+        if waiters:  # everything of this instant is done: wake those who waited for that
+            for w in waiters:
+                if not w.done():
+                    w.set_result(None)
+            return []
+        nxt = loop.next_timer()
+        if nxt is None:
+            raise RuntimeError("virtual time deadlock: no timer is scheduled and nothing is "
+                               "ready to run")
+        loop.set_time(nxt)
+        return []
+
+
+class LockstepOrderLoop(LockstepLoop):
+    """A :class:`LockstepLoop` for one process: time jumps to the next timer exactly (as the
+    master grants it) once :class:`LockstepOrderBus` has nothing left to deliver."""
+
+    def __init__(self, start: float = 0.0) -> None:
+        sel = _PhasedSelector()
+        asyncio.SelectorEventLoop.__init__(self, sel)
+        sel.loop = self
+        self._vt = float(start)
+        self.allow_real_wait = False
+        self._clock_resolution = RESOLUTION_S
+        self.coordinator = None
+        self.bus: LockstepOrderBus | None = None
+        self.idle_waiters: list[asyncio.Future[None]] = []
+
+    async def until_idle(self) -> None:
+        """Return once everything due at the present instant has run and been delivered (the
+        master's last instant: it grants ``end_t`` and waits until all is quiet there)."""
+        fut: asyncio.Future[None] = self.create_future()
+        self.idle_waiters.append(fut)
+        await fut
+
+
+class LockstepOrderBus(InProcessBus):
+    """The in-process bus with the delivery order of the distributed lockstep run.
+
+    Barrier samples are held and delivered when the loop is idle: first what the emulator sent
+    the nodes (each node's in the order put), then, once the nodes have nothing left to do, what
+    the nodes sent the emulator (Floater first, agents by number, each in the order put). Every
+    other key is delivered at once. With :class:`LockstepOrderLoop` this is, event for event,
+    what ``hsurf sim`` does across processes, so the two write the same files.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._to_node: dict[str, list[tuple[str, bytes]]] = {}
+        self._to_master: dict[str, list[tuple[str, bytes]]] = {}
+
+    def put(self, key: str, payload: bytes) -> None:
+        route = lockstep_route(key)
+        if route is None:
+            super().put(key, payload)
+            return
+        held = self._to_master if route[1] else self._to_node
+        held.setdefault(route[0], []).append((key, payload))
+
+    def release(self) -> bool:
+        for attr in ("_to_node", "_to_master"):
+            held = getattr(self, attr)
+            if held:
+                setattr(self, attr, {})
+                for node in sorted(held, key=node_rank):
+                    for key, payload in held[node]:
+                        InProcessBus.put(self, key, payload)
+                return True
+        return False
+
+
 __all__ = ["EMULATOR", "EXIT_MASTER_GONE", "LOCKSTEP_PRIORITY", "LockstepBus", "LockstepLoop",
-           "MasterClock", "NodeClock", "lockstep_qos", "node_rank"]
+           "LockstepOrderBus", "LockstepOrderLoop", "MasterClock", "NodeClock", "lockstep_qos",
+           "node_rank"]

@@ -126,7 +126,7 @@ def cmd_run(a: argparse.Namespace) -> int:
 
     cfg = load(a.scenario, _overrides(a))
     check_out_dir(a.out)
-    res = run_scenario(cfg, a.out)
+    res = run_scenario(cfg, a.out, order=a.order)
     print(json.dumps(res.metrics["run"], indent=2, sort_keys=True))
     print(f"wrote {a.out}/metrics.json, trajectory.csv, figure.png")
     return 0
@@ -693,6 +693,10 @@ def parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="one scenario in one process under virtual time")
     _scenario_args(r)
     r.add_argument("--out", default="out/run", metavar="DIR")
+    r.add_argument("--order", choices=("asyncio", "lockstep"), default="asyncio",
+                   help="order of the events of one instant: asyncio's (default), or lockstep, "
+                        "that of hsurf sim, which then writes the same trajectory.csv and "
+                        "metrics, byte for byte (docs/distributed.md)")
     r.set_defaults(func=cmd_run)
     sm = sub.add_parser("sim", help="the scenario as separate processes over Zenoh")
     _scenario_args(sm)

@@ -257,10 +257,14 @@ class Swarm:
                 while (now := self.clock.now()) < t_end:
                     await self.clock.sleep_until(min(t_end, now + step))
                     progress(self.clock.now() - (t_end - duration_s))
-            # Services due at t_end too (e.g. the truth sample at t_end) run before the stop,
-            # whatever order asyncio gives timers of equal time.
-            for _ in range(3):
-                await asyncio.sleep(0)
+            until_idle = getattr(asyncio.get_running_loop(), "until_idle", None)
+            if until_idle is not None:  # lockstep order: the last instant runs to its end too
+                await until_idle()
+            else:
+                # Services due at t_end too (e.g. the truth sample at t_end) run before the
+                # stop, whatever order asyncio gives timers of equal time.
+                for _ in range(3):
+                    await asyncio.sleep(0)
             for t in tasks[1:]:
                 if t.done() and t.exception() is not None:
                     raise t.exception()  # type: ignore[misc]
@@ -378,11 +382,25 @@ class RunResult:
 
 
 def run_scenario(cfg: ScenarioConfig, out_dir: str | Path | None = None,
-                 progress: Any = None, figure: bool | None = None) -> RunResult:
-    """Run ``cfg`` under virtual time; write metrics.json, trajectory.csv and figure.png."""
-    loop = VirtualTimeLoop(0.0)
+                 progress: Any = None, figure: bool | None = None,
+                 order: str = "asyncio") -> RunResult:
+    """Run ``cfg`` under virtual time; write metrics.json, trajectory.csv and figure.png.
+
+    ``order="lockstep"``: deliver the simulated interactions in the order of the distributed
+    lockstep run (``common.lockstep.LockstepOrderBus``), which then writes the same files."""
+    loop: VirtualTimeLoop
+    bus: InProcessBus
+    if order == "lockstep":
+        from common.lockstep import LockstepOrderBus, LockstepOrderLoop
+
+        loop = LockstepOrderLoop(0.0)
+        bus = loop.bus = LockstepOrderBus()
+    elif order == "asyncio":
+        loop = VirtualTimeLoop(0.0)
+        bus = InProcessBus()
+    else:
+        raise ValueError(f"order {order!r}: expected 'asyncio' or 'lockstep'")
     clock = VirtualClock(loop)
-    bus = InProcessBus()
     swarm = Swarm.build(cfg, bus, clock)
     run_on(loop, swarm.run(cfg.duration_s, progress))
     metrics = compute_metrics(cfg, swarm.recorder)

@@ -21,6 +21,7 @@ from common.config import load
 from common.keys import Keys
 from common.zenoh_bus import make_config
 from hsurf.launcher import Launcher, LaunchError, connect_endpoint, run_distributed
+from hsurf.simulation import run_scenario
 
 FLEET = "ls"
 
@@ -31,8 +32,10 @@ def _cfg(**over: Any) -> Any:
     return load(None, {**base, **over})
 
 
-def test_same_seed_twice_gives_byte_identical_results(tmp_path: Path) -> None:
-    cfg = _cfg()
+def test_same_seed_twice_gives_byte_identical_results_and_those_of_hsurf_run(
+        tmp_path: Path) -> None:
+    # The field profile: random loss and noise, so any difference of order would show.
+    cfg = _cfg(profile="field")
     a = run_distributed(cfg, tmp_path / "a")
     b = run_distributed(cfg, tmp_path / "b")
     for f in ("trajectory.csv", "metrics.json"):
@@ -43,8 +46,15 @@ def test_same_seed_twice_gives_byte_identical_results(tmp_path: Path) -> None:
         assert d["distributed"]["lockstep"]["end_t"] == 60.0
     rows = (tmp_path / "a" / "trajectory.csv").read_text().splitlines()[1:]
     assert len(rows) == 3 * (60 * 2 + 1)  # Floater + 2 agents, every 0.5 s from 0 to 60 s
-    assert "distributed" not in json.loads((tmp_path / "a" / "metrics.json").read_text())
+    sim = json.loads((tmp_path / "a" / "metrics.json").read_text())
+    assert "distributed" not in sim
     assert json.loads((tmp_path / "a" / "distributed.json").read_text())["clock"] == "lockstep"
+    # hsurf run --order lockstep: one process, the same events in the same order.
+    run = run_scenario(cfg, tmp_path / "run", order="lockstep").metrics
+    assert (tmp_path / "run" / "trajectory.csv").read_bytes() == \
+        (tmp_path / "a" / "trajectory.csv").read_bytes()
+    assert {k: v for k, v in run.items() if k != "counters"} == sim  # hsurf run adds counters
+    assert run["counters"]["channel"]["lost_random"] > 0  # the draws were exercised
 
 
 class _Progress:
