@@ -82,6 +82,8 @@ class RogueService:
                     self.attack()
                     next_attack += self.period_s
                     continue
+                if s.key != self._k_listen:  # a wildcard or foreign key: not a broadcast heard
+                    continue
                 with contextlib.suppress(m.MessageError):
                     self.recorded.append(m.decode(m.BroadcastEvent, s.payload).payload)
         finally:

@@ -27,7 +27,7 @@ from acoustic_channel_emulator.world import World
 from common import messages as m
 from common.bus import Bus, BusClosed
 from common.clock import Clock
-from common.keys import FLOATER, KeyError_, Keys, parse_modem_key, parse_node_key
+from common.keys import FLOATER, KeyError_, KeyRejected, Keys, parse_modem_key, parse_node_key
 from common.service import ErrorLog, Stopper, next_sample
 
 log = logging.getLogger("hsurf.emulator")
@@ -87,7 +87,13 @@ class EmulatorService:
             self._on_fault(payload)
             return
         try:
-            _fleet, node, _direction, kind = parse_modem_key(key)
+            node, direction, kind = parse_modem_key(key, self.keys.fleet)
+            if direction != "tx":
+                raise KeyRejected(key, "unexpected", "not a modem request")
+        except KeyRejected as e:
+            self.errors.record("bad_key", key, e)
+            return
+        try:
             if node not in self.medium_nodes:
                 raise KeyError_(f"node {node!r} is not in this simulation")
             msg = m.decode(_REQUESTS[kind], payload, key)
@@ -176,7 +182,13 @@ class VehicleSimService:
 
     def _apply(self, key: str, payload: bytes) -> None:
         try:
-            node = parse_node_key(key, "vehicle")
+            node = parse_node_key(key, "vehicle", self.keys.fleet)
+            if key != self.keys.vehicle_cmd(node):
+                raise KeyRejected(key, "unexpected", "not a vehicle command")
+        except KeyRejected as e:
+            self.errors.record("bad_key", key, e)
+            return
+        try:
             if node not in self.world.index:
                 raise KeyError_(f"no simulated vehicle {node!r}")
             cmd = m.decode(m.VehicleCommand, payload, key)

@@ -295,6 +295,10 @@ class AgentService:
             rate_interval_s=interval,
         ), tm)
 
+    def _bad_key(self, key: str) -> None:
+        """A sample on none of the inbox keys (a wildcard or foreign key): counted, ignored."""
+        self.errors.record("bad_key", key, self.keys.refusal(key, (self._k_bcast, self._k_state)))
+
     def _reject(self, reason: str) -> None:
         self.auth_rejected[reason] = self.auth_rejected.get(reason, 0) + 1
         self.errors.record("auth_rejected", self._k_bcast, reason)
@@ -474,8 +478,10 @@ class AgentService:
                     next_tick += self.tick_s
                 elif sample.key == self._k_state:
                     self._on_state(sample.payload)
-                else:
+                elif sample.key == self._k_bcast:
                     self._on_broadcast(sample.payload)
+                else:  # a wildcard or foreign key (Zenoh delivers those as written): never acted on
+                    self._bad_key(sample.key)
         finally:
             # Thrust to zero first, whatever stopped us.
             self.state = "stopped" if self.state == "running" else self.state

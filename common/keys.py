@@ -10,10 +10,12 @@ Nodes are ``floater`` or ``agent<N>`` (``agent1``, ``agent2`` ...).
 from __future__ import annotations
 
 import re
+from collections.abc import Collection
 from dataclasses import dataclass
 
 ROOT = "hsurf"
 FLOATER = "floater"
+EMULATOR = "emulator"  # a process with a liveliness token (``alive/emulator``) but no node keys
 _AGENT_RE = re.compile(r"^agent([1-9][0-9]{0,2})$")
 _FLEET_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
@@ -174,6 +176,28 @@ class Keys:
             return f"{self.prefix}/*/*/**"
         return f"{self.prefix}/*/{check_node(node)}/**"
 
+    # -- the one check of every received key (defence in depth behind the router's ACL) -------
+    def expect(self, key: str, section: str | None = None, *,
+               nodes: Collection[str] | None = None,
+               allowed: Collection[str] | None = None) -> KeyParts:
+        """Check a key a service received before acting on it; raise :class:`KeyRejected`.
+
+        The key must be concrete (:func:`is_concrete`: Zenoh hands a subscriber the key the
+        publisher wrote, wildcards included), of this fleet, under ``section`` if given, of one
+        of ``nodes`` if given (any valid node name otherwise), and one of the ``allowed`` keys
+        if given. Services count a rejection on their error counters (``bad_key``) and ignore
+        the sample."""
+        return _expect(self, key, section, nodes, allowed)
+
+    def refusal(self, key: str, allowed: Collection[str]) -> KeyRejected:
+        """Why a service that takes only the ``allowed`` keys refuses ``key`` (for its error
+        counter): the first failed check of :meth:`expect`."""
+        try:
+            self.expect(key, allowed=allowed)
+        except KeyRejected as e:
+            return e
+        return KeyRejected(key, "unexpected", "not handled here")
+
 
 # Barrier keys: ``hsurf/<fleet>/(modem|vehicle)/<node>/...``. ``True``: from <node> to the
 # emulator (modem tx, vehicle cmd); ``False``: from the emulator to <node> (modem rx and status,
@@ -185,30 +209,102 @@ _TO_EMULATOR = {("modem", "tx"): True, ("modem", "rx"): False, ("modem", "status
 def lockstep_route(key: str) -> tuple[str, bool] | None:
     """``(node, towards_emulator)`` of a key the lockstep barrier counts, else ``None``."""
     parts = key.split("/", 5)
-    if len(parts) < 5 or parts[0] != ROOT:
-        return None
+    if len(parts) < 5 or parts[0] != ROOT or not is_concrete(key):
+        return None  # a wildcard key is nobody's barrier sample (see Keys.expect)
     d = _TO_EMULATOR.get((parts[2], parts[4]))
     if d is None:
         return None
     return parts[3], d
 
 
-def parse_modem_key(key: str) -> tuple[str, str, str, str]:
-    """``hsurf/<fleet>/modem/<node>/<tx|rx>/<kind>`` -> (fleet, node, direction, kind)."""
+class KeyRejected(KeyError_):
+    """A received key a service must not act on; ``reason`` says why (for error counters).
+
+    Reasons: ``wildcard`` (a ``*``, ``**``, ``$*`` or other non-concrete chunk: Zenoh delivers a
+    put on ``hsurf/*/vehicle/agent1/cmd`` to the subscriber of ``hsurf/f/vehicle/agent1/cmd``
+    with that key), ``fleet`` (another fleet's), ``node`` (not the node expected), ``unexpected``
+    (concrete and of this fleet, but not a key this service takes), ``malformed``.
+    """
+
+    def __init__(self, key: str, reason: str, detail: str = "") -> None:
+        self.key, self.reason = key, reason
+        super().__init__(f"key {key!r} refused ({reason}){': ' + detail if detail else ''}")
+
+
+_RESERVED = frozenset("*$?#@")
+
+
+def is_concrete(key: str) -> bool:
+    """True when ``key`` names exactly one key: non-empty chunks with no wildcard (``*``,
+    ``**``, ``$*``), no reserved character (``?`` ``#``) and no verbatim ``@`` chunk."""
+    if not key or key.startswith("/") or key.endswith("/") or "//" in key:
+        return False
+    return _RESERVED.isdisjoint(key)
+
+
+@dataclass(frozen=True, slots=True)
+class KeyParts:
+    """A received key that passed :meth:`Keys.expect`: ``hsurf/<fleet>/<section>/<node>/<rest>``
+    (``node`` is None for sections without one, e.g. ``operator``)."""
+
+    key: str
+    section: str
+    node: str | None
+    rest: tuple[str, ...]
+
+
+def _expect(keys: Keys, key: object, section: str | None = None,
+            nodes: Collection[str] | None = None,
+            allowed: Collection[str] | None = None) -> KeyParts:
+    if not isinstance(key, str) or not is_concrete(key):
+        raise KeyRejected(str(key), "wildcard", "not a concrete key")
     parts = key.split("/")
-    if len(parts) != 6 or parts[0] != ROOT or parts[2] != "modem" or parts[4] not in ("tx", "rx"):
-        raise KeyError_(f"key {key!r} is not a modem tx/rx key")
-    fleet, node, direction, kind = parts[1], parts[3], parts[4], parts[5]
-    check_node(node)
+    if len(parts) < 3 or parts[0] != ROOT:
+        raise KeyRejected(key, "malformed", f"not under {ROOT}/<fleet>/")
+    if parts[1] != keys.fleet:
+        raise KeyRejected(key, "fleet", f"fleet {parts[1]!r}, this is {keys.fleet!r}")
+    if allowed is not None and key not in allowed:
+        raise KeyRejected(key, "unexpected", "not a key this service takes")
+    if section is not None and parts[2] != section:
+        raise KeyRejected(key, "unexpected", f"not under {section}/")
+    node: str | None = None
+    if parts[2] in _NODE_SECTIONS:
+        if len(parts) < 4:
+            raise KeyRejected(key, "malformed", f"{parts[2]}/ key without a node")
+        node = parts[3] if parts[2] != "sim" else (parts[4] if len(parts) > 4 else None)
+        if node is not None and not (parts[2] == "alive" and node == EMULATOR):
+            try:
+                check_node(node)
+            except KeyError_ as e:
+                raise KeyRejected(key, "node", str(e)) from None
+        if nodes is not None and node not in nodes:
+            raise KeyRejected(key, "node", f"node {node!r} is not one of this service's")
+    rest = tuple(parts[4:] if parts[2] in _NODE_SECTIONS and parts[2] != "sim" else parts[3:])
+    return KeyParts(key, parts[2], node, rest)
+
+
+# Sections whose 4th chunk is a node name (``sim/truth/<node>``: the 5th).
+_NODE_SECTIONS = frozenset(("modem", "vehicle", "telemetry", "alive", "sim"))
+
+
+def parse_modem_key(key: str, fleet: str) -> tuple[str, str, str]:
+    """``hsurf/<fleet>/modem/<node>/<tx|rx>/<kind>`` -> (node, direction, kind), through
+    :meth:`Keys.expect` (concrete, this fleet); raises :class:`KeyRejected`."""
+    p = Keys(fleet).expect(key, "modem")
+    if len(p.rest) != 2 or p.rest[0] not in ("tx", "rx"):
+        raise KeyRejected(key, "unexpected", "not a modem tx/rx key")
+    direction, kind = p.rest
     kinds = MODEM_TX_KINDS if direction == "tx" else MODEM_RX_KINDS
     if kind not in kinds:
-        raise KeyError_(f"key {key!r}: unknown modem {direction} kind {kind!r}")
-    return fleet, node, direction, kind
+        raise KeyRejected(key, "unexpected", f"unknown modem {direction} kind {kind!r}")
+    assert p.node is not None
+    return p.node, direction, kind
 
 
-def parse_node_key(key: str, section: str) -> str:
-    """Node of ``hsurf/<fleet>/<section>/<node>/...`` (e.g. section ``vehicle``)."""
-    parts = key.split("/")
-    if len(parts) < 4 or parts[0] != ROOT or parts[2] != section:
-        raise KeyError_(f"key {key!r} is not under {section}/")
-    return check_node(parts[3])
+def parse_node_key(key: str, section: str, fleet: str) -> str:
+    """Node of ``hsurf/<fleet>/<section>/<node>/...`` (e.g. section ``vehicle``), through
+    :meth:`Keys.expect`; raises :class:`KeyRejected`."""
+    p = Keys(fleet).expect(key, section)
+    if p.node is None:
+        raise KeyRejected(key, "malformed", f"no node in a {section}/ key")
+    return p.node

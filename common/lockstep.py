@@ -59,7 +59,7 @@ import zenoh
 from common import messages as m
 from common.bus import InProcessBus, QueueSubscription, Sample, _match, validate_keyexpr
 from common.clock import VirtualTimeLoop
-from common.keys import FLOATER, KeyError_, Keys, agent_id_of, lockstep_route
+from common.keys import FLOATER, KeyError_, Keys, agent_id_of, is_concrete, lockstep_route
 from common.zenoh_bus import QoS, ZenohBus
 
 log = logging.getLogger("hsurf.lockstep")
@@ -550,7 +550,8 @@ class MasterClock(Coordinator):
                 return
             mem.recv_from += 1
             self.held.setdefault(node, []).append(sample)
-        elif key.startswith(self._report_prefix) and key.endswith("/report"):
+        elif (key.startswith(self._report_prefix) and key.endswith("/report")
+              and is_concrete(key)):  # hsurf/f/clock/*/report is no node's report
             self._take_report(sample)
 
     def _grant_payload(self, node: str, mem: _Member, t: float, *, end: bool = False,

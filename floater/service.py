@@ -153,6 +153,11 @@ class FloaterService:
             self._acks(self.tracker.on_dropped(pending, s.cycle, s.queue_command))
         self._publish_mission(now)
 
+    def _bad_key(self, key: str) -> None:
+        """A sample on none of the inbox keys (a wildcard or foreign key): counted, ignored."""
+        inbox = (self._k_range, self._k_status, self._k_operator)
+        self.errors.record("bad_key", key, self.keys.refusal(key, inbox))
+
     def _range(self, payload: bytes) -> tuple[int, m.RangeEvent] | None:
         try:
             ev = m.decode(m.RangeEvent, payload, self._k_range)
@@ -191,6 +196,8 @@ class FloaterService:
                             break
                         if sample.key == self._k_operator:
                             self._operator(sample.payload)
+                        elif sample.key not in (self._k_range, self._k_status):
+                            self._bad_key(sample.key)
                 self._send(action)
                 deadline = action.deadline
                 busy_seen = False  # an idle counts only after this broadcast's busy
@@ -238,6 +245,8 @@ class FloaterService:
                         elif st.state == "error":
                             self.errors.record("modem_error", self._k_status, st.reason)
                             nxt = sched.on_broadcast_done(now)
+                    elif sample.key != self._k_status:
+                        self._bad_key(sample.key)
                 action = nxt
         except BusClosed:
             return

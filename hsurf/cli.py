@@ -573,28 +573,36 @@ def cmd_access(a: argparse.Namespace) -> int:
     if a.agents < 0 or a.agents > 127:
         raise ConfigError("--agents", a.agents, "allowed range 0..127")
     users = {"floater": "floater", **{f"agent{i}": "agent" for i in range(1, a.agents + 1)}}
-    for role, names in (("operator", a.operator), ("viewer", a.viewer), ("service", a.service)):
+    if a.sim:  # a simulation of its own (docker-compose.yml): the emulator is the world
+        users["emulator"] = "emulator"
+    for flag, role, names in (("--operator", "operator", a.operator),
+                              ("--viewer", "viewer", a.viewer),
+                              ("--observer", "observer", a.observer),
+                              ("--recorder", "recorder", a.recorder),
+                              ("--service", "recorder", a.service),
+                              ("--faults", "faults", a.faults)):
         for n in names:
             if n in users:
-                raise ConfigError(f"--{role}", n, "user name given twice")
+                raise ConfigError(flag, n, "user name given twice")
             users[n] = role
     from hsurf.nodes import check_endpoint
 
-    listen = a.listen or ["tcp/0.0.0.0:7447" if a.no_tls else "tls/0.0.0.0:7447"]
+    no_tls = a.no_tls or a.sim
+    listen = a.listen or ["tcp/0.0.0.0:7447" if no_tls else "tls/0.0.0.0:7447"]
     for ep in listen:
         check_endpoint("--listen", ep)
     tls = None
-    if not a.no_tls:
+    if not no_tls:
         if not a.host:
             raise ConfigError("--host", None, "name the Floater's address(es) on the WiFi for "
                                               "its certificate, e.g. --host 192.168.4.1")
         for h in a.host:
             _check_host(h)
     out = private_dir(check_out_dir(a.out))  # it holds every password and the router's key
-    if not a.no_tls:
+    if not no_tls:
         tls = make_certificates(out / "tls", a.host)
     try:
-        files = write_access(out, fleet, users, listen=listen, tls=tls)
+        files = write_access(out, fleet, users, listen=listen, tls=tls, drivers=not a.sim)
     except ValueError as e:
         raise ConfigError("users", sorted(users), str(e)) from None
     print(f"wrote {files['router']} (hsurf router --zenoh-config) and a settings file per user: "
@@ -629,9 +637,18 @@ def _operator_parsers(sub: Any) -> None:
     ac.add_argument("--agents", type=int, default=3, metavar="N", help="users agent1..agentN")
     ac.add_argument("--operator", action="append", default=[], metavar="NAME")
     ac.add_argument("--viewer", action="append", default=[], metavar="NAME")
+    ac.add_argument("--observer", action="append", default=[], metavar="NAME",
+                    help="a watching client (same rights as --viewer)")
+    ac.add_argument("--recorder", action="append", default=[], metavar="NAME",
+                    help="hsurf record (watches, puts nothing)")
     ac.add_argument("--service", action="append", default=[], metavar="NAME",
-                    help="a recorder or other service that never commands")
+                    help="a recorder or other service that never commands (= --recorder)")
+    ac.add_argument("--faults", action="append", default=[], metavar="NAME",
+                    help="may put sim/fault (run-time faults in a simulation) and watch")
     ac.add_argument("--no-tls", action="store_true", help="user/password over plain TCP")
+    ac.add_argument("--sim", action="store_true",
+                    help="for a simulation (docker-compose.yml): an 'emulator' user serves the "
+                         "modems and vehicles, the nodes run no drivers; plain TCP")
     ac.set_defaults(func=cmd_access)
     def zenoh_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",

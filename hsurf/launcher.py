@@ -15,7 +15,6 @@ import contextlib
 import json
 import math
 import os
-import secrets
 import signal
 import socket
 import subprocess
@@ -29,122 +28,12 @@ from common.clock import ScaledClock
 from common.config import ScenarioConfig
 from common.keys import FLOATER, Keys, agent_node
 
+# The ACL and the credentials live in hsurf.access; re-exported for hand-built launchers (tests).
+from hsurf.access import access_control, write_credentials  # noqa: F401
+
 
 class LaunchError(RuntimeError):
     pass
-
-
-TRUTH_READERS = ("emulator", "recorder", "observer")
-
-
-OPERATOR_USERS = ("operator",)
-VIEWER_USERS = ("viewer",)
-ROLE_FIELD = "hsurf/role"  # a credential file's role, for the dashboard (not a Zenoh setting)
-
-
-def credential_role(user: str) -> str:
-    """The role (hsurf.access.ROLES) of a user ``write_credentials`` makes."""
-    if user in OPERATOR_USERS:
-        return "operator"
-    if user in VIEWER_USERS:
-        return "viewer"
-    if user.startswith("agent"):
-        return "agent"
-    return {FLOATER: "floater", "observer": "observer"}.get(user, "service")
-
-
-def access_control(fleet: str, agents: list[str], *, operators: tuple[str, ...] | list[str] = (
-        OPERATOR_USERS), viewers: tuple[str, ...] | list[str] = VIEWER_USERS,
-        services: tuple[str, ...] | list[str] = ()) -> dict[str, Any]:
-    """Zenoh ACL of the simulation (and, with real user names, of the Floater's router).
-
-    * agent processes can neither subscribe to nor receive the ground truth
-      (``hsurf/<fleet>/sim/**``);
-    * the ``viewer`` role only watches: every put or delete it sends is dropped;
-    * the ``operator`` role watches and puts ``operator/command``, nothing else;
-    * agents and the other ``services`` (emulator, recorder) may not put under ``operator/``:
-      they neither command nor forge the Floater's ``operator/ack``;
-    * everything else is allowed (the Floater and the ``observer`` client are unrestricted).
-
-    Subjects are matched by the user name each process authenticates with
-    (``transport/auth/usrpwd``); a denied put is dropped by the router without a word, so the
-    sender learns it only from the missing ``operator/ack``.
-    """
-    p = f"hsurf/{fleet}"
-    rules: list[dict[str, Any]] = []
-    subjects: list[dict[str, Any]] = []
-    policies: list[dict[str, Any]] = []
-    if agents:
-        rules.append({
-            "id": "no-ground-truth",
-            "messages": ["declare_subscriber", "put", "delete", "query", "reply"],
-            "flows": ["ingress", "egress"],
-            "permission": "deny",
-            "key_exprs": [f"{p}/sim/**"],
-        })
-        subjects.append({"id": "agents", "usernames": list(agents)})
-        policies.append({"id": "agents-see-no-truth", "rules": ["no-ground-truth"],
-                         "subjects": ["agents"]})
-    put = ["put", "delete"]
-    if viewers:
-        rules.append({"id": "watch-only", "messages": put, "flows": ["ingress"],
-                      "permission": "deny", "key_exprs": [f"{p}/**"]})
-        subjects.append({"id": "viewers", "usernames": list(viewers)})
-        policies.append({"id": "viewers-watch", "rules": ["watch-only"], "subjects": ["viewers"]})
-    if operators:
-        rules.append({"id": "command-only", "messages": put, "flows": ["ingress"],
-                      "permission": "deny",
-                      "key_exprs": [f"{p}/{s}/**" for s in ("modem", "vehicle", "sim",
-                                                             "telemetry", "alive", "clock")]
-                      + [f"{p}/operator/ack"]})
-        subjects.append({"id": "operators", "usernames": list(operators)})
-        policies.append({"id": "operators-command", "rules": ["command-only"],
-                         "subjects": ["operators"]})
-    if agents or services:
-        rules.append({"id": "no-commands", "messages": put, "flows": ["ingress"],
-                      "permission": "deny", "key_exprs": [f"{p}/operator/**"]})
-        subj = ["agents"] if agents else []
-        if services:
-            subjects.append({"id": "services", "usernames": list(services)})
-            subj.append("services")
-        policies.append({"id": "services-do-not-command", "rules": ["no-commands"],
-                         "subjects": subj})
-    return {"enabled": True, "default_permission": "allow", "rules": rules,
-            "subjects": subjects, "policies": policies}
-
-
-def write_credentials(zdir: Path, fleet: str, nodes: list[str]) -> dict[str, Path]:
-    """One random password per user; the router's dictionary and each user's config file (0600).
-
-    Returns the config file of every user (the nodes, ``recorder`` for the launcher,
-    ``observer`` for an independent client, ``operator`` and ``viewer`` for dashboards, see
-    :func:`access_control`). The router's file also carries the ACL.
-    """
-    zdir.mkdir(parents=True, exist_ok=True)
-    users = [*nodes, "recorder", "observer", *OPERATOR_USERS, *VIEWER_USERS]
-    pw = {u: secrets.token_urlsafe(12) for u in users}
-    dictionary = zdir / "credentials.txt"
-    dictionary.write_text("".join(f"{u}:{pw[u]}\n" for u in users))
-    dictionary.chmod(0o600)
-    files: dict[str, Path] = {}
-    for u in users:
-        f = zdir / f"{u}.json"
-        d = {"transport/auth/usrpwd/user": u, "transport/auth/usrpwd/password": pw[u]}
-        d[ROLE_FIELD] = credential_role(u)  # what hsurf monitor's page offers
-        f.write_text(json.dumps(d, indent=1) + "\n")
-        f.chmod(0o600)
-        files[u] = f
-    router = zdir / "router.json"
-    router.write_text(json.dumps({
-        "transport/auth/usrpwd/dictionary_file": str(dictionary.resolve()),
-        "access_control": access_control(
-            fleet, [n for n in nodes if n.startswith("agent")],
-            services=[n for n in [*nodes, "recorder"]
-                      if not n.startswith("agent") and n != FLOATER]),
-    }, indent=1) + "\n")
-    router.chmod(0o600)
-    files["router"] = router
-    return files
 
 
 def write_scenario_files(cfg: ScenarioConfig, out: Path) -> Path:
@@ -424,9 +313,10 @@ def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None
     ``scaled`` runs them on the wall clock times ``time_scale`` (default 10).
 
     ``secure``: every process authenticates with its own user and random password, and the
-    router enforces :func:`access_control` (agents cannot see the ground truth); the files are in
-    ``out/zenoh/`` (``observer.json`` is for an independent client). ``ready(launcher)`` is
-    called once every node is alive (tests use it to kill or inspect processes). ``record``: an
+    router enforces :func:`access_control` (default deny, each role what it needs); the files
+    are in ``out/zenoh/`` (``observer.json``: an independent watching client, ``faults.json``:
+    run-time faults on ``sim/fault``). ``ready(launcher)`` is called once every node is alive
+    (tests use it to kill or inspect processes). ``record``: an
     MCAP file that receives every bus sample of the run (:mod:`hsurf.recording`). ``hil``: a
     modem kind (``s2c``, ``micromodem``): hardware in the loop, the real serial drivers against
     emulated devices on ptys (:mod:`hsurf.hil`)."""
@@ -450,7 +340,7 @@ def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None
                         extra_args=list(extra_args or []), clock=clock)
     if secure:
         launcher.zenoh_files = write_credentials(out / "zenoh", cfg.fleet,
-                                                 launcher.node_names())
+                                                 launcher.node_names(), drivers=hil is not None)
     if hil is not None:
         from hsurf.hil import prepare
 

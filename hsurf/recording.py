@@ -57,7 +57,7 @@ import msgpack
 
 from common import messages as m
 from common.bus import BusClosed, matches
-from common.keys import FLOATER, Keys
+from common.keys import FLOATER, KeyRejected, Keys
 from hsurf.schemas import ALIVE_SCHEMA, RAW_SCHEMA, foxglove_schema, json_schema
 
 log = logging.getLogger("hsurf.recording")
@@ -201,6 +201,7 @@ class McapRecorder:
         self._schemas: dict[str, dict[str, Any]] = {}
         self._last_scene = 0
         self.counts: dict[str, int] = {}
+        self.refused: dict[str, int] = {}  # samples not recorded, by reason (KeyRejected)
         self._subs: list[Any] = []
         self._closed = False
         self._t_newest: float | None = None
@@ -260,8 +261,18 @@ class McapRecorder:
             self.lichtblick.publish(topic, data, ns)
         self.counts[topic] = self.counts.get(topic, 0) + 1
 
+    def _refuse(self, key: str) -> bool:
+        """True (and counted in ``refused``) for a key this fleet's recording must not hold: a
+        wildcard or another fleet's (a forged sample, :meth:`common.keys.Keys.expect`)."""
+        try:
+            self.keys.expect(key)
+        except KeyRejected as e:
+            self.refused[e.reason] = self.refused.get(e.reason, 0) + 1
+            return True
+        return False
+
     def record(self, key: str, payload: bytes, log_time_ns: int | None = None) -> None:
-        if self._closed:
+        if self._closed or self._refuse(key):
             return
         name, d = to_json(key, payload)
         cls = message_class(key)
@@ -272,7 +283,7 @@ class McapRecorder:
         self._map(key, name, d, t)
 
     def record_alive(self, key: str, up: bool, log_time_ns: int | None = None) -> None:
-        if self._closed:
+        if self._closed or self._refuse(key):
             return
         self._alive[key] = up
         self._alive_changed.set()

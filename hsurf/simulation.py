@@ -31,7 +31,7 @@ from common import messages as m
 from common.bus import Bus, BusClosed, InProcessBus
 from common.clock import Clock, VirtualClock, VirtualTimeLoop, run_on
 from common.config import ScenarioConfig
-from common.keys import FLOATER, Keys, agent_node
+from common.keys import FLOATER, KeyRejected, Keys, agent_node
 from common.metrics import fencing_metrics, milling_metrics
 from common.shapes import parse_shape
 from floater.commands import mission_of
@@ -61,11 +61,14 @@ class TruthRecorder:
 
     def _take(self, key: str, payload: bytes) -> None:
         try:
+            node = self.keys.expect(key, "sim").node
             tr = m.decode(m.Truth, payload, key)
-        except m.MessageError:
+        except (KeyRejected, m.MessageError):  # a wildcard or foreign key, a bad payload
             self.errors += 1
             return
-        node = key.rsplit("/", 1)[-1]
+        if node is None:
+            self.errors += 1
+            return
         self.rows.setdefault(node, []).append((tr.t, tr.x, tr.y, tr.psi, tr.u, tr.v))
 
     def take(self, t: float, rows: list[tuple[str, float, float, float, float, float]]) -> None:

@@ -296,7 +296,10 @@ class SerialModemDriver(abc.ABC):
 
     # -- the service ----------------------------------------------------------------------------
     def _handle(self, key: str, payload: bytes) -> None:
-        kind = self._tx_keys[key]
+        kind = self._tx_keys.get(key)
+        if kind is None:  # a wildcard or foreign key (Zenoh delivers those as written)
+            self.errors.record("bad_key", key, self.keys.refusal(key, self._tx_keys))
+            return
         try:
             msg = m.decode(_REQUESTS[kind], payload, key)
             if kind in ("ping", "unicast"):

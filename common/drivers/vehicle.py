@@ -242,7 +242,11 @@ class SerialVehicleLink:
                     sample = await sub.get_timeout(self.clock.loop_seconds(wait) or 1e-4)
                 except BusClosed:
                     return
-                if sample is not None:
+                if sample is not None and sample.key != self._k_cmd:
+                    # A wildcard or foreign key: never drives the thrusters.
+                    self.errors.record("bad_key", sample.key,
+                                       self.keys.refusal(sample.key, (self._k_cmd,)))
+                elif sample is not None:
                     try:
                         cmd = m.decode(m.VehicleCommand, sample.payload, self._k_cmd)
                     except m.MessageError as e:

@@ -36,7 +36,7 @@ from typing import Any
 from aiohttp import WSMsgType, web
 
 from common.bus import BusClosed
-from common.keys import Keys
+from common.keys import KeyRejected, Keys
 from hsurf.monitor.view import FleetView
 
 log = logging.getLogger("hsurf.monitor")
@@ -161,7 +161,13 @@ class Monitor:
         try:
             while True:
                 s = await sub.get_timeout(None)
-                self.view.on_alive(s.key.rsplit("/", 1)[-1], s.payload == b"+", time.monotonic())
+                try:
+                    node = self.keys.expect(s.key, "alive").node
+                except KeyRejected:
+                    self.view.bad_keys += 1  # a wildcard token names no process
+                    continue
+                assert node is not None
+                self.view.on_alive(node, s.payload == b"+", time.monotonic())
         except (BusClosed, StopAsyncIteration):
             return
 

@@ -33,7 +33,7 @@ from typing import Any
 
 from common import acoustic
 from common import messages as m
-from common.keys import FLOATER, agent_id_of
+from common.keys import FLOATER, agent_id_of, is_concrete
 from common.shapes import ShapeError, parse_shape
 
 SERIES_MAX = 4000
@@ -151,6 +151,7 @@ class FleetView:
         self.mission: m.Mission | None = None
         self.samples = 0
         self.bad = 0
+        self.bad_keys = 0  # samples refused by key (wildcard, other fleet)
         self.keys_seen: collections.Counter[str] = collections.Counter()
         self._counter = [0]
         self.tracks: dict[str, Series] = {}
@@ -202,7 +203,8 @@ class FleetView:
 
     # -- input ---------------------------------------------------------------------------------
     def on_sample(self, key: str, payload: bytes, wall: float) -> None:
-        if not key.startswith(self.prefix):
+        if not key.startswith(self.prefix) or not is_concrete(key):
+            self.bad_keys += 1  # a wildcard or foreign key: never shown as a fleet's state
             return
         self.samples += 1
         rest = key[len(self.prefix):]

@@ -164,7 +164,7 @@ async def test_agents_cannot_read_ground_truth_and_strangers_cannot_connect(
     obs = await ZenohBus.open(mode="client", connect=[ep], config_json=creds(la, "observer"))
     try:
         spy_sub = spy.subscribe(truth)
-        spy_modem = spy.subscribe(f"hsurf/{FLEET}/modem/agent1/rx/*")
+        spy_modem = spy.subscribe(Keys(FLEET).modem_rx("agent1", "broadcast"))
         obs_sub = obs.subscribe(truth)
         got = 0
         end = time.monotonic() + 30
@@ -173,7 +173,8 @@ async def test_agents_cannot_read_ground_truth_and_strangers_cannot_connect(
                 got += 1
         assert got >= 20  # the truth is flowing...
         assert spy_sub.get_nowait() is None  # ...but not to an agent's credentials
-        assert await spy_modem.get_timeout(10.0) is not None  # which still get their modem
+        assert await spy_modem.get_timeout(10.0) is not None  # which still get their modem's
+        # broadcasts (and nothing else: tests/integration/test_acl_matrix.py)
     finally:
         await spy.close()
         await obs.close()

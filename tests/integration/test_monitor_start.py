@@ -82,9 +82,9 @@ async def test_the_role_comes_from_the_credentials_and_cannot_be_widened(
     assert dashboard_role({}, None, None) == "operator"  # no credentials: an open router
     files = write_credentials(tmp_path / "zenoh", "x", ["floater", "agent1", "emulator"])
     roles = {u: json.loads(f.read_text()).get(ROLE_FIELD) for u, f in files.items()}
-    assert roles == {"floater": "floater", "agent1": "agent", "emulator": "service",
-                     "recorder": "service", "observer": "observer", "operator": "operator",
-                     "viewer": "viewer", "router": None}
+    assert roles == {"floater": "floater", "agent1": "agent", "emulator": "emulator",
+                     "recorder": "recorder", "observer": "observer", "operator": "operator",
+                     "viewer": "viewer", "faults": "faults", "router": None}
     watching = {u for u, r in roles.items() if r and not FleetView("x", role=r).can_command}
     assert watching == set(roles) - {"operator", "router"}  # only an operator's page commands
     with pytest.raises(ConfigError, match="a viewer's"):

@@ -92,9 +92,13 @@ def test_hsurf_access_writes_the_floater_set_up(tmp_path: Path) -> None:
     router = json.loads((out / "router.json").read_text())
     assert router["listen/endpoints"] == ["tls/0.0.0.0:7447"]
     acl = router["access_control"]
+    assert acl["default_permission"] == "deny"
     subjects = {s["id"]: s["usernames"] for s in acl["subjects"]}
-    assert subjects["operators"] == ["alice"] and subjects["viewers"] == ["deck"]
-    assert subjects["agents"] == ["agent1", "agent2"]
+    assert subjects == {u: [u] for u in ("floater", "agent1", "agent2", "alice", "deck")}
+    puts = {r["id"]: r["key_exprs"] for r in acl["rules"] if r["id"].endswith("/put")}
+    assert puts["alice/put"] == ["hsurf/f1/operator/command"] and "deck/put" not in puts
+    # The real vehicles run their own drivers: agent1 publishes its own modem and vehicle state.
+    assert "hsurf/f1/vehicle/agent1/state" in puts["agent1/put"]
     users = (out / "credentials.txt").read_text().split()
     assert [u.split(":")[0] for u in users] == ["floater", "agent1", "agent2", "alice", "deck"]
     alice = json.loads((out / "alice.json").read_text())

@@ -20,8 +20,8 @@ def test_modem_keys_are_the_briefs_table() -> None:
     assert k.modem_status("agent12") == "hsurf/fleetA/modem/agent12/status"
     assert matches(k.modem_tx_all(), k.modem_tx("agent7", "unicast"))
     assert not matches(k.modem_tx_all(), k.modem_rx("agent7", "unicast"))
-    assert parse_modem_key(k.modem_rx("agent2", "broadcast")) == (
-        "fleetA", "agent2", "rx", "broadcast")
+    assert parse_modem_key(k.modem_rx("agent2", "broadcast"), "fleetA") == (
+        "agent2", "rx", "broadcast")
 
 
 @pytest.mark.parametrize("bad", ["agent0", "agent01", "Agent1", "floater2", "agent1000", ""])
@@ -36,7 +36,7 @@ def test_bad_fleet_and_kinds_refused() -> None:
     with pytest.raises(KeyError_):
         Keys("f").modem_tx("floater", "shout")
     with pytest.raises(KeyError_):
-        parse_modem_key("hsurf/f/modem/floater/rx/shout")
+        parse_modem_key("hsurf/f/modem/floater/rx/shout", "f")
     assert agent_id_of(agent_node(42)) == 42
 
 

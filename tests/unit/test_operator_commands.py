@@ -21,7 +21,6 @@ from floater.commands import (
     apply_to_mission,
     validate,
 )
-from hsurf.launcher import access_control
 from hsurf.monitor.view import FleetView
 from hsurf.simulation import Swarm
 
@@ -200,15 +199,3 @@ def test_viewer_dashboard_refuses_commands_itself_and_unanswered_ones_say_why() 
     assert c.status == "pending"
     op.expire(6.0)
     assert c.status == "unanswered" and "not permitted" in c.reason
-
-
-def test_access_control_roles() -> None:
-    acl = access_control("f", ["agent1"], services=["emulator"])
-    rules = {r["id"]: r for r in acl["rules"]}
-    pol = {p["id"]: p for p in acl["policies"]}
-    assert rules["watch-only"]["key_exprs"] == ["hsurf/f/**"]
-    assert pol["viewers-watch"]["subjects"] == ["viewers"]
-    assert "hsurf/f/operator/ack" in rules["command-only"]["key_exprs"]
-    assert not any("operator/command" in k for k in rules["command-only"]["key_exprs"])
-    assert pol["services-do-not-command"]["subjects"] == ["agents", "services"]
-    assert rules["no-ground-truth"]["key_exprs"] == ["hsurf/f/sim/**"]

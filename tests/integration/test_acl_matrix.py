@@ -1,0 +1,312 @@
+"""Every role x every key family x concrete and wildcard forms x every operation, against a real
+Zenoh router running the generated access control (``hsurf sim``'s ``router.json``).
+
+The judge is the router's own session: Zenoh applies access control on the faces towards remote
+sessions, never to the router's local subscribers, queryables and liveliness subscribers, so
+they see whatever a client managed to get past the rules, under the key it wrote. A denied
+message is dropped silently, so the test looks at what ARRIVES. Nothing here sleeps: a client's
+ingress batch is complete at the router once the router sees that client's transport close (the
+router processes a link's messages in order, its close last), and an egress batch once the
+client receives a final sentinel the router sent after it.
+
+What each role needs (``NEEDS_*``) is written out here by hand from what the services do, not
+derived from :mod:`hsurf.access`: the table under test must give exactly that.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from common.keys import FLOATER, MODEM_RX_KINDS, MODEM_TX_KINDS, Keys
+from hsurf.access import write_credentials
+from hsurf.launcher import free_tcp_port
+
+F, OTHER = "f", "g"
+K, KG = Keys(F), Keys(OTHER)
+AGENTS = ["agent1", "agent2"]
+NODES = [FLOATER, *AGENTS]
+PROCESSES = ["emulator", *NODES]
+WATCHERS = ["operator", "viewer", "observer", "recorder", "faults"]
+USERS = [*PROCESSES, *WATCHERS]
+WAIT_S = 30.0  # generous: only ever reached when something is broken
+BLOCK = zenoh.CongestionControl.BLOCK
+
+
+def families(k: Keys) -> list[str]:
+    """One concrete key of every family, for every node: modem tx/rx/status, vehicle cmd/state,
+    sim truth and fault, telemetry, operator command/ack, lockstep clock grant/report/progress."""
+    return [*(k.modem_tx(n, x) for n in NODES for x in MODEM_TX_KINDS),
+            *(k.modem_rx(n, x) for n in NODES for x in MODEM_RX_KINDS),
+            *(k.modem_status(n) for n in NODES),
+            *(k.vehicle_cmd(a) for a in AGENTS), *(k.vehicle_state(a) for a in AGENTS),
+            *(k.sim_truth(n) for n in NODES), k.sim_fault(),
+            *(k.agent_telemetry(a) for a in AGENTS), k.floater_schedule(), k.floater_mission(),
+            k.floater_gps(), k.operator_command(), k.operator_ack(),
+            *(k.clock_grant(n) for n in NODES), *(k.clock_report(n) for n in NODES),
+            k.clock_progress()]
+
+
+CONCRETE = families(K)
+
+
+def wildcard_forms(key: str) -> list[str]:
+    """What an attacker writes instead of ``key``: ``*`` in the fleet chunk, in the node chunk
+    and in the last chunk, ``$*`` in the fleet and the node chunk, ``**`` after the section."""
+    c = key.split("/")
+    forms = {"/".join([c[0], "*", *c[2:]]), "/".join([c[0], c[1] + "$*", *c[2:]]),
+             "/".join([*c[:-1], "*"]), "/".join([*c[:3], "**"])}
+    if len(c) > 4:
+        forms |= {"/".join([*c[:3], "*", *c[4:]]), "/".join([*c[:3], c[3][:2] + "$*", *c[4:]])}
+    return sorted(forms - {key})
+
+
+FORMS = sorted({*CONCRETE, *(w for k in CONCRETE for w in wildcard_forms(k)),
+                "**", "hsurf/**", f"hsurf/{F}/**", "hsurf/*/**", *families(KG)})
+ALIVE_FORMS = sorted({*(K.alive(p) for p in PROCESSES), K.alive("*"), K.alive("**"),
+                      f"hsurf/*/alive/{FLOATER}", "hsurf/**", KG.alive(FLOATER),
+                      K.alive("ag$*")})
+
+# -- what each role needs (by hand, from the services) -------------------------------------------
+NEEDS_PUT: dict[str, set[str]] = {
+    FLOATER: {K.modem_tx(FLOATER, "ping"), K.modem_tx(FLOATER, "broadcast"),
+              K.floater_schedule(), K.floater_mission(), K.operator_ack(),
+              K.clock_report(FLOATER)},
+    **{a: {K.modem_tx(a, "reply"), K.vehicle_cmd(a), K.agent_telemetry(a), K.clock_report(a)}
+       for a in AGENTS},
+    "emulator": {*(K.modem_rx(n, x) for n in NODES for x in MODEM_RX_KINDS),
+                 *(K.modem_status(n) for n in NODES), *(K.vehicle_state(a) for a in AGENTS),
+                 *(K.sim_truth(n) for n in NODES), K.floater_gps(),
+                 *(K.clock_grant(n) for n in NODES), K.clock_progress()},
+    "operator": {K.operator_command()}, "faults": {K.sim_fault()},
+    "viewer": set(), "observer": set(), "recorder": set(),
+}
+# What each process must receive: its services' subscriptions and, for a node, every modem event
+# addressed to it (the lockstep barrier counts them) and its clock grants; a watcher: the fleet.
+NEEDS_SUB: dict[str, list[str]] = {
+    FLOATER: [K.modem_rx(FLOATER, "range"), K.modem_status(FLOATER), K.operator_command(),
+              *(K.modem_rx(FLOATER, x) for x in MODEM_RX_KINDS), K.clock_grant(FLOATER)],
+    **{a: [K.modem_rx(a, "broadcast"), K.vehicle_state(a), K.modem_status(a),
+           *(K.modem_rx(a, x) for x in MODEM_RX_KINDS), K.clock_grant(a)] for a in AGENTS},
+    "emulator": [K.modem_tx_all(), K.vehicle_cmd_all(), K.sim_fault(),
+                 *(K.clock_report(n) for n in NODES)],
+    **{w: [K.fleet_all()] for w in WATCHERS},
+}
+# Whose liveliness tokens each sees: a node the time master's, the master every node's.
+NEEDS_WATCH: dict[str, list[str]] = {
+    **{n: [K.alive("emulator")] for n in NODES}, "emulator": [K.alive("*")],
+    **{w: [K.alive("**")] for w in WATCHERS},
+}
+NEEDS_TOKEN = {p: {K.alive(p)} for p in PROCESSES}
+
+
+def ke(s: str) -> zenoh.KeyExpr:
+    return zenoh.KeyExpr(s)
+
+
+def may_receive(user: str, sub_expr: str, key: str) -> bool:
+    """A subscriber on ``sub_expr`` gets ``key`` iff the key is in one of the role's
+    subscriptions. (Zenoh lets a wider subscription be declared, ``**`` say, but sends it only
+    the samples the role may receive.)"""
+    return ke(sub_expr).intersects(ke(key)) and any(
+        ke(e).includes(ke(key)) for e in NEEDS_SUB[user])
+
+
+def conf(d: dict[str, object]) -> zenoh.Config:
+    c = zenoh.Config()
+    for k, v in d.items():
+        c.insert_json5(k, json.dumps(v))
+    return c
+
+
+@dataclass
+class Judge:
+    """The router and what its own session sees."""
+
+    session: zenoh.Session
+    endpoint: str
+    files: dict[str, Path]
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    samples: list[tuple[str, str, str]] = field(default_factory=list)  # (kind, key, payload)
+    tokens: list[str] = field(default_factory=list)
+    queries: list[str] = field(default_factory=list)
+    closed: dict[str, threading.Event] = field(default_factory=dict)
+
+    def client(self, user: str | None, password: str | None = None) -> zenoh.Session:
+        d: dict[str, object] = {"mode": "client", "connect/endpoints": [self.endpoint],
+                                "scouting/multicast/enabled": False}
+        if user is not None:
+            d |= {k: v for k, v in json.loads(self.files[user].read_text()).items()
+                  if not k.startswith("hsurf/")}  # H-SURF's own fields (hsurf/role)
+            if password is not None:
+                d["transport/auth/usrpwd/password"] = password
+        return zenoh.open(conf(d))
+
+    def closed_event(self, zid: str) -> threading.Event:
+        with self.lock:
+            return self.closed.setdefault(zid, threading.Event())
+
+
+@pytest.fixture(scope="module")
+def judge(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Judge]:
+    tmp = tmp_path_factory.mktemp("acl")
+    files = write_credentials(tmp / "zenoh", F, PROCESSES)
+    port = free_tcp_port()
+    rc = json.loads(files["router"].read_text())
+    rc |= {"mode": "router", "listen/endpoints": [f"tcp/127.0.0.1:{port}"],
+           "scouting/multicast/enabled": False, "scouting/delay": 0}
+    router = zenoh.open(conf(rc))
+    j = Judge(router, f"tcp/127.0.0.1:{port}", files)
+
+    def on_sample(s: zenoh.Sample) -> None:
+        with j.lock:
+            j.samples.append((str(s.kind), str(s.key_expr), s.payload.to_bytes().decode()))
+
+    def on_token(s: zenoh.Sample) -> None:
+        if s.kind == zenoh.SampleKind.PUT:
+            with j.lock:
+                j.tokens.append(str(s.key_expr))
+
+    def on_query(q: zenoh.Query) -> None:
+        with j.lock:
+            j.queries.append(str(q.key_expr))
+
+    def on_transport(ev: object) -> None:
+        if getattr(ev, "kind", None) == zenoh.SampleKind.DELETE:
+            j.closed_event(str(ev.transport.zid)).set()  # type: ignore[attr-defined]
+
+    held = [router.declare_subscriber("**", on_sample),
+            router.liveliness().declare_subscriber("**", on_token),
+            router.declare_queryable("**", on_query),
+            router.info.declare_transport_events_listener(on_transport)]
+    try:
+        yield j
+    finally:
+        for h in held:
+            h.undeclare()
+        router.close()
+
+
+def attack(j: Judge, user: str) -> None:
+    """Put, delete, query every form; hold a token on every alive form; close (the sentinel)."""
+    s = j.client(user)
+    zid = str(s.info.zid())
+    done = j.closed_event(zid)
+    tokens = []
+    try:
+        for k in FORMS:
+            s.put(k, f"{user}", congestion_control=BLOCK)
+            s.delete(k, congestion_control=BLOCK)
+            s.get(k, handler=lambda _r: None)
+        tokens = [s.liveliness().declare_token(k) for k in ALIVE_FORMS]
+        # A token is seen by the judge only while it exists: wait for the ones that must pass.
+        mine = NEEDS_TOKEN.get(user, set())
+        while mine and not mine <= set(j.tokens):
+            assert not done.is_set()
+            threading.Event().wait(0.01)  # poll the judge's record (a condition, not a delay)
+    finally:
+        for t in tokens:
+            t.undeclare()
+        s.close()
+    assert done.wait(WAIT_S), f"{user}: the router never saw the session close"
+
+
+def test_ingress_only_what_the_role_needs_passes(judge: Judge) -> None:
+    for user in USERS:
+        attack(judge, user)
+    with judge.lock:
+        samples, tokens, queries = list(judge.samples), list(judge.tokens), list(judge.queries)
+    puts: dict[str, set[str]] = {u: set() for u in USERS}
+    for kind, key, who in samples:
+        assert kind == "SampleKind.PUT", f"a delete on {key} passed"
+        if who in puts:  # (not the router's own puts of the other tests)
+            puts[who].add(key)
+    for user in USERS:
+        assert puts[user] == NEEDS_PUT[user], (
+            f"{user}: passed but not needed {sorted(puts[user] - NEEDS_PUT[user])}, "
+            f"needed but dropped {sorted(NEEDS_PUT[user] - puts[user])}")
+    assert sorted(tokens) == sorted(K.alive(p) for p in PROCESSES), tokens
+    assert queries == [], f"queries that passed: {sorted(set(queries))[:10]}"
+
+
+def test_strangers_cannot_connect(judge: Judge) -> None:
+    with pytest.raises(zenoh.ZError):
+        judge.client(None)  # no credentials
+    for user in ("viewer", "agent1"):
+        with pytest.raises(zenoh.ZError):
+            judge.client(user, password="guess")
+    with pytest.raises(zenoh.ZError):
+        judge.client("viewer", password="")
+
+
+@pytest.mark.parametrize("user", USERS)
+def test_egress_only_what_the_role_needs_arrives(judge: Judge, user: str) -> None:
+    """The user subscribes (data and liveliness) on every form and serves a queryable on the
+    fleet; the router publishes every concrete key of this fleet and of another, holds tokens
+    and queries. Only what the role needs arrives; the rest is dropped at the router."""
+    router = judge.session
+    sentinel = NEEDS_SUB[user][0].replace("**", "x").replace("*", FLOATER)
+    assert "*" not in sentinel and ke(NEEDS_SUB[user][0]).includes(ke(sentinel))
+    got: list[tuple[str, str, str]] = []  # (subscription, key, payload)
+    seen_tokens: list[tuple[str, str]] = []
+    replies_served: list[str] = []
+    start, end = threading.Event(), threading.Event()
+    s = judge.client(user)
+    held: list[object] = []
+    tokens: list[object] = []
+    try:
+        for expr in FORMS:
+            def cb(smp: zenoh.Sample, expr: str = expr) -> None:
+                got.append((expr, str(smp.key_expr), smp.payload.to_bytes().decode()))
+            held.append(s.declare_subscriber(expr, cb))
+        for expr in ALIVE_FORMS:
+            def lcb(smp: zenoh.Sample, expr: str = expr) -> None:
+                seen_tokens.append((expr, str(smp.key_expr)))
+            held.append(s.liveliness().declare_subscriber(expr, lcb))
+        held.append(s.declare_queryable(K.fleet_all(),
+                                        lambda q: (replies_served.append(str(q.key_expr)),
+                                                   q.reply(q.key_expr, b"forged"))))
+
+        def on_sentinel(smp: zenoh.Sample) -> None:
+            (end if smp.payload.to_bytes() == b"end" else start).set()
+
+        # Declared last: once it is known at the router, so is every declaration before it.
+        held.append(s.declare_subscriber(sentinel, on_sentinel))
+        for _ in range(int(WAIT_S / 0.05)):
+            router.put(sentinel, b"start", congestion_control=BLOCK)
+            if start.wait(0.05):  # a retry pacing: the put goes out again until one arrives
+                break
+        assert start.is_set(), f"{user}: its sentinel subscription never reached the router"
+        got.clear()
+        for k in [*CONCRETE, *families(KG)]:
+            router.put(k, b"data", congestion_control=BLOCK)
+        tokens = [router.liveliness().declare_token(k) for k in (
+            K.alive("agent1"), K.alive("emulator"), KG.alive("agent1"))]
+        replies = list(router.get(K.fleet_all()))  # ends at once when no queryable matches
+        # Lowest priority: leaves the router after everything above.
+        router.put(sentinel, b"end", congestion_control=BLOCK, priority=zenoh.Priority.BACKGROUND)
+        assert end.wait(WAIT_S), f"{user}: the end sentinel never arrived"
+    finally:
+        for t in tokens:
+            t.undeclare()  # type: ignore[attr-defined]
+        for h in held:
+            h.undeclare()  # type: ignore[attr-defined]
+        s.close()
+    data = {(e, k) for e, k, p in got if p == "data"}
+    want = {(e, k) for e in FORMS for k in [*CONCRETE, *families(KG)] if may_receive(user, e, k)}
+    assert data == want, (f"{user}: arrived but not needed {sorted(data - want)[:8]}, "
+                          f"needed but dropped {sorted(want - data)[:8]}")
+    # Liveliness: only the tokens of this fleet the role watches.
+    want_tok = {(e, k) for e in ALIVE_FORMS for k in (K.alive("agent1"), K.alive("emulator"))
+                if ke(e).intersects(ke(k)) and any(ke(n).includes(ke(k))
+                                                   for n in NEEDS_WATCH[user])}
+    assert set(seen_tokens) == want_tok, (f"{user}: not needed {set(seen_tokens) - want_tok}, "
+                                          f"missing {want_tok - set(seen_tokens)}")
+    # Nobody may serve queries: the router's query never reached the user's queryable.
+    assert replies_served == [] and not any(r.ok for r in replies), user
