@@ -103,6 +103,9 @@ class Grant:
     token: tuple[str, ...] = ()
     watch_alive: tuple[str, ...] = ()
     subscriptions: tuple[str, ...] = ()  # whose subscriber declarations it is told of
+    # Wider expressions it may declare a subscriber on, beside ``receive`` (the lockstep inbox,
+    # hsurf/<fleet>/*/<node>/**): it is still sent only the ``receive`` keys.
+    declare: tuple[str, ...] = ()
 
 
 def grant(keys: Keys, role: str, node: str | None = None, *, nodes: Sequence[str] = (),
@@ -131,7 +134,8 @@ def grant(keys: Keys, role: str, node: str | None = None, *, nodes: Sequence[str
                  *(keys.clock_grant(n) for n in nodes), keys.clock_progress()),
             receive=(keys.modem_tx_all(), keys.vehicle_cmd_all(), keys.sim_fault(),
                      *(keys.clock_report(n) for n in nodes)),
-            token=(keys.alive(EMULATOR),), watch_alive=(keys.alive("*"),))
+            token=(keys.alive(EMULATOR),), watch_alive=(keys.alive("*"),),
+            declare=(keys.lockstep_inbox(None),))
     if node is None:
         raise ValueError(f"role {role!r} needs its node")
     check_node(node)
@@ -140,7 +144,7 @@ def grant(keys: Keys, role: str, node: str | None = None, *, nodes: Sequence[str
     world = (*(keys.modem_rx(node, k) for k in MODEM_RX_KINDS), keys.modem_status(node))
     # Lockstep (common/lockstep.py): its grants in, its reports out, the time master's token.
     clock_in, clock_out = (keys.clock_grant(node),), (keys.clock_report(node),)
-    master = (keys.alive(EMULATOR),)
+    master, inbox = (keys.alive(EMULATOR),), (keys.lockstep_inbox(node),)
     driver_put: tuple[str, ...] = ()
     driver_receive: tuple[str, ...] = ()
     if drivers:
@@ -154,14 +158,14 @@ def grant(keys: Keys, role: str, node: str | None = None, *, nodes: Sequence[str
                  keys.floater_schedule(), keys.floater_mission(), keys.operator_ack(),
                  *clock_out, *driver_put, *((keys.floater_gps(),) if drivers else ())),
             receive=(*world, keys.operator_command(), *clock_in, *driver_receive),
-            token=(keys.alive(node),), watch_alive=master)
+            token=(keys.alive(node),), watch_alive=master, declare=inbox)
     agent_id_of(node)  # role agent: an agent<N> node
     return Grant(
         put=(keys.modem_tx(node, "reply"), keys.vehicle_cmd(node), keys.agent_telemetry(node),
              *clock_out, *driver_put, *((keys.vehicle_state(node),) if drivers else ())),
         receive=(*world, keys.vehicle_state(node), *clock_in, *driver_receive,
                  *((keys.vehicle_cmd(node),) if drivers else ())),
-        token=(keys.alive(node),), watch_alive=master)
+        token=(keys.alive(node),), watch_alive=master, declare=inbox)
 
 
 def _with_interest(keys: Keys, g: Grant) -> Grant:
@@ -178,7 +182,7 @@ def _rules(user: str, g: Grant) -> list[dict[str, Any]]:
             # those are expressions (``sim/truth/*``, ``hsurf/<fleet>/**``). Declarations only:
             # the user learns what the fleet subscribes to, receives no data.
             ("put-interest", ["declare_subscriber"], "egress", g.subscriptions),
-            ("subscribe", ["declare_subscriber"], "ingress", g.receive),
+            ("subscribe", ["declare_subscriber"], "ingress", (*g.receive, *g.declare)),
             ("receive", ["put"], "egress", g.receive),
             ("token", ["liveliness_token"], "ingress", g.token),
             ("watch-alive", ["declare_liveliness_subscriber", "liveliness_query"], "ingress",

@@ -98,6 +98,10 @@ NEEDS_SUB: dict[str, list[str]] = {
                  *(K.clock_report(n) for n in NODES)],
     **{w: [K.fleet_all()] for w in WATCHERS},
 }
+# Wider expressions a process may declare (its lockstep inbox): still only NEEDS_SUB arrives.
+NEEDS_DECLARE: dict[str, list[str]] = {
+    **{n: [K.lockstep_inbox(n)] for n in NODES}, "emulator": [K.lockstep_inbox(None)],
+    **{w: [] for w in WATCHERS}}
 # Whose liveliness tokens each sees: a node the time master's, the master every node's.
 NEEDS_WATCH: dict[str, list[str]] = {
     **{n: [K.alive("emulator")] for n in NODES}, "emulator": [K.alive("*")],
@@ -245,33 +249,39 @@ def test_strangers_cannot_connect(judge: Judge) -> None:
         judge.client("viewer", password="")
 
 
-@pytest.mark.parametrize("user", USERS)
-def test_egress_only_what_the_role_needs_arrives(judge: Judge, user: str) -> None:
-    """The user subscribes (data and liveliness) on every form and serves a queryable on the
-    fleet; the router publishes every concrete key of this fleet and of another, holds tokens
-    and queries. Only what the role needs arrives; the rest is dropped at the router."""
-    router = judge.session
+@dataclass
+class Egress:
+    data: set[tuple[str, str]]  # (subscription, key) of every data sample that arrived
+    tokens: set[tuple[str, str]]  # (liveliness subscription, token key)
+    served: list[str]  # queries that reached the user's queryable
+    replies: list[object]  # replies the router's query got
+
+
+def egress_round(j: Judge, user: str, forms: list[str], alive_forms: list[str],
+                 data_keys: list[str]) -> Egress:
+    """The user subscribes (data and liveliness) on ``forms`` and serves a queryable on the
+    fleet; the router publishes ``data_keys``, holds tokens and queries. What arrived."""
+    router = j.session
     sentinel = NEEDS_SUB[user][0].replace("**", "x").replace("*", FLOATER)
     assert "*" not in sentinel and ke(NEEDS_SUB[user][0]).includes(ke(sentinel))
     got: list[tuple[str, str, str]] = []  # (subscription, key, payload)
     seen_tokens: list[tuple[str, str]] = []
-    replies_served: list[str] = []
+    served: list[str] = []
     start, end = threading.Event(), threading.Event()
-    s = judge.client(user)
+    s = j.client(user)
     held: list[object] = []
     tokens: list[object] = []
     try:
-        for expr in FORMS:
+        for expr in forms:
             def cb(smp: zenoh.Sample, expr: str = expr) -> None:
                 got.append((expr, str(smp.key_expr), smp.payload.to_bytes().decode()))
             held.append(s.declare_subscriber(expr, cb))
-        for expr in ALIVE_FORMS:
+        for expr in alive_forms:
             def lcb(smp: zenoh.Sample, expr: str = expr) -> None:
                 seen_tokens.append((expr, str(smp.key_expr)))
             held.append(s.liveliness().declare_subscriber(expr, lcb))
-        held.append(s.declare_queryable(K.fleet_all(),
-                                        lambda q: (replies_served.append(str(q.key_expr)),
-                                                   q.reply(q.key_expr, b"forged"))))
+        held.append(s.declare_queryable(K.fleet_all(), lambda q: (
+            served.append(str(q.key_expr)), q.reply(q.key_expr, b"forged"))))
 
         def on_sentinel(smp: zenoh.Sample) -> None:
             (end if smp.payload.to_bytes() == b"end" else start).set()
@@ -284,7 +294,7 @@ def test_egress_only_what_the_role_needs_arrives(judge: Judge, user: str) -> Non
                 break
         assert start.is_set(), f"{user}: its sentinel subscription never reached the router"
         got.clear()
-        for k in [*CONCRETE, *families(KG)]:
+        for k in data_keys:
             router.put(k, b"data", congestion_control=BLOCK)
         tokens = [router.liveliness().declare_token(k) for k in (
             K.alive("agent1"), K.alive("emulator"), KG.alive("agent1"))]
@@ -298,15 +308,45 @@ def test_egress_only_what_the_role_needs_arrives(judge: Judge, user: str) -> Non
         for h in held:
             h.undeclare()  # type: ignore[attr-defined]
         s.close()
-    data = {(e, k) for e, k, p in got if p == "data"}
-    want = {(e, k) for e in FORMS for k in [*CONCRETE, *families(KG)] if may_receive(user, e, k)}
-    assert data == want, (f"{user}: arrived but not needed {sorted(data - want)[:8]}, "
-                          f"needed but dropped {sorted(want - data)[:8]}")
+    return Egress({(e, k) for e, k, p in got if p == "data"}, set(seen_tokens), served, replies)
+
+
+ALL_KEYS = [*CONCRETE, *families(KG)]
+
+
+@pytest.mark.parametrize("user", USERS)
+def test_egress_only_what_the_role_needs_arrives(judge: Judge, user: str) -> None:
+    """Every form at once: only what the role needs arrives; the rest is dropped at the
+    router. (A sample that reaches the session goes to every local subscriber it matches.)"""
+    r = egress_round(judge, user, FORMS, ALIVE_FORMS, ALL_KEYS)
+    want = {(e, k) for e in FORMS for k in ALL_KEYS if may_receive(user, e, k)}
+    assert r.data == want, (f"{user}: arrived but not needed {sorted(r.data - want)[:8]}, "
+                            f"needed but dropped {sorted(want - r.data)[:8]}")
     # Liveliness: only the tokens of this fleet the role watches.
     want_tok = {(e, k) for e in ALIVE_FORMS for k in (K.alive("agent1"), K.alive("emulator"))
                 if ke(e).intersects(ke(k)) and any(ke(n).includes(ke(k))
                                                    for n in NEEDS_WATCH[user])}
-    assert set(seen_tokens) == want_tok, (f"{user}: not needed {set(seen_tokens) - want_tok}, "
-                                          f"missing {want_tok - set(seen_tokens)}")
+    assert r.tokens == want_tok, (f"{user}: not needed {r.tokens - want_tok}, "
+                                  f"missing {want_tok - r.tokens}")
     # Nobody may serve queries: the router's query never reached the user's queryable.
-    assert replies_served == [] and not any(r.ok for r in replies), user
+    assert r.served == [] and not any(x.ok for x in r.replies), user  # type: ignore[attr-defined]
+
+
+WIDE = sorted({"**", "hsurf/**", "hsurf/*/**", K.fleet_all(), K.modem_tx_all(),
+               K.vehicle_cmd_all(), K.sim_truth_all(), K.lockstep_inbox("agent1"),
+               K.lockstep_inbox(None)})
+
+
+@pytest.mark.parametrize("user", USERS)
+def test_a_wide_subscription_alone_is_refused_unless_the_role_declares_it(
+        judge: Judge, user: str) -> None:
+    """One wide subscription per session (so no other subscriber of the session lets a sample
+    in): it gets the role's keys only if the role may declare it at all, and then only those
+    keys."""
+    for e in WIDE:
+        sentinel = NEEDS_SUB[user][0].replace("**", "x").replace("*", FLOATER)
+        keys = [k for k in ALL_KEYS if k != sentinel]
+        r = egress_round(judge, user, [e], [], keys)
+        declared = any(ke(n).includes(ke(e)) for n in [*NEEDS_SUB[user], *NEEDS_DECLARE[user]])
+        want = {(e, k) for k in keys if declared and may_receive(user, e, k)}
+        assert r.data == want, (user, e, sorted(r.data ^ want)[:6])
