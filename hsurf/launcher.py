@@ -29,7 +29,7 @@ from common.config import ScenarioConfig
 from common.keys import FLOATER, Keys, agent_node
 
 # The ACL and the credentials live in hsurf.access; re-exported for hand-built launchers (tests).
-from hsurf.access import access_control, write_credentials  # noqa: F401
+from hsurf.access import ROLE_FIELD, access_control, write_credentials  # noqa: F401
 
 
 class LaunchError(RuntimeError):
