@@ -3,10 +3,12 @@
 For each swarm size and clock (``lockstep``, or a time scale), runs the distributed simulation
 (every service its own process over Zenoh) and the one-process virtual-time run of the same
 scenario side by side, ``--repeats`` times each, and reports median wall times (the lockstep run
-including start-up, and the start-up alone: every process up and joined), their ratio, the
-metrics side by side, the number of range updates each agent got (a time scale the machine cannot
-hold shows up first as fewer updates: the TDMA slots stretch), and the CPU share and peak
-resident memory of every process (read from /proc while it runs).
+including start-up, and the start-up alone: every process up and joined), their ratio, whether
+the distributed trajectory is byte-identical to ``hsurf run --order lockstep``, the metrics of
+``hsurf run`` (asyncio's order) and ``hsurf sim`` side by side, the number of range updates each
+agent got (a time scale the machine cannot hold shows up first as fewer updates: the TDMA slots
+stretch), and the CPU share and peak resident memory of every process (read from /proc while it
+runs).
 
     python benchmarks/bench_distributed.py --agents 3,10,30 --scales lockstep --duration 1000
     python benchmarks/bench_distributed.py --agents 3 --scales 1,10,20,50 --duration 300
@@ -26,7 +28,7 @@ from typing import Any
 
 from common.config import load
 from hsurf.launcher import Launcher, run_distributed
-from hsurf.simulation import run_scenario
+from hsurf.simulation import run_scenario, trajectory_csv
 
 CLK = os.sysconf("SC_CLK_TCK")
 
@@ -105,11 +107,12 @@ def main() -> None:
                           "seed": a.seed, "output.figure": False})
         for clock in a.scales.split(","):
             scale = None if clock == "lockstep" else float(clock)
-            walls, virt_walls, startups = [], [], []
+            walls, virt_walls, startups, identical = [], [], [], []
             for _ in range(a.repeats):
                 t0 = time.monotonic()
                 virt = run_scenario(cfg).metrics  # side by side: same load on the machine
                 virt_walls.append(time.monotonic() - t0)
+                same_order = run_scenario(cfg, order="lockstep")  # hsurf run --order lockstep
                 watch = ProcWatch()
                 with tempfile.TemporaryDirectory() as d:
                     t0 = time.monotonic()
@@ -117,6 +120,8 @@ def main() -> None:
                                            ready=watch.start)
                     walls.append(time.monotonic() - t0)
                     watch.stop()
+                    identical.append((Path(d) / "trajectory.csv").read_text()
+                                     == trajectory_csv(same_order.swarm.recorder))
                 startups.append(dist["distributed"]["alive_after_s"])
             v_ranges = statistics.median(
                 v["successes"] for v in virt["counters"]["schedule"].values())
@@ -126,6 +131,7 @@ def main() -> None:
                 "agents": n, "clock": clock, "wall_s": round(wall, 1),
                 "run_wall_s": round(vwall, 1), "ratio": round(wall / vwall, 2),
                 "startup_s": round(statistics.median(startups), 2),
+                "identical_to_run_order_lockstep": all(identical),
                 "walls": [round(w, 1) for w in walls],
                 "virtual": {k: virt["run"].get(k) for k in keys},
                 "distributed": {k: dist["run"].get(k) for k in keys},
@@ -142,14 +148,16 @@ def main() -> None:
             rows.append(row)
             print(json.dumps(row), flush=True)
     print("\n| agents | clock | hsurf sim wall (s) | start-up (s) | hsurf run wall (s) | ratio | "
+          "byte-identical to hsurf run --order lockstep | "
           + " | ".join(f"{k} run / sim" for k in keys)
           + " | max rel. diff | ranges per agent run / sim | load |")
-    print("|---|---|---|---|---|---|" + "---|" * len(keys) + "---|---|---|")
+    print("|---|---|---|---|---|---|---|" + "---|" * len(keys) + "---|---|---|")
     for r in rows:
         cells = [f"{r['virtual'][k]:.3g} / {r['distributed'][k]:.3g}" for k in keys]
         worst = max((abs(v) for v in r["rel_diff"].values()), default=0.0)
+        same = "yes" if r["identical_to_run_order_lockstep"] else "no"
         print(f"| {r['agents']} | {r['clock']} | {r['wall_s']} | {r['startup_s']} | "
-              f"{r['run_wall_s']} | {r['ratio']} | " + " | ".join(cells)
+              f"{r['run_wall_s']} | {r['ratio']} | {same} | " + " | ".join(cells)
               + f" | {100 * worst:.0f}% | {r['ranges_per_agent_run']} / "
               f"{r['ranges_per_agent_sim']} | {r['load_avg_1min']} |")
     print("\nper process (last repeat): CPU % of one core, peak RSS MB")
