@@ -122,7 +122,7 @@ def main() -> None:
                     watch.stop()
                     identical.append((Path(d) / "trajectory.csv").read_text()
                                      == trajectory_csv(same_order.swarm.recorder))
-                startups.append(dist["distributed"]["alive_after_s"])
+                startups.append(dist["distributed"]["startup_s"])
             v_ranges = statistics.median(
                 v["successes"] for v in virt["counters"]["schedule"].values())
             rel = compare(dist["run"], virt["run"], keys)

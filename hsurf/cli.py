@@ -224,6 +224,9 @@ def _node_args(p: argparse.ArgumentParser, kind: str) -> None:
                        help="lockstep: virtual time granted by the emulator, deterministic "
                             "(simulation); scaled: --epoch/--time-scale, or the wall clock "
                             "without --epoch (default: $HSURF_CLOCK, else scaled)")
+        p.add_argument("--wait", type=_finite, default=0.0, metavar="S",
+                       help="retry reaching the router for S seconds at start (default 0: "
+                            "exit at once if it is not up)")
         p.add_argument("--user", help="Zenoh user (transport/auth/usrpwd)")
         p.add_argument("--password", help="Zenoh password")
     if kind == "agent":
@@ -278,6 +281,7 @@ def cmd_node(a: argparse.Namespace) -> int:
         epoch=getattr(a, "epoch", None),
         time_scale=getattr(a, "time_scale", 1.0),
         clock=getattr(a, "clock", None) or "scaled",
+        wait_s=getattr(a, "wait", 0.0) or 0.0,
         user=getattr(a, "user", None),
         password=getattr(a, "password", None),
         zenoh_config=zcfg,

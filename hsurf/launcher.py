@@ -79,6 +79,7 @@ class Launcher:
     zenoh_files: dict[str, Path] = field(default_factory=dict)  # user -> config (secure runs)
     node_args: dict[str, list[str]] = field(default_factory=dict)  # process -> extra (--hil)
     clock: str = "scaled"  # or "lockstep": virtual time granted by the emulator
+    router_wait_s: float = 60.0  # how long a node retries to reach the router at start
 
     def _zargs(self, user: str) -> list[str]:
         f = self.zenoh_files.get(user)
@@ -101,8 +102,16 @@ class Launcher:
         return ["emulator", FLOATER, *(agent_node(i) for i in range(1, self.cfg.agents + 1))]
 
     def start_router(self) -> Proc:
-        proc = self._spawn("router", ["router", "--listen", self.listen, *self._zargs("router"),
-                                      *self.extra_args])
+        """Spawn the router and wait until it listens."""
+        self.spawn_router()
+        return self.wait_router()
+
+    def spawn_router(self) -> Proc:
+        return self._spawn("router", ["router", "--listen", self.listen,
+                                      *self._zargs("router"), *self.extra_args])
+
+    def wait_router(self) -> Proc:
+        proc = next(p for p in self.procs if p.name == "router")
         host_port = self.listen.split("/", 1)[1]
         host, _, port = host_port.rpartition(":")
         host = "127.0.0.1" if host in ("0.0.0.0", "") else host.strip("[]")
@@ -120,8 +129,9 @@ class Launcher:
         clock = (["--clock", "lockstep"] if self.clock == "lockstep" else
                  ["--clock", "scaled", "--epoch", f"{epoch:.6f}",
                   "--time-scale", f"{self.time_scale:g}"])
+        # --wait: the nodes start while the router does (each retries until it listens).
         common = ["--connect", connect_endpoint(self.listen), "--fleet", self.cfg.fleet,
-                  *clock, *self.extra_args]
+                  "--wait", f"{self.router_wait_s:g}", *clock, *self.extra_args]
         na = self.node_args
         self._spawn("emulator", ["emulator", str(scenario_json), *common,
                                  *self._zargs("emulator"), *na.get("emulator", [])])
@@ -201,6 +211,7 @@ async def _record(launcher: Launcher, epoch: float, progress: Any,
             if s is not None and s.payload == b"+":
                 seen.add(s.key.rsplit("/", 1)[-1])
         alive_after = time.time() - t_alive
+        alive_at = time.time()
         if ready is not None:
             ready(launcher)
         lockstep_info: dict[str, Any] = {}
@@ -228,7 +239,8 @@ async def _record(launcher: Launcher, epoch: float, progress: Any,
             from common import messages as m
 
             schedule = m.decode(m.ScheduleTelemetry, last.payload).agents
-        info = {"alive_after_s": round(alive_after, 3), "nodes": sorted(seen),
+        info = {"alive_after_s": round(alive_after, 3), "alive_at": alive_at,
+                "nodes": sorted(seen),
                 "schedule": schedule}
         if lockstep_info:
             info["lockstep"] = lockstep_info
@@ -353,9 +365,10 @@ def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None
           flush=True)
     t_wall = time.time()
     try:
-        launcher.start_router()
+        launcher.spawn_router()
         epoch = time.time() + start_delay_s
-        launcher.start_services(scenario_json, epoch)
+        launcher.start_services(scenario_json, epoch)  # they come up while the router does
+        launcher.wait_router()
         rec, info = asyncio.run(_record(launcher, epoch, progress, ready, record))
         if clock == "lockstep":  # the nodes end by themselves at the end grant
             deadline = time.monotonic() + 5.0
@@ -366,6 +379,8 @@ def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None
     finally:
         codes = launcher.stop_all()
     metrics = compute_metrics(cfg, _trim(rec, cfg.duration_s))
+    # Start-up: from spawning the router to every node's token (the processes start together).
+    info["startup_s"] = round(info.pop("alive_at") - t_wall, 3)
     dist = {
         "clock": clock, "wall_s": round(time.time() - t_wall, 2),
         "exit_codes": codes, "listen": listen, **info,

@@ -13,6 +13,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import math
 import os
 import signal
 import sys
@@ -43,6 +44,7 @@ class NodeOptions:
     epoch: float | None = None  # Unix time of simulated t = 0; None: the wall clock
     time_scale: float = 1.0
     clock: str = "scaled"  # "lockstep": virtual time across processes (common/lockstep.py)
+    wait_s: float = 0.0  # retry reaching the router this long at start (0: fail at once)
     user: str | None = None
     password: str | None = None
     zenoh_config: dict[str, Any] | None = None
@@ -134,6 +136,8 @@ def check(opts: NodeOptions, cfg: ScenarioConfig) -> None:
         for ep in eps:
             check_endpoint(name, ep)
     check_time(opts.epoch, opts.time_scale)
+    if not (opts.wait_s >= 0 and math.isfinite(opts.wait_s)):
+        raise ConfigError("--wait", opts.wait_s, "seconds >= 0")
     if opts.clock not in CLOCKS:
         raise ConfigError("--clock", opts.clock, f"allowed: {', '.join(CLOCKS)}")
     if opts.clock == "lockstep" and (opts.devices or opts.hardware is not None):
@@ -181,6 +185,16 @@ def _services(opts: NodeOptions, cfg: ScenarioConfig, bus: Any, clock: Any) -> l
     return [agent_service(cfg, bus, clock, keys, opts.agent_id, profile)]
 
 
+def _connect(opts: NodeOptions) -> tuple[list[str], dict[str, Any] | None]:
+    """Endpoints and Zenoh settings; with ``--wait S`` Zenoh retries (every 50-250 ms) until the
+    router listens, for at most S seconds (without it a client fails at once)."""
+    if not opts.wait_s > 0:
+        return list(opts.connect), opts.zenoh_config
+    eps = [ep if "#" in ep else f"{ep}#retry_period_init_ms=50;retry_period_max_ms=250"
+           for ep in opts.connect]
+    return eps, {"connect/timeout_ms": int(opts.wait_s * 1000), **(opts.zenoh_config or {})}
+
+
 def _install_signals(stop: Callable[[], None]) -> None:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -210,8 +224,9 @@ async def serve(opts: NodeOptions, cfg: ScenarioConfig, *, ready: Callable[[], N
             await bus.close()
     clock = (ScaledClock(epoch=opts.epoch, scale=opts.time_scale) if opts.epoch is not None
              else ScaledClock(epoch=0.0, scale=1.0))
-    bus = await ZenohBus.open(mode="client", connect=list(opts.connect), user=opts.user,
-                              password=opts.password, config_json=opts.zenoh_config)
+    connect, zconf = _connect(opts)
+    bus = await ZenohBus.open(mode="client", connect=connect, user=opts.user,
+                              password=opts.password, config_json=zconf)
     services: list[Any] = []
     try:
         keys = Keys(opts.fleet or cfg.fleet)
@@ -266,10 +281,10 @@ async def _serve_lockstep(opts: NodeOptions, cfg: ScenarioConfig, stopped: async
         raise RuntimeError("a lockstep node runs on a LockstepLoop (see main_node)")
     keys = Keys(opts.fleet or cfg.fleet)
     master = opts.kind == "emulator"
+    connect, zconf = _connect(opts)
     bus = await LockstepBus.open_lockstep(
         keys.lockstep_inbox(None if master else opts.node), mode="client",
-        connect=list(opts.connect), user=opts.user, password=opts.password,
-        config_json=opts.zenoh_config)
+        connect=connect, user=opts.user, password=opts.password, config_json=zconf)
     clock = VirtualClock(loop)
     services: list[Any] = []
     coord: MasterClock | NodeClock
