@@ -457,6 +457,17 @@ class Medium:
         out.extend(self._request(t, node, kind, dst, bytes(payload), timeout_s, airtime_s))
         return out
 
+    def abandon_ping(self, t: float, node: str) -> list[Output]:
+        """``node``'s host gave up its pending ping (a modem told to ping again stops listening
+        for the old answer): no timeout is reported for it, a late answer is ignored."""
+        out = self.advance(t)
+        m = self._modems[node]
+        if m.exchange is not None:
+            m.exchange.resolved = True
+            m.exchange = None
+            self.counters["timeouts"] += 1
+        return out
+
     # -- requests ------------------------------------------------------------------------------
 
     def _error(self, t: float, node: str, reason: str, counter: str) -> list[Output]:

@@ -299,6 +299,11 @@ class DeviceHub:
         if self._wake is not None:
             self._wake.set()
 
+    def abandon_ping(self, node: str) -> None:
+        """``node``'s modem stops waiting for the answer to its pending ping."""
+        now = self._now()
+        self._dispatch(self.medium.abandon_ping(now, node))
+
     def later(self, dt_s: float, fn: Callable[[], None]) -> asyncio.TimerHandle:
         """Call ``fn`` after ``dt_s`` simulated seconds."""
         return asyncio.get_running_loop().call_later(self.clock.loop_seconds(dt_s), fn)
@@ -701,6 +706,8 @@ class MicroModemModemDevice(_ModemDevice):
         if dst is None or ev.src != self.address or dst == self.node:
             self._err("CCMPC", "bad address")
             return
+        # A new ping: the modem stops listening for the answer to any earlier one.
+        self.hub.abandon_ping(self.node)
         if self._refused("CCMPC", self.hub.request(self.node, "ping", dst,
                                                    timeout_s=self.ping_timeout_s)):
             return

@@ -441,6 +441,20 @@ def test_second_ping_rejected_until_the_first_resolved() -> None:
     assert sim.request(t_range, "floater", "ping", "agent1")[-1].message.state == "busy"  # type: ignore[attr-defined]
 
 
+def test_an_abandoned_ping_makes_way_for_the_next() -> None:
+    sim = Sim(ideal(), {"floater": ((0.0, 0.0), STILL), "agent1": ((150.0, 0.0), STILL)})
+    sim.request(0.0, "floater", "ping", "agent1")
+    sim.run_until(0.05)
+    sim.log.extend((0.05, o) for o in sim.medium.abandon_ping(0.05, "floater"))
+    (o,) = sim.request(1.0, "floater", "ping", "agent1")  # accepted, long before 4 s
+    assert o.message.state == "busy"  # type: ignore[attr-defined]
+    sim.run()
+    # One range, the second ping's; the first one's answer is late, and no timeout is reported.
+    (r,) = ranges(sim)
+    assert not r.timeout and r.t > 1.0
+    assert sim.medium.counters["late_answers"] == 1
+
+
 def test_modem_committed_to_its_answer_rejects_host_transmits() -> None:
     sim = Sim(ideal(), {"floater": ((0.0, 0.0), STILL), "agent1": ((150.0, 0.0), STILL)})
     sim.request(0.0, "floater", "ping", "agent1")
