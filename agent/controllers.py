@@ -30,11 +30,11 @@ import inspect
 import math
 from collections import deque
 from dataclasses import dataclass
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
-from agent.estimator import BearingEstimator, Estimate
+from agent.estimator import BearingEstimator, Estimate, PolarTracker
 from common.angles import wrap_2pi, wrap_pi
 
 __all__ = [
@@ -620,9 +620,18 @@ class HebMilling(_HebBase, _Base):
         estimator_fallback: str = "speed-prior",
         predict: bool = False,
         max_theta_std_deg: float | None = None,
+        track: bool = False,
+        range_var_m2: float = 0.0,
+        speed_mps: float | None = None,
     ) -> None:
         _Base.__init__(self)
+        if speed_mps is not None:
+            _check_positive("speed_mps", speed_mps)
+        self.speed_mps = speed_mps
         self.predict = bool(predict)
+        self.track = bool(track)
+        self.range_var_m2 = _check_nonneg("range_var_m2", range_var_m2)
+        self.tracker = PolarTracker()
         self.shape = _check_shape("shape", shape)
         self.direction = _check_direction("direction", direction)
         self.k_deg_per_m = _check_nonneg("k_deg_per_m", k_deg_per_m)
@@ -630,12 +639,58 @@ class HebMilling(_HebBase, _Base):
         self.max_correction_deg = _check_positive("max_correction_deg", max_correction_deg)
         self._k = math.radians(self.k_deg_per_m)
         self._max_corr = math.radians(self.max_correction_deg)
+        # With a speed model (``speed_mps``, the steady surge of the agent's own hull at its
+        # surge force) the estimator's speed-prior fallback uses it instead of learning one.
         self.estimator = BearingEstimator(self.window, fallback=estimator_fallback,
-                                          max_theta_std_deg=max_theta_std_deg)
+                                          max_theta_std_deg=max_theta_std_deg,
+                                          speed_prior_mps=speed_mps,
+                                          learn_speed=speed_mps is None)
 
     def reset(self) -> None:
         _Base.reset(self)
         self.estimator.clear()
+        self.tracker.clear()
+
+    # Bearing variance of one FIFO fit by how it was obtained (agent/estimator.py): a
+    # well-conditioned least-squares fit, the speed-prior fallback, the min-norm fallback.
+    THETA_VAR: ClassVar[dict[str, float]] = {
+        "lsq": math.radians(10.0) ** 2, "speed-prior": math.radians(15.0) ** 2,
+        "min-norm": math.radians(60.0) ** 2}
+
+    def rate_var_mps2(self, interval_s: float | None) -> float:
+        """Variance of a differenced range rate: two ranges over the interval, plus a floor."""
+        dt = interval_s if interval_s and interval_s > 0 else 1.0
+        return 2.0 * self.range_var_m2 / dt ** 2 + 0.01 ** 2
+
+    def _command(self, theta: float, r: float) -> tuple[float, bool]:
+        r_d = self.shape.r_d(theta)
+        corr = _clip(self.direction * self._k * (r - r_d), self._max_corr)
+        return self.shape.psi_d(theta, self.direction) + corr, r > r_d  # Eq. 11
+
+    def _on_range_tracked(self, ev: RangeUpdate, est: Estimate) -> ControlOutput:
+        """``track``: the range and the fit correct the tracker; Eq. 11 acts on its present."""
+        now = ev.t_now if ev.t_now is not None else ev.t
+        speed = self.speed_mps or self.estimator.speed_ref or est.speed
+        self.tracker.propagate(now, ev.current_heading_rad, speed)
+        self.tracker.on_range(ev.t, ev.range_m, self.range_var_m2)
+        half = 0.5 * ev.rate_interval_s if ev.rate_interval_s else 0.0
+        # A well-conditioned FIFO fit (Eq. 9) starts the filter, and starts it again if the
+        # ranges say it lost track; once it runs, each pair is its own measurement of the
+        # bearing at its own time (the fit assumes theta constant over its window, false on a
+        # small path or with a long cycle).
+        if est.method == "lsq":
+            self.tracker.on_bearing(ev.t - half, est.theta, self.THETA_VAR["lsq"])
+        if not self.tracker.ready:
+            return self._on_range_untracked(ev, est)
+        if ev.pairs is not None:
+            for u_r, psi, w in ev.pairs:
+                self.tracker.on_rate(ev.t, u_r, psi, 1.0 / w)
+        elif ev.range_rate_mps is not None and ev.heading_rad is not None:
+            self.tracker.on_rate(ev.t - half, ev.range_rate_mps, ev.heading_rad,
+                                 self.rate_var_mps2(ev.rate_interval_s))
+        assert self.tracker.r is not None and self.tracker.theta is not None
+        cmd, outside = self._command(self.tracker.theta, self.tracker.r)
+        return self._emit(cmd, outside, self.tracker.theta)
 
     def on_range(self, ev: RangeUpdate) -> ControlOutput:
         if not self._accept(ev):
@@ -643,6 +698,11 @@ class HebMilling(_HebBase, _Base):
         est = self._update_estimate(ev)
         if est is None:
             return self._emit(None, None, None)
+        if self.track:
+            return self._on_range_tracked(ev, est)
+        return self._on_range_untracked(ev, est)
+
+    def _on_range_untracked(self, ev: RangeUpdate, est: Estimate) -> ControlOutput:
         theta, r = est.theta, ev.range_m
         if self.predict and ev.t_now is not None and est.speed > 0 and r > 1.0:
             # Beyond the paper: carry theta (estimated over the rate interval, centred half of it
@@ -659,7 +719,15 @@ class HebMilling(_HebBase, _Base):
         return self._emit(cmd, r > r_d, theta)
 
     def on_tick(self, t: float, current_heading: float) -> float | None:
-        return None
+        """``track``: carry the tracker to ``t`` and act on it (Eq. 11 every tick)."""
+        if not self.track or not self.tracker.ready:
+            return None
+        self.tracker.propagate(t, current_heading)
+        assert self.tracker.r is not None and self.tracker.theta is not None
+        cmd, self._outside = self._command(self.tracker.theta, self.tracker.r)
+        self._theta = self.tracker.theta
+        self._cmd = wrap_2pi(cmd)
+        return self._cmd
 
 
 # ----------------------------------------------------------------------------- factory

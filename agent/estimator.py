@@ -66,7 +66,7 @@ import numpy as np
 
 from common.angles import wrap_2pi
 
-__all__ = ["BearingEstimator", "Estimate"]
+__all__ = ["BearingEstimator", "Estimate", "PolarTracker"]
 
 
 @dataclass(frozen=True)
@@ -94,6 +94,7 @@ class BearingEstimator:
         fallback: str = "speed-prior",
         speed_prior_mps: float | None = None,
         max_theta_std_deg: float | None = None,
+        learn_speed: bool = True,
     ) -> None:
         if isinstance(window, bool) or not isinstance(window, int) or window < 1:
             raise ValueError(f"window = {window!r} invalid: must be an integer >= 1 (Table 3: 5)")
@@ -115,6 +116,7 @@ class BearingEstimator:
         # matrix is sin(delta / 2).
         self._min_sv = math.sin(math.radians(min_spread_deg) / 2.0)
         self.speed_ref = speed_prior_mps
+        self.learn_speed = learn_speed  # False: speed_prior_mps is the agent's speed model
         self._last_theta: float | None = None
         self._samples: deque[tuple[float, float]] = deque(maxlen=window)
         self._weights: deque[float] = deque(maxlen=window)
@@ -126,6 +128,8 @@ class BearingEstimator:
         self._samples.clear()
         self._weights.clear()
         self._last_theta = None
+        if self.learn_speed:
+            self.speed_ref = None
 
     def add(self, u_r: float, psi: float, weight: float = 1.0) -> None:
         """Append one pair (the oldest drops out when the window is full). Non-finite: ignored.
@@ -163,7 +167,7 @@ class BearingEstimator:
             spread_ok = theta_std <= self.max_theta_std
         if spread_ok:
             theta = wrap_2pi(math.atan2(k2, k1))  # Eq. 9
-            if 0.02 < speed < 5.0:  # a plausible surge speed: keep it for the fallback
+            if self.learn_speed and 0.02 < speed < 5.0:  # plausible: keep it for the fallback
                 self.speed_ref = speed if self.speed_ref is None else (
                     0.7 * self.speed_ref + 0.3 * speed)
             method = "lsq"
@@ -186,3 +190,181 @@ class BearingEstimator:
         self._last_theta = theta
         return Estimate(theta=theta, speed=speed, well_conditioned=bool(spread_ok), n=n,
                         method=method)
+
+
+class PolarTracker:
+    """The agent's range and bearing from the Floater between range updates (beyond the paper).
+
+    An extended Kalman filter on the state ``x = (r, theta)``, carried forward by the agent's own
+    kinematics (Eq. 5 and its bearing counterpart), with ``psi`` its compass heading and ``u``
+    its speed model:
+
+        dr/dt = u cos(theta - psi),    dtheta/dt = u sin(psi - theta) / r
+
+    ``propagate(t, psi)`` integrates them from the last time to ``t`` in steps of at most
+    0.5 s (the heading of the leg is the circular mean of the previous and the new compass
+    reading), with the covariance ``P <- F P F^T + Q h``, ``F`` the Jacobian of one step and
+    ``Q = diag(q_r, q_theta)`` per second (speed and heading errors of the model). The full
+    covariance matters: a bearing error makes the range drift (``dr/dtheta = -u sin(theta -
+    psi)``), so the ranges alone correct the bearing.
+
+    Measurements reach the agent after they were made. Each is compared with the prediction
+    the filter had made for its own time (kept for ``horizon_s``), and the innovation updates the
+    present state (the "delayed innovation" form; the error of a leg of a few seconds carries
+    over almost unchanged):
+
+    * ``on_range(t_m, r_m, var)``: ``H = (1, 0)``, the modem's variance (at least
+      ``min_range_var``);
+    * ``on_bearing(t, theta, var)``: the FIFO fit's bearing (Eq. 9), ``H = (0, 1)``, with the
+      variance the caller gives; an innovation beyond ``gate`` standard deviations is refused
+      (the fit's fallback can pick the mirror bearing), unless ``max_refusals`` in a row were,
+      then the filter takes the fit as its new bearing (it had lost track).
+
+    The first range and the first bearing initialise the state.
+    """
+
+    def __init__(self, *, q_r: float = 1e-3, q_theta: float = 2e-5,
+                 min_range_var: float = 1e-4, horizon_s: float = 120.0,
+                 gate: float = 3.0, max_refusals: int = 3) -> None:
+        self.q_r, self.q_theta = q_r, q_theta
+        self.min_range_var = min_range_var
+        self.horizon_s = horizon_s
+        self.gate, self.max_refusals = gate, max_refusals
+        self.t: float | None = None
+        self.r: float | None = None
+        self.theta: float | None = None
+        self.p = np.diag([1.0, 1.0])
+        self.speed: float | None = None
+        self.refused = 0
+        self.lost = 0
+        self._refusals = 0
+        self._psi: float | None = None
+        self._past: deque[tuple[float, float, float]] = deque()  # (t, r, theta) predicted
+
+    @property
+    def ready(self) -> bool:
+        return self.r is not None and self.theta is not None and self.t is not None
+
+    def clear(self) -> None:
+        self.__init__(q_r=self.q_r, q_theta=self.q_theta,  # type: ignore[misc]
+                      min_range_var=self.min_range_var, horizon_s=self.horizon_s,
+                      gate=self.gate, max_refusals=self.max_refusals)
+
+    def propagate(self, t: float, psi: float, speed: float | None = None) -> None:
+        """Carry the state to ``t`` with the compass heading ``psi`` (now)."""
+        if speed is not None and math.isfinite(speed) and speed > 0:
+            self.speed = speed
+        psi0 = self._psi if self._psi is not None else psi
+        self._psi = psi
+        if self.t is None or t <= self.t:
+            self.t = t if self.t is None else self.t
+            return
+        if not self.ready or self.speed is None:
+            self.t = t
+            return
+        assert self.r is not None and self.theta is not None
+        dt_total = t - self.t
+        steps = max(1, math.ceil(dt_total / 0.5))
+        h = dt_total / steps
+        psi_m = math.atan2(math.sin(psi0) + math.sin(psi), math.cos(psi0) + math.cos(psi))
+        r, th, u, p = self.r, self.theta, self.speed, self.p
+        q = np.diag([self.q_r * h, self.q_theta * h])
+        for _ in range(steps):
+            rr = max(r, 0.5)
+            c, sn = math.cos(th - psi_m), math.sin(th - psi_m)
+            f = np.array([[1.0, -u * sn * h], [u * sn / rr ** 2 * h, 1.0 - u * c / rr * h]])
+            r_new = r + u * c * h
+            th = th - u * sn / rr * h
+            r = max(0.0, r_new)
+            p = f @ p @ f.T + q
+        self.r, self.theta, self.p = r, wrap_2pi(th), p
+        self.t = t
+        self._past.append((t, r, self.theta))
+        while self._past and self._past[0][0] < t - self.horizon_s:
+            self._past.popleft()
+
+    def _predicted_at(self, t: float) -> tuple[float, float] | None:
+        """The filter's own prediction of ``(r, theta)`` for the past time ``t``."""
+        if not self._past or t < self._past[0][0]:
+            return None
+        prev = self._past[0]
+        for row in self._past:
+            if row[0] >= t:
+                if row[0] == prev[0]:
+                    return row[1], row[2]
+                a = (t - prev[0]) / (row[0] - prev[0])
+                dth = math.remainder(row[2] - prev[2], 2 * math.pi)
+                return prev[1] + a * (row[1] - prev[1]), prev[2] + a * dth
+            prev = row
+        return prev[1], prev[2]  # after the last prediction: the present state
+
+    def _update(self, innov: float, h: np.ndarray, var: float) -> None:
+        assert self.r is not None and self.theta is not None
+        s = float(h @ self.p @ h) + var
+        k = (self.p @ h) / s
+        self.r = max(0.0, self.r + float(k[0]) * innov)
+        self.theta = wrap_2pi(self.theta + float(k[1]) * innov)
+        self.p = (np.eye(2) - np.outer(k, h)) @ self.p
+
+    def on_range(self, t_m: float, r_m: float, var: float) -> None:
+        if not (math.isfinite(t_m) and math.isfinite(r_m)):
+            return
+        var = max(var, self.min_range_var)
+        if self.r is None:
+            self.r = r_m
+            self.p[0, 0] = var
+            self.t = t_m if self.t is None else self.t
+            return
+        if self.theta is None:
+            self.r = r_m
+            return
+        pred = self._predicted_at(t_m)
+        innov = r_m - (pred[0] if pred is not None else self.r)
+        if innov ** 2 > self.gate ** 2 * (float(self.p[0, 0]) + var) and abs(innov) > 0.5:
+            self._refusals += 1  # the ranges disagree with the track
+            if self._refusals >= self.max_refusals:
+                self.lose_track()
+                self.r = r_m
+                return
+        else:
+            self._refusals = 0
+        self._update(innov, np.array([1.0, 0.0]), var)
+
+    def lose_track(self) -> None:
+        """Forget the bearing (the ranges disagreed with the track ``max_refusals`` times in a
+        row): the next well-conditioned bearing fit starts it again."""
+        self.theta = None
+        self.lost += 1
+        self._refusals = 0
+        self._past.clear()
+        self.p = np.diag([float(self.p[0, 0]), 1.0])
+
+    def on_rate(self, t: float, u_r: float, psi: float, var: float) -> None:
+        """A range rate ``u_r`` at time ``t`` (the middle of a differenced interval, or a
+        Doppler's reception) with the heading ``psi`` the agent had: Eq. 5, ``u_r = u cos(theta
+        - psi)``, linearised about the filter's bearing for ``t`` (``H = (0, -u sin(theta -
+        psi))``: most informative across the bearing, none when moving radially)."""
+        if not self.ready or self.speed is None or not (
+                math.isfinite(t) and math.isfinite(u_r) and math.isfinite(psi)) or var <= 0:
+            return
+        pred = self._predicted_at(t)
+        th = pred[1] if pred is not None else self.theta
+        assert th is not None
+        u = self.speed
+        innov = u_r - u * math.cos(th - psi)
+        h = np.array([0.0, -u * math.sin(th - psi)])
+        if innov ** 2 > self.gate ** 2 * (float(h @ self.p @ h) + var) * 4:
+            self.refused += 1  # an outlier (or the wrong side): the bearing fit decides
+            return
+        self._update(innov, h, var)
+
+    def on_bearing(self, t_theta: float, theta: float, var: float) -> None:
+        """A bearing fit (Eq. 9) starts the track (and starts it again after it was lost); once
+        the track runs the fit is not used: it assumes the bearing constant over its window,
+        which the ranges and rates do not need."""
+        if not (math.isfinite(t_theta) and math.isfinite(theta)) or var <= 0:
+            return
+        if self.theta is None:
+            self.theta = wrap_2pi(theta)
+            self.p[1, 1] = var
+            self.p[0, 1] = self.p[1, 0] = 0.0

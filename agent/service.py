@@ -64,6 +64,8 @@ class BehaviourParams:
     inside_period_s: float = 10.0
     estimator_fallback: str = "speed-prior"
     predict: bool = False
+    track: bool = False  # HEB Milling: propagate (r, theta) between updates, act every tick
+    speed_mps: float | None = None  # HEB Milling: the agent's speed model (None: learnt)
     range_rate: str = "differenced"  # differenced | doppler | fused (agent/range_rate.py)
     carry_range: bool = True  # doppler/fused: carry the own range forward by the Doppler
     rate_noise: RateNoise = field(default_factory=RateNoise)  # modem noise, for fused weights
@@ -105,7 +107,8 @@ def build_controller(p: BehaviourParams, rng: np.random.Generator) -> Controller
         return HebMilling(shape, direction=p.direction, k_deg_per_m=p.k_deg_per_m,
                           window=p.window, max_correction_deg=p.max_correction_deg,
                           estimator_fallback=p.estimator_fallback, predict=p.predict,
-                          max_theta_std_deg=p.max_theta_std_deg)
+                          max_theta_std_deg=p.max_theta_std_deg, track=p.track,
+                          range_var_m2=p.rate_noise.range_var(), speed_mps=p.speed_mps)
     if not isinstance(shape, Circle):
         raise ShapeError(f"{p.behaviour} needs a circle (RVB is range-only), got {p.shape!r}")
     if p.behaviour == "rvb-fencing" and p.rvb_fencing == "paper":

@@ -69,6 +69,7 @@ class ControllerConfig:
     window: int = 5  # HEB FIFO length (Table 3)
     estimator_fallback: str = "speed-prior"  # poorly conditioned HEB window; see agent/estimator
     predict: bool = True  # HEB Milling: carry theta and r forward to now (beyond the paper)
+    track: bool = True  # HEB Milling: track (r, theta) between updates, Eq. 11 every tick
     carry_range: bool = True  # doppler/fused range rate: carry the own range by the Doppler
     rate_floor_mps: float = 0.01  # fused range rate: noise floor of every pair (range_rate.py)
     max_theta_std_deg: float = 15.0  # doppler/fused: largest bearing std error of a fit
@@ -310,6 +311,8 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
     _choice("controller.estimator_fallback", c.estimator_fallback, ESTIMATOR_FALLBACKS)
     if not isinstance(c.predict, bool):
         raise ConfigError("controller.predict", c.predict, "true or false")
+    if not isinstance(c.track, bool):
+        raise ConfigError("controller.track", c.track, "true or false")
     if not isinstance(c.carry_range, bool):
         raise ConfigError("controller.carry_range", c.carry_range, "true or false")
     _num("controller.rate_floor_mps", c.rate_floor_mps, lo=0.0, hi=10.0)

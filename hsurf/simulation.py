@@ -131,6 +131,15 @@ def rate_noise(cfg: ScenarioConfig) -> RateNoise:
                      rate_floor_mps=cfg.controller.rate_floor_mps)
 
 
+def speed_model(cfg: ScenarioConfig) -> float:
+    """The agent's speed model: the steady surge speed of its hull (Table 2 coefficients, Eq. 13
+    at rest) at its surge force. A vehicle property the agent is built with, not simulation
+    truth (currents and waves are not in it)."""
+    from agent.plant import terminal_surge_speed
+
+    return terminal_surge_speed(plant_params(cfg), cfg.controller.surge_n)
+
+
 def floater_motion(cfg: ScenarioConfig) -> dict[str, Any]:
     """``World`` keyword arguments for the Floater's motion (``[floater]``)."""
     f = cfg.floater
@@ -149,7 +158,8 @@ def behaviour_params(cfg: ScenarioConfig) -> BehaviourParams:
         window=c.window if cfg.range_rate == "differenced" else c.doppler_window,
         max_correction_deg=c.max_correction_deg, inside=c.inside,
         inside_period_s=c.inside_period_s, estimator_fallback=c.estimator_fallback,
-        predict=c.predict, range_rate=cfg.range_rate, carry_range=c.carry_range,
+        predict=c.predict, track=c.track, range_rate=cfg.range_rate,
+        speed_mps=speed_model(cfg) if c.track else None, carry_range=c.carry_range,
         rate_noise=rate_noise(cfg),
         max_theta_std_deg=None if cfg.range_rate == "differenced" else c.max_theta_std_deg,
         failsafe_timeout_s=c.failsafe_timeout_s or None, failsafe_action=c.failsafe_action,

@@ -182,3 +182,15 @@ def test_rvb_fencing_never_loses_an_agent(agents: int, radius: float, seed: int,
     run = run_scenario(cfg).metrics["run"]
     assert run["longest_outside_s"] < 60.0, run
     assert run["worst_excursion_m"] < 8.0, run
+
+
+@pytest.mark.parametrize("shape, agents", [("circle:20", 4), ("circle:10", 4)])
+def test_heb_milling_tight_on_small_circles(shape: str, agents: int) -> None:
+    # Issue 12: circle 20 m, 4 agents gave MRE 2.76 m, mu 0.66, sigma 0.39 (Eq. 11 on the last
+    # measurement, updated once a cycle). The tracker (agent/estimator.PolarTracker) carries
+    # range and bearing between updates and Eq. 11 acts on the present every tick.
+    cfg = load(None, {"behaviour": "heb-milling", "shape": shape, "agents": agents,
+                      "duration_s": 400.0, "output.figure": False})
+    run = run_scenario(cfg).metrics["run"]
+    assert run["agents_reached"] == agents
+    assert run["mre_m"] <= 0.5 and abs(run["mu_m"]) <= 0.2 and run["sigma_m"] <= 0.2, run

@@ -205,3 +205,58 @@ def test_paper_rvb_fencing_stays_selectable() -> None:
 
     with pytest.raises(ConfigError, match=r"controller\.rvb_fencing"):
         load(None, {"controller.rvb_fencing": "spiral"})
+
+
+# ----------------------------------------------------------------------------- HEB tracker
+
+
+def test_polar_tracker_follows_a_circle_from_late_sparse_ranges() -> None:
+    # A point agent circles 12 m around the Floater at 0.34 m/s (heading tangential); ranges
+    # every 10.6 s (10 agents), each known 1 s after it was measured, with the rate over the
+    # interval and the mean heading; the tracker starts from a bearing 20 deg off. Between
+    # updates it must carry the bearing along the circle (the FIFO fit would not: it assumes
+    # the bearing constant over 53 s, 100 deg of arc).
+    from agent.estimator import PolarTracker
+
+    radius, u = 12.0, 0.34
+    omega = u / radius
+
+    def truth(t: float) -> tuple[float, float, float]:
+        th = 0.3 + omega * t
+        return radius, th, th + math.pi / 2  # r, theta, heading (D = +1)
+
+    trk = PolarTracker()
+    trk.propagate(0.0, truth(0.0)[2], u)
+    trk.on_range(0.0, radius, 1e-4)
+    trk.on_bearing(0.0, 0.3 + math.radians(20.0), math.radians(10.0) ** 2)
+    worst_late = 0.0
+    t_meas = [10.6 * k for k in range(1, 40)]
+    pending = list(t_meas)
+    t = 0.0
+    while t < t_meas[-1]:
+        t += 1.0
+        trk.propagate(t, truth(t)[2])
+        while pending and pending[0] + 1.0 <= t:
+            tm = pending.pop(0)
+            r, _, _ = truth(tm)
+            trk.on_range(tm, r, 1e-4)
+            # the differenced rate is 0 on a circle, the mean heading the mid-interval one
+            trk.on_rate(tm - 5.3, 0.0, truth(tm - 5.3)[2], 1e-4)
+        if t > 120.0:
+            err = abs(math.remainder((trk.theta or 0.0) - truth(t)[1], 2 * math.pi))
+            worst_late = max(worst_late, err)
+            assert trk.r is not None and abs(trk.r - radius) < 0.1
+    assert math.degrees(worst_late) < 2.0
+
+
+def test_polar_tracker_loses_track_when_the_ranges_disagree() -> None:
+    from agent.estimator import PolarTracker
+
+    trk = PolarTracker()
+    trk.propagate(0.0, 0.0, 0.3)
+    trk.on_range(0.0, 20.0, 1e-4)
+    trk.on_bearing(0.0, 0.0, 0.01)
+    for k in range(1, 5):  # heading north from bearing 0: the range should grow, it falls
+        trk.propagate(2.0 * k, 0.0)
+        trk.on_range(2.0 * k, 20.0 - 0.6 * k, 1e-4)
+    assert trk.lost == 1 and trk.theta is None
