@@ -65,6 +65,7 @@ class ModemSection:
     command_timeout_s: float = 2.0
     doppler: bool = True
     data_mode: bool = False  # EvoLogics S2C data mode (+++AT framing)
+    micromodem_rate: int = 1  # WHOI Micro-Modem packet rate 0..6
 
 
 @dataclass(frozen=True)
@@ -226,6 +227,8 @@ def validate(cfg: NodeConfig, expect_kind: str | None = None) -> None:
     _check_port("modem", md.driver, md.port, md.baudrate)
     for name in ("sound_speed_mps", "ping_timeout_s", "command_timeout_s"):
         _positive(f"modem.{name}", getattr(md, name))
+    if not 0 <= md.micromodem_rate <= 6:
+        raise ConfigError("modem.micromodem_rate", md.micromodem_rate, "allowed range 0..6")
     for name in ("airtime_s", "airtime_per_byte_s", "reply_airtime_s"):
         if getattr(md, name) < 0:
             raise ConfigError(f"modem.{name}", getattr(md, name), "must be >= 0")
@@ -368,6 +371,7 @@ def driver_services(cfg: NodeConfig, bus: Any, clock: Any, keys: Any) -> list[An
             sound_speed_mps=md.sound_speed_mps, ping_timeout_s=md.ping_timeout_s,
             airtime_s=md.airtime_s, airtime_per_byte_s=md.airtime_per_byte_s,
             reply_airtime_s=md.reply_airtime_s, data_mode=md.data_mode,
+            micromodem_rate=md.micromodem_rate,
             command_timeout_s=md.command_timeout_s, doppler=md.doppler, backoff=_backoff(cfg))
         out.append(modem_driver_class(md.driver)(bus, clock, keys, cfg.name, settings))
     vh = cfg.vehicle

@@ -45,7 +45,7 @@ from common.drivers.modem import AddressError, SerialModemDriver, _Ping
 from common.keys import FLOATER
 from common.protocols import micromodem as mm
 
-DATA_RATE = 1  # PSK rate 1: frames of 64 bytes, a 64-byte acoustic packet in one frame
+DATA_RATE = 1  # the default rate (ModemSettings.micromodem_rate): 64-byte frames, one a packet
 REV_PERIOD_S = 10.0  # the Micro-Modem's $CAREV period
 SILENT_PERIODS = 3  # $CAREV periods without a word from the modem before it counts as lost
 SETUP = (("CST", "1"), ("REV", "1"), ("RXP", "1"))
@@ -104,12 +104,13 @@ def unpack_status(bits: int) -> bytes:
 
 class MicroModemDriver(SerialModemDriver):
     kind = "micromodem"
-    rate = DATA_RATE
     # Waited for an agent's status mini-packet beyond its airtime and travel: two serial lines
     # and the pinged host's reaction.
     status_margin_s = 0.3
 
     def _reset(self) -> None:
+        # The packet rate: the configuration's, unless set on the driver since.
+        self.rate: int = self.__dict__.get("rate", self.settings.micromodem_rate)
         self.codec = mm.MicroModemParser()
         for c in getattr(self, "_cycles", ()):
             if c.timer is not None:

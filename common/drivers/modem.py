@@ -120,6 +120,8 @@ class ModemSettings:
     reply_airtime_s: float = 0.0
     # EvoLogics data mode: every AT command behind the escape "+++", every modem line framed.
     data_mode: bool = False
+    # Micro-Modem packet rate (0..6): its frames' size sets how many a packet needs.
+    micromodem_rate: int = 1
     doppler: bool = True  # publish the modem's Doppler speed (doppler_mps) where it gives one
     backoff: Backoff = field(default_factory=Backoff)
 
