@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import reprlib
+import stat
 import tomllib
 import types
 import typing
@@ -133,6 +134,7 @@ class SecurityConfig:
 
     auth: str = "off"  # off | commands (broadcasts that carry a command) | all
     key_hex: str = ""  # the fleet key, at least 16 bytes in hex
+    key_file: str = ""  # or a file holding it, readable by its owner only (read by load())
 
 
 @dataclass(frozen=True)
@@ -520,6 +522,7 @@ def load(path: str | Path | None, overrides: dict[str, Any] | None = None) -> Sc
     if not isinstance(flat, dict):
         raise ConfigError("scenario", flat, "must be a table")
     merged: dict[str, Any] = {**data, **flat}
+    key_file_base = Path(path).parent if path is not None else Path(".")
     for k, v in (overrides or {}).items():
         if "." in k:
             sec, name = k.split(".", 1)
@@ -530,6 +533,38 @@ def load(path: str | Path | None, overrides: dict[str, Any] | None = None) -> Sc
             if not isinstance(base, dict):
                 raise ConfigError(sec, base, "must be a table")
             merged[sec] = {**base, name: v}
+            if k == "security.key_file":
+                key_file_base = Path(".")  # a command-line path is the shell's
         else:
             merged[k] = v
+    sec = merged.get("security")
+    if isinstance(sec, dict) and sec.get("key_file"):
+        merged["security"] = {**sec, **_read_key_file(sec, key_file_base)}
     return from_dict(merged)
+
+
+def _read_key_file(sec: dict[str, Any], base: Path) -> dict[str, str]:
+    """``security.key_file``: the fleet key from a file only its owner may read (like ssh's
+    private keys), so that the scenario itself holds no secret. A relative path is relative to
+    the scenario file."""
+    f = sec["key_file"]
+    if not isinstance(f, str):
+        raise ConfigError("security.key_file", f, "a path is required")
+    p = Path(f) if Path(f).is_absolute() else base / f
+    try:
+        mode = p.stat().st_mode
+        if not stat.S_ISREG(mode):
+            raise ConfigError("security.key_file", f, "a regular file is required")
+        if mode & 0o077:
+            raise ConfigError("security.key_file", f, f"readable by others (mode "
+                              f"{mode & 0o777:o}): chmod 600 {p}")
+        with p.open("rb") as fh:
+            text = fh.read(4096).decode("ascii").strip()
+    except OSError as e:
+        raise ConfigError("security.key_file", f, f"cannot read it ({e.strerror})") from None
+    except UnicodeDecodeError:
+        raise ConfigError("security.key_file", f, "the key in hex is required") from None
+    given = sec.get("key_hex")
+    if given and given not in (REDACTED, text):  # a resolved scenario carries both, equal
+        raise ConfigError("security.key_file", f, "give key_hex or key_file, not both")
+    return {"key_hex": text, "key_file": str(p.resolve())}

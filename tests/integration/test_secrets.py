@@ -80,7 +80,7 @@ def test_hsurf_sim_with_auth_leaves_no_secret_readable_by_others(tmp_path: Path)
     assert out / "zenoh" / "scenario.json" in holders  # the processes' full scenario
     assert stat.S_IMODE((out / "zenoh").stat().st_mode) == 0o700
     scen = json.loads((out / "scenario.json").read_text())
-    assert scen["security"] == {"auth": "all", "key_hex": "<redacted>"}
+    assert scen["security"] == {"auth": "all", "key_hex": "<redacted>", "key_file": ""}
     assert len(cmdlines) == 4  # router, emulator, floater, agent1
     for c in cmdlines:
         assert not any(s.encode() in c for s in secrets), c

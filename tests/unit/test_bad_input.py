@@ -261,7 +261,7 @@ def test_hsurf_run_result_files_carry_a_redacted_scenario(tmp_path: Path) -> Non
                         "--set", f"security.key_hex={KEY}", "--out", str(tmp_path)])
     assert code == 0, err
     scen = json.loads((tmp_path / "scenario.json").read_text())
-    assert scen["security"] == {"auth": "all", "key_hex": "<redacted>"}
+    assert scen["security"] == {"auth": "all", "key_hex": "<redacted>", "key_file": ""}
     for p in tmp_path.iterdir():
         assert KEY.encode() not in p.read_bytes(), p
 
@@ -269,6 +269,35 @@ def test_hsurf_run_result_files_carry_a_redacted_scenario(tmp_path: Path) -> Non
 def test_redacted_dict_keeps_an_empty_key_empty() -> None:
     assert load(None).redacted_dict()["security"]["key_hex"] == ""
     assert load(None).redacted_dict() == load(None).to_dict()
+
+
+def test_the_key_from_a_private_key_file(tmp_path: Path) -> None:
+    """``security.key_file``: the scenario holds no secret; the file must be 0600 (like ssh's
+    keys); the redacted scenario.json of a run names the file and loads again."""
+    key = tmp_path / "fleet.key"
+    key.write_text(KEY + "\n")
+    key.chmod(0o644)
+    text = '[security]\nauth = "all"\nkey_file = "fleet.key"\n'
+    s = scenario(tmp_path, text)
+    assert_refused(["run", s], "security.key_file", "readable by others", "chmod 600")
+    key.chmod(0o600)
+    cfg = load(s)
+    assert cfg.security.key_hex == KEY and cfg.security.key_file == str(key)
+    code, _, err = cli(["run", s, "--duration", "5", "--agents", "1", "--out",
+                        str(tmp_path / "o")])
+    assert code == 0, err
+    again = load(tmp_path / "o" / "scenario.json")  # redacted, and the key file read again
+    assert again.security.key_hex == KEY
+    for p in (tmp_path / "o").iterdir():
+        assert KEY.encode() not in p.read_bytes(), p
+    assert_refused(["run", s, "--set", "security.key_hex=" + "ab" * 16], "not both")
+    assert_refused(["run", s, "--set", "security.key_file=nowhere"], "security.key_file",
+                   "cannot read")
+    assert_refused(["run", s, "--set", "security.key_file=" + str(tmp_path)], "regular file")
+    key.write_bytes(b"\xff" * 20)
+    assert_refused(["run", s], "security.key_file", "hex")
+    key.write_text("00")
+    assert_refused(["run", s], "security.key_hex", "16 bytes")
 
 
 def world_readable_files(root: Path) -> list[Path]:
