@@ -25,11 +25,20 @@ PRIVATE_MODE = 0o600
 PRIVATE_DIR_MODE = 0o700
 
 
-def _nearest_existing(path: Path) -> Path:
-    p = path
-    while not p.exists() and p != p.parent:
-        p = p.parent
-    return p
+def is_file(path: str | Path) -> bool:
+    """``Path.is_file`` that answers False for a path the system refuses (too long, NUL)."""
+    try:
+        return Path(path).is_file()
+    except (OSError, ValueError):
+        return False
+
+
+def is_dir(path: str | Path) -> bool:
+    """``Path.is_dir``, False for a path the system refuses."""
+    try:
+        return Path(path).is_dir()
+    except (OSError, ValueError):
+        return False
 
 
 def check_out_dir(path: str | Path, option: str = "--out", shown: str | None = None) -> Path:
@@ -61,9 +70,11 @@ def check_out_dir(path: str | Path, option: str = "--out", shown: str | None = N
 def check_out_file(path: str | Path, option: str) -> Path:
     """The folder of ``path`` as :func:`check_out_dir`; ``path`` itself must not be a folder."""
     p = Path(path)
-    if str(path) in ("", ".") or "\x00" in str(path) or str(path).endswith(os.sep) or p.is_dir():
+    if str(path) in ("", ".") or str(path).endswith(os.sep) or is_dir(p):
         raise ConfigError(option, str(path), "a file path is required, not a folder")
-    check_out_dir(p.parent, option, str(path))
+    folder = check_out_dir(p.parent, option, str(path))
+    if len(os.fsencode(p.name)) > os.pathconf(folder, "PC_NAME_MAX"):
+        raise ConfigError(option, str(path), "the file name is too long for its folder")
     return p
 
 

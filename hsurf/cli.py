@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from common.config import BEHAVIOURS, RANGE_RATE_SOURCES, ConfigError, load
-from common.files import check_out_dir, check_out_file, private_dir
+from common.files import check_out_dir, check_out_file, is_dir, is_file, private_dir
 
 HIL_TIME_SCALE = 5.0  # hsurf sim --hil: the pty round trips stay small in simulated time
 
@@ -451,7 +451,7 @@ def cmd_monitor(a: argparse.Namespace) -> int:
 
 
 def _exists(path: str | None) -> bool:
-    return path is None or Path(path).exists()
+    return path is None or is_file(path) or is_dir(path)
 
 
 def cmd_record(a: argparse.Namespace) -> int:
@@ -507,7 +507,7 @@ def cmd_record(a: argparse.Namespace) -> int:
 
 
 def cmd_replay(a: argparse.Namespace) -> int:
-    if not Path(a.file).is_file():
+    if not is_file(a.file):
         raise ConfigError("FILE", a.file, "no such recording")
     if a.figure:
         from hsurf.recording import range_error_figure

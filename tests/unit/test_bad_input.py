@@ -164,6 +164,8 @@ def test_a_redacted_scenario_asks_for_the_key(tmp_path: Path) -> None:
     (["access", "--out", "acc", "--host", "a,b"], ["--host = 'a,b'"]),
     (["access", "--out", "acc", "--no-tls", "--listen", "tcp/x"], ["--listen = 'tcp/x'"]),
     (["bogus"], ["invalid choice"]),
+    (["replay", "1" * 400], ["FILE", "no such recording"]),  # found by the generator
+    (["record", "--out", "1" * 400], ["--out", "too long"]),
 ])
 def test_wrong_options_exit_2_with_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                             argv: list[str], words: list[str]) -> None:
