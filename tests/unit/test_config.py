@@ -36,7 +36,7 @@ def test_file_then_overrides(tmp_path: Path) -> None:
         ({"profile": "moon"}, "profile/channel", "paper"),
         ({"duration_s": -5}, "duration_s", "> 0"),
         ({"controller.direction": 2}, "controller.direction", "-1"),
-        ({"vehicle.mass_kg": 0}, "vehicle.mass_kg", "> 0"),
+        ({"vehicle.mass_kg": 0}, "vehicle.mass_kg", ">= 0.1"),
         ({"vehicle.heading_rate_deg_s": "fast"}, "vehicle.heading_rate_deg_s", "number"),
         ({"controller.inside": "dance"}, "controller.inside", "keep-heading"),
         ({"controller.bogus": 1}, "controller.bogus", "unknown field"),
