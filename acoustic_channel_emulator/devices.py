@@ -309,7 +309,7 @@ class DeviceHub:
         return asyncio.get_running_loop().call_later(self.clock.loop_seconds(dt_s), fn)
 
 
-class _Bounded(dict):  # type: ignore[type-arg]
+class _Bounded(dict[Any, Any]):
     """A dict that forgets its oldest entries beyond ``size``."""
 
     def __init__(self, size: int) -> None:
@@ -1237,7 +1237,7 @@ class DeviceServer:
             await ep.start()
             dev: Any
             if e.kind in MODEM_DEVICES:
-                kw = {"mode": e.mode} if e.mode else {}
+                kw: dict[str, Any] = {"mode": e.mode} if e.mode else {}
                 dev = MODEM_DEVICES[e.kind](self.hub, e.node, self.addresses, ep, **kw)
             elif e.kind == "esp32":
                 dev = Esp32Device(self.world, e.node, self.clock, ep)
