@@ -115,7 +115,9 @@ class Launcher:
         host_port = self.listen.split("/", 1)[1]
         host, _, port = host_port.rpartition(":")
         host = "127.0.0.1" if host in ("0.0.0.0", "") else host.strip("[]")
-        deadline = time.monotonic() + 15.0
+        # As long as the nodes retry to reach it: started with them, it shares the cores.
+        wait_s = max(15.0, self.router_wait_s)
+        deadline = time.monotonic() + wait_s
         while time.monotonic() < deadline:
             if proc.popen.poll() is not None:
                 raise LaunchError(f"router exited with {proc.popen.returncode}: "
@@ -123,7 +125,7 @@ class Launcher:
             with contextlib.suppress(OSError), socket.create_connection((host, int(port)), 0.2):
                 return proc
             time.sleep(0.05)
-        raise LaunchError(f"router did not listen on {self.listen} within 15 s")
+        raise LaunchError(f"router did not listen on {self.listen} within {wait_s:g} s")
 
     def start_services(self, scenario_json: Path, epoch: float) -> None:
         clock = (["--clock", "lockstep"] if self.clock == "lockstep" else
