@@ -119,24 +119,24 @@ def run_sweep(spec: SweepSpec, out: str | Path, *, backend: Any = None,
                 if progress:
                     bar.write(f"hsurf sweep: {len(jobs)} runs to do on {backend.name}, "
                               f"{len(runs) - len(jobs)} already in {out}")
-                for r in backend.map_unordered(execute_run, jobs):
-                    run = by_id[r["id"]]
-                    if r["ok"] and r["code"] != code:
-                        r = {**r, "ok": False, "error": f"the worker runs code version "
-                             f"{r['code']}, this sweep {code}: install the same hsurf there"}
+                for got in backend.map_unordered(execute_run, jobs):
+                    run = by_id[got["id"]]
+                    if got["ok"] and got["code"] != code:
+                        got = {**got, "ok": False, "error": f"the worker runs code version "
+                             f"{got['code']}, this sweep {code}: install the same hsurf there"}
                     info = {"id": run.run_id, "point": run.point, "seed": run.seed,
                             "code_version": code}
-                    if r["ok"]:
-                        _write_run(runs_dir, run, r["files"], info)
+                    if got["ok"]:
+                        _write_run(runs_dir, run, got["files"], info)
                         res.ran.append(run.run_id)
                         res.failed.pop(run.run_id, None)
                     else:
                         _write_run(runs_dir, run, {"failed.json": (json.dumps(
-                            {"error": r["error"], "traceback": r.get("traceback", "")},
+                            {"error": got["error"], "traceback": got.get("traceback", "")},
                             indent=2) + "\n").encode()}, info)
-                        res.failed[run.run_id] = r["error"]
+                        res.failed[run.run_id] = got["error"]
                     if on_result is not None:
-                        on_result(run, r)
+                        on_result(run, got)
                     bar.update(1)
                     bar.set_postfix(failed=len(res.failed), refresh=False)
     finally:

@@ -2,8 +2,9 @@
 
 ``results.csv`` is tidy: one row per run and agent and one per run (``node`` = ``run``); a column
 ``run`` (the run's id), one per varied field under its ``--set`` name, ``seed``, ``node``, then
-every metric under its ``metrics.json`` name. ``summary.csv`` has one row per point of the sweep
-and metric (the ``run`` rows): the number of seeds, the median, the quartiles, min and max.
+every metric under its ``metrics.json`` name (but one named like a column before it).
+``summary.csv`` has one row per point of the sweep and metric (the ``run`` rows): the number of
+seeds, the median, the quartiles, min and max.
 Everything is computed from the files in ``runs/``, in the sweep's order, so a resumed sweep, or
 one run elsewhere, writes the same bytes.
 """
@@ -57,7 +58,8 @@ def tidy_rows(runs: list[Run], fields: tuple[str, ...],
     for rid in metrics:
         for _node, d in metric_rows(metrics[rid]):
             names.update(k for k, v in d.items() if _scalar(v))
-    cols = sorted(names)
+    # A metric named like a column (``agents``, when the swarm size is an axis) is that column.
+    cols = sorted(names - {*fields, *META_COLUMNS})
     header = ["run", *fields, "seed", "node", *cols]
     out: list[list[str]] = []
     for r in runs:
@@ -99,7 +101,7 @@ def summary_rows(runs: list[Run], fields: tuple[str, ...],
         if r.run_id in metrics:
             entry[1].append(metrics[r.run_id].get("run", {}))
     names = sorted({k for _p, ms in points.values() for d in ms for k, v in d.items()
-                    if _num(v) is not None})
+                    if _num(v) is not None} - {*fields, *META_COLUMNS})
     header = [*fields, "metric", "seeds", "median", "q25", "q75", "min", "max"]
     out: list[list[str]] = []
     for point, ms in points.values():
@@ -128,7 +130,7 @@ def plot_all(out: Path, runs: list[Run], fields: tuple[str, ...],
 
     names = sorted({k for r in runs if r.run_id in metrics
                     for k, v in metrics[r.run_id].get("run", {}).items()
-                    if _num(v) is not None and k != "agents"})
+                    if _num(v) is not None and k not in (*fields, "agents")})
     d = out / "plots"
     d.mkdir(parents=True, exist_ok=True)
     written = []
@@ -152,8 +154,8 @@ def plot_all(out: Path, runs: list[Run], fields: tuple[str, ...],
                         continue
                     xk = cell(r.point.get(axis))
                     per_x.setdefault(xk, []).append(v)
-                    xv = r.point.get(axis)
-                    xval[xk] = float(xv) if numeric else float(xs_all.index(xk))
+                    xn = _num(r.point.get(axis))
+                    xval[xk] = xn if numeric and xn is not None else float(xs_all.index(xk))
                 keys = sorted(per_x, key=lambda k: xval[k])
                 if not keys:
                     continue

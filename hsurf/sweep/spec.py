@@ -155,7 +155,9 @@ def cli_value(text: str) -> Any:
 
 def _split_top(text: str) -> list[str]:
     """Split on commas outside brackets (``[0.08,0],[0,0.08]`` is two values)."""
-    parts, depth, cur = [], 0, []
+    parts: list[str] = []
+    cur: list[str] = []
+    depth = 0
     for ch in text:
         if ch in "[(":
             depth += 1

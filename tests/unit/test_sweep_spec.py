@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -104,3 +105,34 @@ def test_check_counts_runs(capsys: pytest.CaptureFixture[str], tmp_path: Path) -
 def test_missing_sweep_file() -> None:
     with pytest.raises(ConfigError, match="file not found"):
         build_spec(file="/nonexistent/sweep.toml")
+
+
+def test_tidy_table_columns_are_unique_when_a_metric_is_an_axis() -> None:
+    from hsurf.sweep.results import tidy_rows
+
+    runs = expand(build_spec(base={"duration_s": 5.0}, vary=["agents=1,2"]))
+    metrics = {r.run_id: {"run": {"agents": r.cfg.agents, "mre_m": 0.5},
+                          "per_agent": {f"agent{i}": {"mre_m": 0.1 * i}
+                                        for i in range(1, r.cfg.agents + 1)}} for r in runs}
+    header, rows = tidy_rows(runs, ("agents",), metrics)
+    assert header == ["run", "agents", "seed", "node", "mre_m"]
+    assert [r[1:] for r in rows] == [["1", "1", "run", "0.5"], ["1", "1", "agent1", "0.1"],
+                                     ["2", "1", "run", "0.5"], ["2", "1", "agent1", "0.1"],
+                                     ["2", "1", "agent2", "0.2"]]
+
+
+def test_the_sweep_file_of_the_docs_expands(tmp_path: Path) -> None:
+    root = Path(__file__).resolve().parents[2]
+    text = (root / "docs" / "sweeps.md").read_text()
+    block = text.split("## A sweep file", 1)[1].split("```toml\n", 1)[1].split("```", 1)[0]
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "docs" / "s.toml").write_text(block)  # its scenario path is relative to it
+    (tmp_path / "scenarios").mkdir()
+    (tmp_path / "scenarios" / "paper-heb-fencing.toml").write_bytes(
+        (root / "scenarios" / "paper-heb-fencing.toml").read_bytes())
+    spec = build_spec(file=tmp_path / "docs" / "s.toml")
+    # 2 cases x 3 surge forces x 3 swarm sizes x 4 slew rates, x 10 seeds
+    assert len(spec.points()) == 2 * 3 * 3 * 4 and len(spec.seeds) == 10
+    assert spec.fields[:2] == ("name", "shape")
+    runs = expand(dataclasses.replace(spec, seeds=(1,)))  # every point validates
+    assert {r.cfg.shape for r in runs} == {"circle:30", "star:30,10"}
