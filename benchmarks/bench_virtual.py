@@ -1,49 +1,106 @@
-"""Wall time of a 1000 s HEB Fencing run under virtual time, for 1, 3, 10, 30 and 100 agents.
+"""Whole ``hsurf`` commands under virtual time, this tree against another one, side by side.
 
-Everything in one process on the in-process bus (``hsurf run`` without the figure). Each size is
-run ``--repeats`` times, interleaved, and the median is reported with the speed-up over real time.
-Usage: ``python benchmarks/bench_virtual.py [--sizes 1,3,10,30,100] [--repeats 3]``
+Each case is a complete command line (interpreter start, imports, the run, the files, the figure
+when the command draws one), run as a subprocess with ``PYTHONPATH`` set to each tree in turn,
+interleaved ``--repeats`` times so that the load of a shared machine spreads over both; reported
+are the median wall and CPU times (the child's user + system), their min-max, the ratio of the
+medians (base / new) and the issue's target. Bytecode is cached outside the trees
+(``PYTHONPYCACHEPREFIX``), as for an installed package, after one untimed warm-up per tree.
+
+    git worktree add /tmp/hsurf-base <commit before the speed-up>
+    python benchmarks/bench_virtual.py --base /tmp/hsurf-base --repeats 3
+    python benchmarks/bench_virtual.py --base /tmp/hsurf-base --cases reproduce --repeats 1
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
+import resource
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
-from common.config import load
-from hsurf.simulation import run_scenario
+HERE = Path(__file__).resolve().parents[1]
+
+# name -> (arguments of hsurf, target wall time in s on 2 cores, what)
+CASES: dict[str, tuple[list[str], float | None, str]] = {
+    "run3": (["run"], 1.0, "hsurf run, 3 agents x 1000 s, with its figure"),
+    "run3-nofig": (["run", "--set", "output.figure=false"], 1.0,
+                   "hsurf run, 3 agents x 1000 s, no figure"),
+    "run10": (["run", "--agents", "10", "--set", "output.figure=false"], None,
+              "hsurf run, 10 agents x 1000 s, no figure"),
+    "run100": (["run", "--agents", "100", "--set", "output.figure=false"], 15.0,
+               "hsurf run, 100 agents x 1000 s, no figure"),
+    "reproduce": (["reproduce", "paper", "--seeds", "9", "--jobs", "2"], 60.0,
+                  "hsurf reproduce paper, 15 rows x 9 seeds, 2 workers"),
+}
+
+
+def run_once(tree: Path, args: list[str], out: Path, cache: Path) -> tuple[float, float]:
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    env.update(PYTHONPATH=str(tree), PYTHONPYCACHEPREFIX=str(cache))
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "hsurf.cli", *args, "--out", str(out)], env=env,
+                   check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tree)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, cpu
+
+
+def _fmt(xs: list[float]) -> str:
+    return f"{statistics.median(xs):.2f} ({min(xs):.2f}-{max(xs):.2f})"
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--sizes", default="1,3,10,30,100")
+    ap.add_argument("--base", required=True, type=Path, help="the tree to compare against")
+    ap.add_argument("--new", type=Path, default=HERE, help="default: this tree")
+    ap.add_argument("--cases", default="run3,run3-nofig,run100",
+                    help=f"comma-separated, of {', '.join(CASES)}")
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--duration", type=float, default=1000.0)
     a = ap.parse_args()
-    sizes = [int(s) for s in a.sizes.split(",")]
-    times: dict[int, list[float]] = {n: [] for n in sizes}
-    cpu: dict[int, list[float]] = {n: [] for n in sizes}
-    for _ in range(a.repeats):
-        for n in sizes:  # interleaved, so machine noise spreads over every size
-            cfg = load(None, {"agents": n, "duration_s": a.duration, "output.figure": False})
-            t0, c0 = time.perf_counter(), time.process_time()
-            res = run_scenario(cfg)
-            times[n].append(time.perf_counter() - t0)
-            cpu[n].append(time.process_time() - c0)
-            assert res.metrics["counters"]["ranges"] > 0
-    print(f"# {platform.processor() or platform.machine()}, Python {platform.python_version()}, "
-          f"{a.repeats} repeats, median")
-    print("| agents | wall time (s), median | min-max | CPU time (s), median "
-          "| x real time (wall) |")
-    print("|---|---|---|---|---|")
-    for n in sizes:
-        med = statistics.median(times[n])
-        print(f"| {n} | {med:.2f} | {min(times[n]):.2f}-{max(times[n]):.2f} | "
-              f"{statistics.median(cpu[n]):.2f} | {a.duration / med:.0f}x |")
-    print(json.dumps({str(n): times[n] for n in sizes}))
+    names = a.cases.split(",")
+    trees = {"base": a.base.resolve(), "new": a.new.resolve()}
+    res: dict[str, dict[str, list[tuple[float, float]]]] = {n: {"base": [], "new": []}
+                                                             for n in names}
+    load = [os.getloadavg()[0]]
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        for label, tree in trees.items():  # warm-up: bytecode compiled, nothing timed
+            run_once(tree, ["run", "--duration", "10"], tmp / f"warm-{label}",
+                     tmp / f"pyc-{label}")
+        for rep in range(a.repeats):
+            for n in names:
+                order = ("base", "new") if rep % 2 == 0 else ("new", "base")
+                for label in order:
+                    out = tmp / f"{n}-{label}-{rep}"
+                    res[n][label].append(run_once(trees[label], CASES[n][0], out,
+                                                  tmp / f"pyc-{label}"))
+                    load.append(os.getloadavg()[0])
+    print(f"# {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; "
+          f"{a.repeats} interleaved repeats; load average {min(load):.1f}-{max(load):.1f}")
+    print("| case | target | wall base (s) | wall new (s) | wall ratio | CPU base (s) "
+          "| CPU new (s) | CPU ratio |")
+    print("|---|---|---|---|---|---|---|---|")
+    for n in names:
+        b, w = res[n]["base"], res[n]["new"]
+        wb, wn = [x[0] for x in b], [x[0] for x in w]
+        cb, cn = [x[1] for x in b], [x[1] for x in w]
+        target = CASES[n][1]
+        goal = f"<= {target:g} s" if target else "-"
+        print(f"| {CASES[n][2]} | {goal} | {_fmt(wb)} | "
+              f"{_fmt(wn)} | {statistics.median(wb) / statistics.median(wn):.2f}x | "
+              f"{_fmt(cb)} | {_fmt(cn)} | "
+              f"{statistics.median(cb) / statistics.median(cn):.2f}x |")
+    print(json.dumps({"trees": {k: str(v) for k, v in trees.items()}, "results": res}))
 
 
 if __name__ == "__main__":
