@@ -136,6 +136,9 @@ class MicroModemDriver(SerialModemDriver):
     def _on_connect(self) -> None:
         self._reset()
         self._setup()
+        if self._rev_seen:  # a modem known to send $CAREV must speak again after a reopen
+            self._last_heard = self.now()
+            self._arm_watchdog()
 
     def _setup(self) -> None:
         for name, value in (("SRC", str(self.address)), *SETUP):

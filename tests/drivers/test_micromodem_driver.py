@@ -136,6 +136,10 @@ def test_a_silent_modem_is_reported_and_reopened() -> None:
         err = m.decode(m.ModemStatus, (await next_sample(
             st, lambda s: "silent" in m.decode(m.ModemStatus, s.payload).reason, 60.0)).payload)
         assert err.state == "error" and b.lines["floater"].reopened == 1
+        # Still silent after the port was reopened: said again, reopened again.
+        await next_sample(st, lambda s: "silent" in m.decode(m.ModemStatus, s.payload).reason,
+                          60.0)
+        assert b.lines["floater"].reopened == 2
         await b.close()
 
     run_bench(main)
