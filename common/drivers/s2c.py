@@ -75,6 +75,7 @@ class S2CDriver(SerialModemDriver):
         self._t_line = 0.0
         self._line_len = 0
         self._pbm: dict[int, bytes] = {}  # piggy-back messages heard, by sender
+        self._pbm_t: dict[int, float] = {}  # ... and when their line began
         self.address_confirmed = False
         for p in getattr(self, "_pending", ()):
             if p.timer is not None:
@@ -250,8 +251,13 @@ class S2CDriver(SerialModemDriver):
             if p is not None and ev.dest == p.address and p.t_delivered is None:
                 # When the acknowledgement began: its line's arrival, less the line's time on
                 # the serial line and the acknowledgement's airtime (the travel time follows).
-                p.t_delivered = (self._t_line - self._line_len * self.byte_time_s()
-                                 - self.settings.reply_airtime_s)
+                ack_end = self._t_line - self._line_len * self.byte_time_s()
+                # A piggy-back message of that acknowledgement came just before, on the line
+                # ahead of DELIVEREDIM: the acknowledgement ended when that line began.
+                t_pbm = self._pbm_t.get(ev.dest)
+                if t_pbm is not None and 0.0 <= ack_end - t_pbm < 0.5:
+                    ack_end = t_pbm
+                p.t_delivered = ack_end - self.settings.reply_airtime_s
                 # Delivered: the range is coming; only the answer to AT?T can time out now.
                 if p.timer is not None:
                     p.timer.cancel()
@@ -285,6 +291,7 @@ class S2CDriver(SerialModemDriver):
         elif isinstance(ev, s2c.RecvPbm):
             if ev.dst == self.address and self.peer(ev.src) is not None:
                 self._pbm[ev.src] = ev.data
+                self._pbm_t[ev.src] = self._t_line - self._line_len * self.byte_time_s()
         elif isinstance(ev, s2c.Fault):
             self.errors.counts["modem_fault"] += 1
             self.status("error", f"modem fault: {ev.reason}")

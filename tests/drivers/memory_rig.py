@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from acoustic_channel_emulator.channel import get_profile
-from acoustic_channel_emulator.devices import DeviceHub, MicroModemModemDevice
+from acoustic_channel_emulator.devices import DeviceHub, MicroModemModemDevice, S2CModemDevice
 from acoustic_channel_emulator.world import World
 from agent.plant import PlantParams
 from common import messages as m
@@ -23,6 +23,7 @@ from common.bus import InProcessBus, Subscription
 from common.clock import VirtualClock, VirtualTimeLoop, run_on
 from common.drivers.micromodem import MicroModemDriver
 from common.drivers.modem import AddressBook, ModemSettings
+from common.drivers.s2c import S2CDriver
 from common.keys import Keys
 
 ADDRESSES = {"floater": 1, "agent1": 2, "agent2": 3}
@@ -33,7 +34,7 @@ class MemoryLine:
 
     def __init__(self) -> None:
         self._receiver: Callable[[bytes], None] = lambda _b: None
-        self.driver: MicroModemDriver | None = None
+        self.driver: Any = None
         self.connected = True
         self.reopened = 0
         self._stopped = asyncio.Event()
@@ -117,20 +118,29 @@ class Bench:
         self.bus = InProcessBus()
         self.keys = Keys("t")
         self.tasks: list[asyncio.Task[Any]] = [asyncio.ensure_future(self.hub.run())]
-        self.devices: dict[str, MicroModemModemDevice] = {}
-        self.drivers: dict[str, MicroModemDriver] = {}
+        self.devices: dict[str, Any] = {}
+        self.drivers: dict[str, Any] = {}
         self.lines: dict[str, MemoryLine] = {}
 
     def modem(self, node: str, *, book: dict[str, int] | None = None, rate: int = 1,
-              revisions: bool = False) -> MicroModemDriver:
+              revisions: bool = False, kind: str = "micromodem") -> Any:
         line = MemoryLine()
-        dev = MicroModemModemDevice(self.hub, node, ADDRESSES, _DeviceEnd(line))  # type: ignore[arg-type]
+        end: Any = _DeviceEnd(line)
+        dev: Any
+        if kind == "s2c":
+            dev = S2CModemDevice(self.hub, node, ADDRESSES, end)
+        else:
+            dev = MicroModemModemDevice(self.hub, node, ADDRESSES, end)
         settings = ModemSettings(url=line.url, baudrate=19200,
-                                 book=AddressBook(book or ADDRESSES, 0),
+                                 book=AddressBook(book or ADDRESSES, 255 if kind == "s2c" else 0),
                                  airtime_s=self.profile.data_airtime_s,
                                  reply_airtime_s=self.profile.ping_airtime_s)
-        drv = MicroModemDriver(self.bus, self.clock, self.keys, node, settings)
-        drv.rate = rate
+        drv: Any
+        if kind == "s2c":
+            drv = S2CDriver(self.bus, self.clock, self.keys, node, settings)
+        else:
+            drv = MicroModemDriver(self.bus, self.clock, self.keys, node, settings)
+            drv.rate = rate
         host = _HostEnd(line)
         drv.link = line  # type: ignore[assignment]
         drv.write = host.write  # type: ignore[method-assign]
@@ -148,7 +158,8 @@ class Bench:
         for d in self.drivers.values():
             d.stop()
         for dev in self.devices.values():
-            dev.stop()
+            if hasattr(dev, "stop"):
+                dev.stop()
         self.hub.stop()
         await asyncio.gather(*self.tasks, return_exceptions=True)
 

@@ -1,4 +1,5 @@
-"""The Micro-Modem driver against the emulated Micro-Modem, in virtual time over an in-memory line.
+"""The Micro-Modem driver (and the S2C driver's range dating) against the emulated modems, in
+virtual time over an in-memory line.
 
 The serial line is ``memory_rig.MemoryLine``: exact timing, whatever the machine's load.
 """
@@ -140,6 +141,42 @@ def test_a_silent_modem_is_reported_and_reopened() -> None:
         await next_sample(st, lambda s: "silent" in m.decode(m.ModemStatus, s.payload).reason,
                           60.0)
         assert b.lines["floater"].reopened == 2
+        await b.close()
+
+    run_bench(main)
+
+
+@pytest.mark.parametrize("status", [False, True])
+def test_s2c_range_is_dated_when_the_agent_acknowledged_within_10_ms(status: bool) -> None:
+    async def main(loop: VirtualTimeLoop) -> None:
+        b = Bench(loop)
+        b.modem("floater", kind="s2c")
+        b.modem("agent1", kind="s2c")
+        truth: list[float] = []
+        dev_event = b.devices["floater"]._event
+
+        def spy(o: Any) -> None:
+            if o.kind == "range" and not o.message.timeout:
+                truth.append(o.message.t)
+            dev_event(o)
+
+        b.devices["floater"]._event = spy  # type: ignore[method-assign]
+        rng = b.bus.subscribe(b.keys.modem_rx("floater", "range"))
+        await asyncio.sleep(1.0)
+        if status:  # a RECVPBM goes ahead of DELIVEREDIM on the line
+            st = acoustic.StatusReply(behaviour=acoustic.BEHAVIOURS[0],
+                                      state=acoustic.AGENT_STATES[1], cmd_seq=3,
+                                      heading_rad=0.0, depth_m=0.0, flags=0)
+            b.put("agent1", "reply", m.ReplyPayload(payload=acoustic.encode_status(st)))
+            await asyncio.sleep(0.2)
+        errors = []
+        for _ in range(3):
+            b.put("floater", "ping", m.PingRequest(dst="agent1", timeout_s=2.0))
+            ev = m.decode(m.RangeEvent, (await next_sample(rng)).payload)
+            assert not ev.timeout and (ev.payload is not None) == status
+            errors.append(ev.t - truth[-1])
+            await asyncio.sleep(2.0)
+        assert max(abs(e) for e in errors) < 0.010, errors
         await b.close()
 
     run_bench(main)
