@@ -47,12 +47,10 @@ def test_short_mission_per_behaviour(behaviour: str, tmp_path: Path) -> None:
     assert met["run"]["agents"] == 2
 
 
-@pytest.fixture
-def topology(tmp_path: Path) -> Iterator[Launcher]:
-    """Router + emulator + floater + 2 agents as processes, secured, running until torn down."""
-    cfg = load(None, {"agents": 2, "duration_s": 10_000, "fleet": FLEET})
+def _topology(tmp_path: Path, clock: str) -> Iterator[Launcher]:
+    cfg = load(None, {"agents": 2, "duration_s": 100_000, "fleet": FLEET})
     listen = f"tcp/127.0.0.1:{free_tcp_port()}"
-    la = Launcher(cfg, tmp_path, listen, time_scale=10.0)
+    la = Launcher(cfg, tmp_path, listen, time_scale=10.0, clock=clock)
     la.zenoh_files = write_credentials(tmp_path / "zenoh", cfg.fleet, la.node_names())
     scen = tmp_path / "scenario.json"
     scen.write_text(json.dumps(cfg.to_dict()))
@@ -63,6 +61,20 @@ def topology(tmp_path: Path) -> Iterator[Launcher]:
         yield la
     finally:
         la.stop_all(timeout_s=3.0)
+
+
+@pytest.fixture
+def topology(tmp_path: Path) -> Iterator[Launcher]:
+    """Router + emulator + floater + 2 agents as processes, secured, running until torn down,
+    on lockstep virtual time (what these tests check is behaviour, not timing)."""
+    yield from _topology(tmp_path, "lockstep")
+
+
+@pytest.fixture
+def scaled_topology(tmp_path: Path) -> Iterator[Launcher]:
+    """The same on the scaled clock (time scale 10), for what lockstep does not model (a router
+    restart: every session loses its link at once)."""
+    yield from _topology(tmp_path, "scaled")
 
 
 def creds(la: Launcher, user: str) -> dict[str, object]:
@@ -105,8 +117,8 @@ async def test_agent_killed_and_restarted_is_seen_and_readmitted(topology: Launc
         victim = next(p for p in la.procs if p.name == "agent2")
         victim.popen.send_signal(signal.SIGKILL)
         await _until(lambda: alive.get("agent2") is False, 15, "agent2's token to vanish")
-        # The simulated vehicle is still in the water and its modem still answers pings: the
-        # Floater keeps ranging it; only the controller process is gone. Restart it.
+        # On lockstep the master dropped agent2 from the barrier and muted its modem (a dead
+        # vehicle in the water); the others go on. Restart it: it rejoins at the present.
         args = victim.popen.args[3:]  # type: ignore[index]
         la.procs.remove(victim)
         la._spawn("agent2", list(args))

@@ -21,9 +21,9 @@ from common.config import load
 from common.keys import Keys
 from common.zenoh_bus import ZenohBus
 from hsurf.launcher import Launcher, connect_endpoint, free_tcp_port, write_credentials
-from tests.integration.test_distributed import FLEET, _alive_watch, _until, creds, topology
+from tests.integration.test_distributed import FLEET, _alive_watch, _until, creds, scaled_topology
 
-__all__ = ["topology"]  # the fixture, shared with test_distributed
+__all__ = ["scaled_topology"]  # the fixture, shared with test_distributed
 
 
 @pytest.fixture
@@ -108,8 +108,9 @@ async def test_floater_killed_and_restarted_rediscovers_its_agents(
         await bus.close()
 
 
-async def test_router_restarted_the_swarm_reconnects_and_goes_on(topology: Launcher) -> None:
-    la = topology
+async def test_router_restarted_the_swarm_reconnects_and_goes_on(
+        scaled_topology: Launcher) -> None:
+    la = scaled_topology
     k = Keys(FLEET)
     fresh: dict[str, float] = {}
 
