@@ -80,3 +80,27 @@ def test_parsers_check_fleet_and_wildcards() -> None:
     for bad in ("hsurf/*/vehicle/agent1/cmd", "hsurf/g/vehicle/agent1/cmd", "hsurf/f/vehicle/**"):
         with pytest.raises(KeyRejected):
             parse_node_key(bad, "vehicle", "f")
+
+
+def test_dashboard_and_recorder_ignore_forged_keys(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from common import messages as m
+    from common.bus import InProcessBus
+    from hsurf.monitor.view import FleetView
+    from hsurf.recording import McapRecorder, mcap_topics
+
+    tel = m.AgentTelemetry(t=1.0, behaviour="heb-fencing", state="aborted").encode()
+    view = FleetView("f")
+    for key in ("hsurf/f/telemetry/*/controller", "hsurf/*/telemetry/agent1/controller",
+                "hsurf/f/telemetry/ag$*/controller", "hsurf/f/**"):
+        view.on_sample(key, tel, 0.0)
+    assert view.bad_keys == 4 and view.agents == {}  # no phantom agent, no forged state
+    view.on_sample(K.agent_telemetry("agent1"), tel, 0.0)
+    assert list(view.agents) == ["agent1"] and view.bad_keys == 4
+    rec = McapRecorder(InProcessBus(), K, tmp_path / "r.mcap")
+    rec.record("hsurf/f/telemetry/*/controller", tel)
+    rec.record_alive("hsurf/f/alive/*", True)
+    rec.record(K.agent_telemetry("agent1"), tel)
+    rec.close()
+    assert rec.refused == {"wildcard": 2}
+    assert K.agent_telemetry("agent1") in mcap_topics(tmp_path / "r.mcap")
+    assert not any("*" in t for t in mcap_topics(tmp_path / "r.mcap"))
