@@ -330,7 +330,7 @@ def cmd_sim(a: argparse.Namespace) -> int:
         return 1
     bar.close()
     print(json.dumps(metrics["run"], indent=2, sort_keys=True))
-    print(f"wrote {a.out}/metrics.json, trajectory.csv, figure.png")
+    print(f"wrote {a.out}/metrics.json, trajectory.csv, figure.png, distributed.json")
     return 0
 
 

@@ -301,15 +301,17 @@ async def _serve_lockstep(opts: NodeOptions, cfg: ScenarioConfig, stopped: async
             _mute_the_dead(coord, services)
         if ready:
             ready()
-        gate = coord.start_future if isinstance(coord, MasterClock) else coord.joined
-        stopper = asyncio.ensure_future(stopped.wait())
-        await asyncio.wait({gate, stopper, coord.finished}, return_when=asyncio.FIRST_COMPLETED)
+        gate: asyncio.Future[Any] = (coord.start_future if isinstance(coord, MasterClock)
+                                     else coord.joined)
+        stopper: asyncio.Future[Any] = asyncio.ensure_future(stopped.wait())
+        finished: asyncio.Future[Any] = coord.finished
+        await asyncio.wait({gate, stopper, finished}, return_when=asyncio.FIRST_COMPLETED)
         if not gate.done():
             coord.finish("stopped")
             stopper.cancel()
             return EXIT_MASTER_GONE if coord.finished.result() == "master gone" else 0
         tasks = [asyncio.create_task(s.run(), name=type(s).__name__) for s in services]
-        await asyncio.wait({*tasks, stopper, coord.finished}, return_when=asyncio.FIRST_COMPLETED)
+        await asyncio.wait({*tasks, stopper, finished}, return_when=asyncio.FIRST_COMPLETED)
         reason = coord.finished.result() if coord.finished.done() else "stopped"
         for s in services:
             s.stop()
