@@ -22,7 +22,10 @@ RUN pip install .
 # Scenario files are read at run time from the working directory (scenarios/compose.toml).
 COPY scenarios ./scenarios
 
-RUN useradd --create-home --uid 10001 hsurf
+RUN useradd --create-home --uid 10001 hsurf \
+    && mkdir -m 0700 /zenoh && chown hsurf:hsurf /zenoh
+# /zenoh: the credentials and ACL `hsurf access` writes (docker-compose.yml's `zenoh` volume takes
+# this folder's owner and mode, so the unprivileged user can write it and nobody else read it).
 USER hsurf
 
 # SIGTERM (docker stop) stops a node cleanly: thrust to zero, token and session closed, exit 0.

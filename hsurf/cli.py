@@ -602,6 +602,18 @@ def cmd_access(a: argparse.Namespace) -> int:
                                               "its certificate, e.g. --host 192.168.4.1")
         for h in a.host:
             _check_host(h)
+    if a.check:  # what it would write, and the ACL built (roles and names checked), no files
+        from hsurf.access import access_control
+
+        try:
+            access_control(fleet, users, drivers=not a.sim)
+        except ValueError as e:
+            raise ConfigError("users", sorted(users), str(e)) from None
+        print(f"hsurf access: fleet {fleet!r}, {'simulation' if a.sim else 'vehicles'}, "
+              f"listen {', '.join(listen)}, {'plain TCP' if no_tls else 'TLS'}; would write "
+              f"{a.out}/router.json and a settings file per user: "
+              + ", ".join(f"{u} ({r})" for u, r in users.items()))
+        return 0
     out = private_dir(check_out_dir(a.out))  # it holds every password and the router's key
     if not no_tls:
         tls = make_certificates(out / "tls", a.host)
@@ -653,6 +665,8 @@ def _operator_parsers(sub: Any) -> None:
     ac.add_argument("--sim", action="store_true",
                     help="for a simulation (docker-compose.yml): an 'emulator' user serves the "
                          "modems and vehicles, the nodes run no drivers; plain TCP")
+    ac.add_argument("--check", action="store_true",
+                    help="validate the options and print what would be written; write nothing")
     ac.set_defaults(func=cmd_access)
     def zenoh_args(p: argparse.ArgumentParser) -> None:
         p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",

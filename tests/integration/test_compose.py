@@ -10,10 +10,14 @@ the repository.
 
 from __future__ import annotations
 
+import atexit
+import functools
 import json
 import re
+import shutil
 import subprocess
 import sys
+import tempfile
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
@@ -117,6 +121,41 @@ def by_kind(cmds: dict[str, list[str]], kind: str) -> dict[str, list[str]]:
     return {n: a for n, a in cmds.items() if a and a[0] == kind}
 
 
+NODE_KINDS = ("emulator", "floater", "agent")
+ACCESS_DIR = "/zenoh"  # where the access service writes and the others read (the zenoh volume)
+
+
+def nodes_of(cmds: dict[str, list[str]]) -> dict[str, list[str]]:
+    """The services that run a node of the swarm (not the router, not the one-shot access)."""
+    return {n: a for n, a in cmds.items() if a and a[0] in NODE_KINDS}
+
+
+def access_name(cmds: dict[str, list[str]]) -> str:
+    found = by_kind(cmds, "access")
+    assert len(found) == 1, f"expected one access service, got {sorted(found)}"
+    return next(iter(found))
+
+
+@functools.cache
+def access_dir() -> Path:
+    """The access service's command run for real, into a temporary folder instead of the
+    volume: what every other service's --zenoh-config names."""
+    out = Path(tempfile.mkdtemp(prefix="hsurf-compose-access-")) / "zenoh"
+    atexit.register(shutil.rmtree, out.parent, True)  # passwords: not left behind
+    args = commands()[access_name(commands())]
+    args[args.index("--out") + 1] = str(out)
+    p = subprocess.run([sys.executable, "-m", "hsurf.cli", *args], cwd=ROOT,
+                       capture_output=True, text=True, timeout=CHECK_TIMEOUT_S)
+    assert p.returncode == 0, p.stderr
+    return out
+
+
+def local(args: list[str]) -> list[str]:
+    """``args`` with the volume's paths pointing at :func:`access_dir`."""
+    return [str(access_dir()) + a[len(ACCESS_DIR):] if a.startswith(ACCESS_DIR + "/") else a
+            for a in args]
+
+
 def router_name(cmds: dict[str, list[str]]) -> str:
     routers = by_kind(cmds, "router")
     assert len(routers) == 1, f"expected one router service, got {sorted(routers)}"
@@ -125,7 +164,7 @@ def router_name(cmds: dict[str, list[str]]) -> str:
 
 def scenario_of(cmds: dict[str, list[str]]) -> Path:
     """The one scenario file every node service runs (positional, right after the kind)."""
-    files = {a[1] for n, a in cmds.items() if n != router_name(cmds)}
+    files = {a[1] for a in nodes_of(cmds).values()}
     assert len(files) == 1, f"the services run different scenarios: {sorted(files)}"
     return ROOT / files.pop()
 
@@ -160,7 +199,7 @@ SERVICES = sorted(compose()["services"])
 @pytest.mark.parametrize("service", SERVICES)
 def test_service_command_passes_check(service: str) -> None:
     args = commands()[service]
-    p = run_check(args)
+    p = run_check(local(args))
     assert p.returncode == 0, f"{service}: hsurf {' '.join(args)} --check -> {p.returncode}\n" \
                               f"{p.stdout}{p.stderr}"
     assert p.stdout.startswith(f"hsurf {args[0]}:"), p.stdout
@@ -173,7 +212,7 @@ def test_service_command_passes_check(service: str) -> None:
     ({"--agents": "2"}, "--id"),  # agent3 in a 2-agent swarm
 ])
 def test_broken_command_fails_check(change: dict[str, str], what: str) -> None:
-    args = list(commands()["agent3"])
+    args = local(list(commands()["agent3"]))
     for flag, value in change.items():
         if flag in args:
             args[args.index(flag) + 1] = value
@@ -189,7 +228,8 @@ def test_services_are_the_compose_topology() -> None:
     kinds = sorted(a[0] for a in cmds.values())
     assert kinds.count("router") == 1 and kinds.count("emulator") == 1, kinds
     assert kinds.count("floater") == 1 and kinds.count("agent") >= 1, kinds
-    assert set(kinds) == {"router", "emulator", "floater", "agent"}, kinds
+    assert kinds.count("access") == 1, kinds
+    assert set(kinds) == {"access", "router", "emulator", "floater", "agent"}, kinds
     for name, svc in compose()["services"].items():
         assert svc.get("entrypoint") in (None, ENTRYPOINT, [ENTRYPOINT]), \
             f"{name}: overrides the image's entrypoint"
@@ -207,9 +247,7 @@ def test_clients_connect_to_the_router_by_service_name() -> None:
         m = re.fullmatch(r"tcp/0\.0\.0\.0:(\d+)", ep)
         assert m, f"router --listen {ep}: other containers reach only tcp/0.0.0.0:<port>"
         listen_ports.add(m.group(1))
-    for name, args in cmds.items():
-        if name == router:
-            continue
+    for name, args in nodes_of(cmds).items():
         eps = option(args, "--connect")
         assert eps, f"{name}: no --connect (the default is 127.0.0.1, not the router)"
         for ep in eps:
@@ -236,11 +274,10 @@ def test_one_fleet_everywhere() -> None:
 
 def test_epoch_and_time_scale_are_shared_and_from_the_environment() -> None:
     cmds = commands({"HSURF_EPOCH": "1234.5", "HSURF_TIME_SCALE": "7"})
-    router = router_name(cmds)
-    nodes = {n: a for n, a in cmds.items() if n != router}
+    nodes = nodes_of(cmds)
     assert {only(a, "--epoch", n) for n, a in nodes.items()} == {"1234.5"}
     assert {only(a, "--time-scale", n) for n, a in nodes.items()} == {"7"}
-    assert {only(a, "--time-scale", n) for n, a in commands().items() if n != router} == {"1"}
+    assert {only(a, "--time-scale", n) for n, a in nodes_of(commands()).items()} == {"1"}
     # Without HSURF_EPOCH `docker compose up` must refuse, not start clocks that disagree.
     with pytest.raises(InterpolationError, match="HSURF_EPOCH"):
         commands({})
@@ -248,14 +285,13 @@ def test_epoch_and_time_scale_are_shared_and_from_the_environment() -> None:
 
 
 def test_clock_is_shared_and_from_the_environment() -> None:
-    router = router_name(commands())
     for env, want in (({}, "scaled"), ({"HSURF_CLOCK": "lockstep"}, "lockstep")):
         cmds = commands({**ENV, **env})
-        nodes = {n: a for n, a in cmds.items() if n != router}
+        nodes = nodes_of(cmds)
         assert {only(a, "--clock", n) for n, a in nodes.items()} == {want}
     lockstep = commands({**ENV, "HSURF_CLOCK": "lockstep"})
     for name in ("emulator", "agent1"):
-        p = run_check(lockstep[name])
+        p = run_check(local(lockstep[name]))
         assert p.returncode == 0, p.stderr
         assert "lockstep virtual time" in p.stdout, p.stdout
     assert "HSURF_CLOCK" in COMPOSE.read_text() and "lockstep" in COMPOSE.read_text()
@@ -271,16 +307,22 @@ def test_agent_ids_are_one_to_n_and_match_the_scenario() -> None:
     cfg = load(scenario_of(cmds))
     assert cfg.agents == len(ids), f"{scenario_of(cmds).name} has agents = {cfg.agents}, " \
                                    f"docker-compose.yml {len(ids)} agent services"
-    for args in cmds.values():  # no service overrides the count behind the file's back
+    for args in nodes_of(cmds).values():  # no node overrides the count behind the file's back
         assert not option(args, "--agents"), args
+    # The access service makes exactly these agents' users.
+    assert only(cmds[access_name(cmds)], "--agents", "access") == str(len(ids))
 
 
 def test_every_service_depends_on_the_router() -> None:
     services = compose()["services"]
-    router = router_name(commands())
+    router, access = router_name(commands()), access_name(commands())
     for name, svc in services.items():
-        if name == router:
-            assert "depends_on" not in svc, "the router depends on nothing"
+        if name == access:
+            assert "depends_on" not in svc, "the access service depends on nothing"
+            continue
+        if name == router:  # it reads the ACL and the passwords the access service wrote
+            assert svc["depends_on"] == {access: {"condition":
+                                                  "service_completed_successfully"}}
             continue
         dep = svc.get("depends_on")
         assert dep is not None and router in dep, f"{name}: depends_on {dep!r}"
@@ -293,6 +335,9 @@ def test_shared_settings_restart_and_image() -> None:
     assert re.search(r"^x-hsurf: &hsurf$", text, re.M), "no x-hsurf: &hsurf anchor"
     services = compose()["services"]
     for name, svc in services.items():
+        if name == access_name(commands()):  # one-shot: it writes the credentials and exits
+            assert svc.get("restart") == "no", f"{name}: restart policy"
+            continue
         assert RESTART_POLICIES.match(str(svc.get("restart", ""))), f"{name}: restart policy"
     assert len({json.dumps([s.get("image"), s.get("build")]) for s in services.values()}) == 1, \
         "every service runs the same image"
@@ -336,7 +381,49 @@ def test_compose_names_files_that_exist() -> None:
         if isinstance(build, dict):
             assert (context / build.get("dockerfile", "Dockerfile")).is_file()
         for arg in commands()[name]:
-            if re.search(r"\.(toml|json)$", arg):
+            if re.search(r"\.(toml|json)$", arg) and not arg.startswith(ACCESS_DIR + "/"):
                 assert (ROOT / arg).is_file(), f"{name}: {arg} is not in the repository"
                 top = Path(arg).parts[0]
                 assert top in copied or "." in copied, f"{name}: {arg} is not in the image"
+
+
+# -- authentication and access control (the access service, hsurf/access.py) -------------------
+
+def test_every_process_authenticates_with_its_own_credentials() -> None:
+    cmds = commands()
+    services = compose()["services"]
+    access = access_name(cmds)
+    args = cmds[access]
+    assert args[:2] == ["access", "--sim"], args  # the emulator user, nodes without drivers
+    assert only(args, "--out", access) == ACCESS_DIR
+    router = router_name(cmds)
+    assert only(cmds[router], "--zenoh-config", router) == f"{ACCESS_DIR}/router.json"
+    assert only(args, "--listen", access) == only(cmds[router], "--listen", router)
+    for name, a in nodes_of(cmds).items():  # each process is its own user
+        assert only(a, "--zenoh-config", name) == f"{ACCESS_DIR}/{name}.json", name
+    for name, svc in services.items():
+        vols = svc.get("volumes", [])
+        want = f"zenoh:{ACCESS_DIR}" + ("" if name == access else ":ro")
+        assert want in vols, f"{name}: volumes {vols}, expected {want}"
+    assert "zenoh" in compose().get("volumes", {}), "the zenoh volume is not declared"
+    # The image's /zenoh belongs to the unprivileged user (a new named volume copies it).
+    runs = " ".join(a for i, a in dockerfile() if i == "RUN")
+    assert re.search(r"mkdir -m 0700 /zenoh && chown hsurf:hsurf /zenoh", runs), runs
+    users = [i for i, a in dockerfile() if i == "USER"]
+    assert users, "the image runs as root"
+
+
+def test_the_generated_acl_is_default_deny_with_a_user_per_service() -> None:
+    files = access_dir()
+    router = json.loads((files / "router.json").read_text())
+    acl = router["access_control"]
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    subjects = {s["id"] for s in acl["subjects"]}
+    assert set(nodes_of(commands())) <= subjects
+    assert {"operator", "viewer", "recorder"} <= subjects  # what a dashboard on the host uses
+    for f in files.iterdir():
+        assert f.stat().st_mode & 0o077 == 0, f"{f} is readable by others"
+    fleet = only(commands()[access_name(commands())], "--fleet", "access")
+    puts = {r["id"]: r["key_exprs"] for r in acl["rules"] if r["id"].endswith("/put")}
+    assert "viewer/put" not in puts and puts["operator/put"] == [f"hsurf/{fleet}/operator/command"]
+    assert all("/agent2/" not in k for k in puts["agent1/put"])
