@@ -14,9 +14,11 @@ units that run these processes on a Raspberry Pi.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
+import sys
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -435,6 +437,38 @@ def to_toml(d: dict[str, Any]) -> str:
     return "\n".join(out)
 
 
+def exposed_secrets(cfg: NodeConfig, cli_password: str | None = None) -> list[str]:
+    """Where this node's password can be read by other users of the machine (warnings: the node
+    still starts, as the operator may have no other way on a field laptop)."""
+    import stat
+
+    def others(f: str | Path) -> int | None:
+        try:
+            mode = stat.S_IMODE(Path(f).stat().st_mode)
+        except OSError:
+            return None
+        return mode if mode & 0o044 else None
+
+    out = []
+    r = cfg.router
+    if r.password and (mode := others(cfg.path)) is not None:
+        out.append(f"router.password is in {cfg.path}, which other users can read (mode {mode:o}): "
+                   "put it in router.password_file (chmod 600)")
+    if r.password_file and (mode := others(_relative(cfg, r.password_file))) is not None:
+        out.append(f"router.password_file {r.password_file} can be read by other users (mode "
+                   f"{mode:o}): chmod 600 it")
+    if r.zenoh_config and (mode := others(_relative(cfg, r.zenoh_config))) is not None:
+        with contextlib.suppress(OSError, ValueError):
+            if "transport/auth/usrpwd/password" in json.loads(
+                    _relative(cfg, r.zenoh_config).read_text()):
+                out.append(f"router.zenoh_config {r.zenoh_config} holds a password and can be "
+                           f"read by other users (mode {mode:o}): chmod 600 it")
+    if cli_password:
+        out.append("--password is on the command line, which every user sees (ps): use "
+                   "router.password_file")
+    return out
+
+
 def cmd_configured(a: Any) -> int:
     """``hsurf floater|agent --config FILE [SCENARIO] [--check]``."""
     import logging
@@ -468,6 +502,8 @@ def cmd_configured(a: Any) -> int:
         hardware=ncfg,
     )
     check(opts, cfg)
+    for w in exposed_secrets(ncfg, a.password):
+        print(f"hsurf {kind}: warning: {w}", file=sys.stderr)
     if a.check:
         print(plan(opts, cfg))
         print("\n".join(describe(ncfg)))

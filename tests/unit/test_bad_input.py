@@ -623,3 +623,28 @@ def test_generated_command_lines_exit_0_or_2_with_one_line(no_runs: Path,
     one()
     assert set(seen) == set(SUBCOMMANDS)  # every subcommand was tried
     assert {0, 2} <= set().union(*seen.values())  # and some command lines were accepted
+
+
+def test_a_node_password_others_can_read_is_warned_about(tmp_path: Path) -> None:
+    """A node's configuration the operator wrote: the node starts, and says where its password
+    can be read by other users (a file's mode, the command line)."""
+    node = tmp_path / "agent1.toml"
+    node.write_text('[node]\nkind = "agent"\nid = 1\n[router]\nuser = "agent1"\n'
+                    'password = "hunter2hunter2"\n')
+    node.chmod(0o644)
+    code, out, err = cli(["agent", "--config", str(node), "--check"])
+    assert code == 0 and "agent1" in out
+    assert "warning: router.password is in" in err and "mode 644" in err
+    node.chmod(0o600)
+    code, _, err = cli(["agent", "--config", str(node), "--check"])
+    assert code == 0 and err == ""
+    pw = tmp_path / "agent1.password"
+    pw.write_text("hunter2hunter2\n")
+    pw.chmod(0o640)
+    node.write_text('[node]\nkind = "agent"\nid = 1\n[router]\nuser = "agent1"\n'
+                    'password_file = "agent1.password"\n')
+    code, _, err = cli(["agent", "--config", str(node), "--check", "--password", "x"])
+    assert code == 0
+    assert "router.password_file agent1.password" in err and "chmod 600" in err
+    assert "--password is on the command line" in err
+    assert "hunter2" not in err
