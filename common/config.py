@@ -12,6 +12,7 @@ See ``docs/scenarios.md`` for every field.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import reprlib
 import stat
@@ -213,43 +214,54 @@ def _choice(name: str, v: Any, allowed: tuple[str, ...]) -> str:
     return str(v)
 
 
-def _check_type(name: str, v: Any, hint: Any) -> None:
+def _kind(hint: Any) -> tuple[Any, bool]:
+    """(the scalar type a field takes, or None for lists/tables/Any; whether None is allowed)."""
+    optional = False
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        opts = [h for h in typing.get_args(hint) if h is not type(None)]
+        optional = len(opts) < len(typing.get_args(hint))
+        hint = opts[0] if len(opts) == 1 else Any
+    if hint in (bool, int, float, str):
+        return hint, optional
+    return (tuple if typing.get_origin(hint) is tuple else None), optional
+
+
+@functools.cache
+def _kinds(cls: type) -> dict[str, tuple[Any, bool]]:
+    return {k: _kind(h) for k, h in typing.get_type_hints(cls).items()}
+
+
+def _check_type(name: str, v: Any, kind: tuple[Any, bool]) -> None:
     """Strict scalar types: a bool is not a number, a string is not a bool, numbers are finite.
 
     Lists, tables and ``Any`` are checked where they are used (``validate``)."""
-    if typing.get_origin(hint) in (typing.Union, types.UnionType):
-        opts = [h for h in typing.get_args(hint) if h is not type(None)]
-        if v is None and len(opts) < len(typing.get_args(hint)):
-            return
-        hint = opts[0] if len(opts) == 1 else Any
-    if hint is bool:
+    t, optional = kind
+    if v is None and optional:
+        return
+    if t is bool:
         if not isinstance(v, bool):
             raise ConfigError(name, v, "true or false is required")
-    elif hint is int:
+    elif t is int:
         if isinstance(v, bool) or not isinstance(v, int):
             raise ConfigError(name, v, "an integer is required")
-    elif hint is float:
+    elif t is float:
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
             raise ConfigError(name, v, "a finite number is required")
-    elif hint is str:
+    elif t is str:
         if not isinstance(v, str):
             raise ConfigError(name, v, "a string is required")
-    elif typing.get_origin(hint) is tuple and not isinstance(v, list | tuple):
+    elif t is tuple and not isinstance(v, list | tuple):
         raise ConfigError(name, v, "a list is required")
-
-
-def _hints(cls: type) -> dict[str, Any]:
-    return typing.get_type_hints(cls)
 
 
 def _build(cls: type, section: str, data: Any) -> Any:
     if not isinstance(data, dict):
         raise ConfigError(section, data, "must be a table")
-    hints = _hints(cls)
+    kinds = _kinds(cls)
     for k, v in data.items():
-        if k not in hints:
-            raise ConfigError(f"{section}.{k}", v, f"unknown field; allowed: {sorted(hints)}")
-        _check_type(f"{section}.{k}", v, hints[k])
+        if k not in kinds:
+            raise ConfigError(f"{section}.{k}", v, f"unknown field; allowed: {sorted(kinds)}")
+        _check_type(f"{section}.{k}", v, kinds[k])
     return cls(**data)
 
 
@@ -391,23 +403,21 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
 
 
 def _check_types(cfg: ScenarioConfig) -> None:
-    hints = _hints(ScenarioConfig)
-    for f in dataclasses.fields(cfg):
-        v = getattr(cfg, f.name)
-        if f.name in _SECTIONS:
-            if not isinstance(v, _SECTIONS[f.name]):
-                raise ConfigError(f.name, v, "must be a table")
-            sh = _hints(_SECTIONS[f.name])
-            for g in dataclasses.fields(v):
-                _check_type(f"{f.name}.{g.name}", getattr(v, g.name), sh[g.name])
-        elif f.name == "channel":
+    for name, kind in _kinds(ScenarioConfig).items():
+        v = getattr(cfg, name)
+        if name in _SECTIONS:
+            if not isinstance(v, _SECTIONS[name]):
+                raise ConfigError(name, v, "must be a table")
+            for g, gkind in _kinds(_SECTIONS[name]).items():
+                _check_type(f"{name}.{g}", getattr(v, g), gkind)
+        elif name == "channel":
             if not isinstance(v, dict):
                 raise ConfigError("channel", v, "must be a table of profile overrides")
-        elif f.name == "faults":
+        elif name == "faults":
             if not isinstance(v, list | tuple):
                 raise ConfigError("faults", v, "a list of [[faults]] tables is required")
         else:
-            _check_type(f.name, v, hints[f.name])
+            _check_type(name, v, kind)
 
 
 FLOATER_MAX_SPEED_MPS = 5.0

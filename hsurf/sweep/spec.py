@@ -26,6 +26,7 @@ from typing import Any
 from common.config import ConfigError, ScenarioConfig, load
 
 MODES = ("grid", "random")
+MAX_RUNS = 100_000  # runs in one sweep (as --seeds)
 _FILE_KEYS = ("scenario", "seeds", "mode", "samples", "random_seed", "set", "vary", "case")
 
 
@@ -225,8 +226,9 @@ def _range_axis(where: str, name: str, d: dict[str, Any]) -> Axis:
     if not lo < hi:
         raise ConfigError(where, d, "min must be < max")
     num = d.get("num")
-    if num is not None and (isinstance(num, bool) or not isinstance(num, int) or num < 1):
-        raise ConfigError(where, d, "num must be an integer >= 1")
+    if num is not None and (isinstance(num, bool) or not isinstance(num, int)
+                            or not 1 <= num <= MAX_RUNS):
+        raise ConfigError(where, d, f"num must be an integer in 1..{MAX_RUNS}")
     log = d.get("log", False)
     if not isinstance(log, bool):
         raise ConfigError(where, d, "log must be true or false")
@@ -316,19 +318,25 @@ def build_spec(*, file: str | Path | None = None, scenario: str | None = None,
     if mode not in MODES:
         raise ConfigError("mode", mode, f"allowed: {', '.join(MODES)}")
     if mode == "random" and (isinstance(n_samples, bool) or not isinstance(n_samples, int)
-                             or n_samples < 1):
+                             or not 1 <= n_samples <= MAX_RUNS):
         raise ConfigError("samples" if samples is None else "--samples", n_samples,
-                              "random mode needs samples = N >= 1")
+                              f"random mode needs samples = N in 1..{MAX_RUNS}")
     rs = random_seed if random_seed is not None else data.get("random_seed", 0)
     if isinstance(rs, bool) or not isinstance(rs, int) or rs < 0:
         raise ConfigError("random_seed", rs, "an integer >= 0")
     cases = data.get("case", [])
     if not isinstance(cases, list) or not all(isinstance(c, dict) and c for c in cases):
         raise ConfigError("case", cases, "[[case]] tables of FIELD = value, one per case")
-    return SweepSpec(scenario=scenario if scenario is not None else data.get("scenario"),
+    spec = SweepSpec(scenario=scenario if scenario is not None else data.get("scenario"),
                      base=merged_base, axes=tuple(axes.values()), seeds=seeds_v, mode=mode,
                      cases=tuple(_flatten(c) for c in cases),
                      samples=n_samples if mode == "random" else 0, random_seed=rs)
+    points = spec.samples if mode == "random" else math.prod(len(a.grid()) for a in spec.axes)
+    n_runs = max(1, len(spec.cases)) * points * len(spec.seeds)
+    if n_runs > MAX_RUNS:  # a typo, not a sweep: expanding it would not end
+        raise ConfigError("sweep", n_runs, f"at most {MAX_RUNS} runs (points x seeds) in one "
+                          "sweep")
+    return spec
 
 
 def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
