@@ -67,7 +67,8 @@ def test_hsurf_sim_with_auth_leaves_no_secret_readable_by_others(tmp_path: Path)
         for p in la.procs:
             cmdlines.append(Path(f"/proc/{p.popen.pid}/cmdline").read_bytes())
 
-    met = run_distributed(cfg, out, time_scale=20.0, ready=ready, record=out / "run.mcap")
+    # Lockstep (the default): virtual time, the same run on an idle or a loaded machine.
+    met = run_distributed(cfg, out, ready=ready, record=out / "run.mcap")
     assert met["distributed"]["nodes"] == ["agent1", "emulator", "floater"]
     assert (out / "run.mcap").stat().st_size > 0
     passwords = [ln.split(":", 1)[1] for ln in
