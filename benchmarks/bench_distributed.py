@@ -108,6 +108,7 @@ def main() -> None:
         for clock in a.scales.split(","):
             scale = None if clock == "lockstep" else float(clock)
             walls, virt_walls, startups, identical = [], [], [], []
+            events: list[Any] = []  # nodes dropped from / rejoining the barrier (lockstep)
             for _ in range(a.repeats):
                 t0 = time.monotonic()
                 virt = run_scenario(cfg).metrics  # side by side: same load on the machine
@@ -123,6 +124,7 @@ def main() -> None:
                     identical.append((Path(d) / "trajectory.csv").read_text()
                                      == trajectory_csv(same_order.swarm.recorder))
                 startups.append(dist["distributed"]["startup_s"])
+                events += (dist["distributed"].get("lockstep") or {}).get("events", [])
             v_ranges = statistics.median(
                 v["successes"] for v in virt["counters"]["schedule"].values())
             rel = compare(dist["run"], virt["run"], keys)
@@ -132,6 +134,8 @@ def main() -> None:
                 "run_wall_s": round(vwall, 1), "ratio": round(wall / vwall, 2),
                 "startup_s": round(statistics.median(startups), 2),
                 "identical_to_run_order_lockstep": all(identical),
+                "identical_runs": f"{sum(identical)} of {len(identical)}",
+                "lockstep_events": events,
                 "walls": [round(w, 1) for w in walls],
                 "virtual": {k: virt["run"].get(k) for k in keys},
                 "distributed": {k: dist["run"].get(k) for k in keys},
