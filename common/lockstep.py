@@ -59,7 +59,15 @@ import zenoh
 from common import messages as m
 from common.bus import InProcessBus, QueueSubscription, Sample, _match, validate_keyexpr
 from common.clock import VirtualTimeLoop
-from common.keys import FLOATER, KeyError_, Keys, agent_id_of, is_concrete, lockstep_route
+from common.keys import (
+    FLOATER,
+    KeyError_,
+    KeyRejected,
+    Keys,
+    agent_id_of,
+    is_concrete,
+    lockstep_route,
+)
 from common.zenoh_bus import QoS, ZenohBus
 
 log = logging.getLogger("hsurf.lockstep")
@@ -365,7 +373,8 @@ class NodeClock(Coordinator):
         self._k_grant = keys.clock_grant(node)
         # Grants and barrier samples, in the order they arrived (which is the order put).
         self.inbox: collections.deque[Sample | m.ClockGrant] = collections.deque()
-        self._master = bus.subscribe_alive(keys.alive(EMULATOR))
+        self._k_master = keys.alive(EMULATOR)
+        self._master = bus.subscribe_alive(self._k_master)
         self._last: tuple[Any, ...] | None = None
         self._join_sent = -math.inf
         self.master_seen = False
@@ -414,6 +423,8 @@ class NodeClock(Coordinator):
 
     def on_idle(self, now: float, next_t: float | None) -> int:
         while (s := self._master.get_nowait()) is not None:
+            if s.key != self._k_master:
+                continue  # a wildcard token (hsurf/f/alive/*) is not the master's
             if s.payload == b"+":
                 self.master_seen = True
             elif self.master_seen:
@@ -624,7 +635,11 @@ class MasterClock(Coordinator):
 
     def _take_alive(self, now: float) -> None:
         while (s := self._alive.get_nowait()) is not None:
-            node = s.key.rsplit("/", 1)[-1]
+            try:
+                node = self.keys.expect(s.key, "alive").node
+            except KeyRejected:
+                continue  # a wildcard token names no process
+            assert node is not None
             if s.payload == b"+":
                 self.alive.add(node)
             else:

@@ -26,7 +26,7 @@ from typing import Any
 
 from common.clock import ScaledClock
 from common.config import ScenarioConfig
-from common.keys import FLOATER, Keys, agent_node
+from common.keys import FLOATER, Keys, agent_node, is_concrete
 
 # The ACL and the credentials live in hsurf.access; re-exported for hand-built launchers (tests).
 from hsurf.access import ROLE_FIELD, access_control, write_credentials  # noqa: F401
@@ -210,7 +210,7 @@ async def _record(launcher: Launcher, epoch: float, progress: Any,
                 raise LaunchError(f"not alive by the epoch: {sorted(want - seen)}"
                                   f"{'; exited: ' + ', '.join(dead) if dead else ''}")
             s = await alive.get_timeout(left)
-            if s is not None and s.payload == b"+":
+            if s is not None and s.payload == b"+" and is_concrete(s.key):
                 seen.add(s.key.rsplit("/", 1)[-1])
         alive_after = time.time() - t_alive
         alive_at = time.time()
@@ -285,6 +285,8 @@ async def _follow_lockstep(launcher: Launcher, bus: Any, alive: Any, progress: A
                                   f"{emulator.popen.returncode} at t = {t:.3f} s before the end "
                                   f"of the run (see {emulator.log_path})")
             continue
+        if s.key != keys.clock_progress():
+            continue  # a wildcard key (hsurf/f/clock/*) is not the master's progress
         g = m.decode(m.ClockGrant, s.payload, s.key)
         n += 1
         t = max(t, g.t)

@@ -115,11 +115,24 @@ def ke(s: str) -> zenoh.KeyExpr:
 
 
 def may_receive(user: str, sub_expr: str, key: str) -> bool:
-    """A subscriber on ``sub_expr`` gets ``key`` iff the key is in one of the role's
-    subscriptions. (Zenoh lets a wider subscription be declared, ``**`` say, but sends it only
-    the samples the role may receive.)"""
+    """Whether ``key`` may reach a subscriber on ``sub_expr`` of this role's session: only keys
+    inside the role's subscriptions are ever sent to it. (The session hands a sample it got to
+    every local subscriber it matches, so one on a refused expression may see some too.)"""
     return ke(sub_expr).intersects(ke(key)) and any(
         ke(e).includes(ke(key)) for e in NEEDS_SUB[user])
+
+
+def declared(user: str, sub_expr: str) -> bool:
+    """Whether the router accepts the role's subscriber on ``sub_expr`` (a rule includes it)."""
+    return any(ke(n).includes(ke(sub_expr)) for n in [*NEEDS_SUB[user], *NEEDS_DECLARE[user]])
+
+
+def want_tokens(user: str, alive_forms: list[str]) -> set[tuple[str, str]]:
+    """The (liveliness subscription, token) pairs the role must see: this fleet's tokens it
+    watches, on the forms the router accepts."""
+    return {(e, k) for e in alive_forms for k in (K.alive("agent1"), K.alive("emulator"))
+            if ke(e).intersects(ke(k)) and any(ke(n).includes(ke(k)) for n in NEEDS_WATCH[user])
+            and any(ke(n).includes(ke(e)) for n in NEEDS_WATCH[user])}
 
 
 def conf(d: dict[str, object]) -> zenoh.Config:
@@ -279,7 +292,9 @@ def egress_round(j: Judge, user: str, forms: list[str], alive_forms: list[str],
         for expr in alive_forms:
             def lcb(smp: zenoh.Sample, expr: str = expr) -> None:
                 seen_tokens.append((expr, str(smp.key_expr)))
-            held.append(s.liveliness().declare_subscriber(expr, lcb))
+            # With history: the tokens held when the subscription lands count too (it is an
+            # interest, not ordered with the data subscriber's declaration).
+            held.append(s.liveliness().declare_subscriber(expr, lcb, history=True))
         held.append(s.declare_queryable(K.fleet_all(), lambda q: (
             served.append(str(q.key_expr)), q.reply(q.key_expr, b"forged"))))
 
@@ -299,9 +314,17 @@ def egress_round(j: Judge, user: str, forms: list[str], alive_forms: list[str],
         tokens = [router.liveliness().declare_token(k) for k in (
             K.alive("agent1"), K.alive("emulator"), KG.alive("agent1"))]
         replies = list(router.get(K.fleet_all()))  # ends at once when no queryable matches
-        # Lowest priority: leaves the router after everything above.
-        router.put(sentinel, b"end", congestion_control=BLOCK, priority=zenoh.Priority.BACKGROUND)
+        # Same priority as the data: one queue, so it leaves the router after all of it.
+        router.put(sentinel, b"end", congestion_control=BLOCK)
         assert end.wait(WAIT_S), f"{user}: the end sentinel never arrived"
+        # Tokens are declarations (another queue): wait for the ones the role must see.
+        must = want_tokens(user, alive_forms)
+        for _ in range(int(WAIT_S / 0.05)):
+            if must <= set(seen_tokens):
+                break
+            end.clear()
+            end.wait(0.05)  # polls the record; nothing sets it now
+        assert must <= set(seen_tokens), (user, must - set(seen_tokens))
     finally:
         for t in tokens:
             t.undeclare()  # type: ignore[attr-defined]
@@ -319,15 +342,15 @@ def test_egress_only_what_the_role_needs_arrives(judge: Judge, user: str) -> Non
     """Every form at once: only what the role needs arrives; the rest is dropped at the
     router. (A sample that reaches the session goes to every local subscriber it matches.)"""
     r = egress_round(judge, user, FORMS, ALIVE_FORMS, ALL_KEYS)
-    want = {(e, k) for e in FORMS for k in ALL_KEYS if may_receive(user, e, k)}
-    assert r.data == want, (f"{user}: arrived but not needed {sorted(r.data - want)[:8]}, "
-                            f"needed but dropped {sorted(want - r.data)[:8]}")
-    # Liveliness: only the tokens of this fleet the role watches.
-    want_tok = {(e, k) for e in ALIVE_FORMS for k in (K.alive("agent1"), K.alive("emulator"))
-                if ke(e).intersects(ke(k)) and any(ke(n).includes(ke(k))
-                                                   for n in NEEDS_WATCH[user])}
-    assert r.tokens == want_tok, (f"{user}: not needed {r.tokens - want_tok}, "
-                                  f"missing {want_tok - r.tokens}")
+    may = {(e, k) for e in FORMS for k in ALL_KEYS if may_receive(user, e, k)}
+    must = {(e, k) for e, k in may if declared(user, e)}
+    assert r.data <= may, f"{user}: arrived but not needed {sorted(r.data - may)[:8]}"
+    assert must <= r.data, f"{user}: needed but dropped {sorted(must - r.data)[:8]}"
+    # Liveliness: only the tokens of this fleet the role watches (all of them: egress_round).
+    tok_may = {(e, k) for e in ALIVE_FORMS for k in (K.alive("agent1"), K.alive("emulator"))
+               if ke(e).intersects(ke(k)) and any(ke(n).includes(ke(k))
+                                                  for n in NEEDS_WATCH[user])}
+    assert r.tokens <= tok_may, f"{user}: tokens not needed {r.tokens - tok_may}"
     # Nobody may serve queries: the router's query never reached the user's queryable.
     assert r.served == [] and not any(x.ok for x in r.replies), user  # type: ignore[attr-defined]
 
@@ -347,6 +370,5 @@ def test_a_wide_subscription_alone_is_refused_unless_the_role_declares_it(
         sentinel = NEEDS_SUB[user][0].replace("**", "x").replace("*", FLOATER)
         keys = [k for k in ALL_KEYS if k != sentinel]
         r = egress_round(judge, user, [e], [], keys)
-        declared = any(ke(n).includes(ke(e)) for n in [*NEEDS_SUB[user], *NEEDS_DECLARE[user]])
-        want = {(e, k) for k in keys if declared and may_receive(user, e, k)}
+        want = {(e, k) for k in keys if declared(user, e) and may_receive(user, e, k)}
         assert r.data == want, (user, e, sorted(r.data ^ want)[:6])
