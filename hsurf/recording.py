@@ -672,8 +672,13 @@ def range_error_figure(path: str | Path, out: str | Path) -> Path:
     fig.tight_layout()
     outp = Path(out)
     outp.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(outp, dpi=110)
-    plt.close(fig)
+    from common.files import save_with
+
+    try:  # whole or not at all
+        save_with(outp, lambda tmp: fig.savefig(tmp, dpi=110,
+                                                format=outp.suffix.lstrip(".") or "png"))
+    finally:
+        plt.close(fig)
     return outp
 
 

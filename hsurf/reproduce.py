@@ -141,8 +141,10 @@ def reproduce_paper(out: Path, *, seeds: int = 5, duration_s: float = 1000.0,
             "runs": [f"runs/{run.run_id}" for run in by_row[r.id]],
             "figure": f"figures/{r.id}.png",
         })
-    (out / "results.json").write_text(json.dumps(entries, indent=2) + "\n")
-    (out / "paper.md").write_text(paper_markdown(entries))
+    from common.files import write_atomic
+
+    write_atomic(out / "results.json", json.dumps(entries, indent=2) + "\n")
+    write_atomic(out / "paper.md", paper_markdown(entries))
     return entries
 
 

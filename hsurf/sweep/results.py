@@ -81,7 +81,9 @@ def write_csv(path: Path, header: list[str], rows: list[list[str]]) -> None:
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(header)
     w.writerows(rows)
-    path.write_text(buf.getvalue())
+    from common.files import write_atomic
+
+    write_atomic(path, buf.getvalue())  # a table is whole or absent
 
 
 def _num(v: Any) -> float | None:
