@@ -370,9 +370,14 @@ def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None
     t_wall = time.time()
     try:
         launcher.spawn_router()
-        epoch = time.time() + start_delay_s
-        launcher.start_services(scenario_json, epoch)  # they come up while the router does
-        launcher.wait_router()
+        if clock == "lockstep":  # no epoch to meet: the nodes come up while the router does
+            epoch = time.time()
+            launcher.start_services(scenario_json, epoch)
+            launcher.wait_router()
+        else:  # the epoch's allowance is for the nodes, from a router that listens
+            launcher.wait_router()
+            epoch = time.time() + start_delay_s
+            launcher.start_services(scenario_json, epoch)
         rec, info = asyncio.run(_record(launcher, epoch, progress, ready, record))
         if clock == "lockstep":  # the nodes end by themselves at the end grant
             deadline = time.monotonic() + 5.0

@@ -282,6 +282,11 @@ async def _serve_lockstep(opts: NodeOptions, cfg: ScenarioConfig, stopped: async
     keys = Keys(opts.fleet or cfg.fleet)
     master = opts.kind == "emulator"
     connect, zconf = _connect(opts)
+    # Every key is BLOCK here and nothing may be lost: a put held by a full queue waits (10 s,
+    # not the 1 s of the scaled clock) before Zenoh gives the link up, so a starved machine
+    # slows the run rather than dropping a node from it.
+    zconf = {"transport/link/tx/queue/congestion_control/block/wait_before_close": 10_000_000,
+             **(zconf or {})}
     bus = await LockstepBus.open_lockstep(
         keys.lockstep_inbox(None if master else opts.node), mode="client",
         connect=connect, user=opts.user, password=opts.password, config_json=zconf)
