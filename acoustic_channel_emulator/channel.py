@@ -134,6 +134,15 @@ _FLOAT_RULES: dict[str, tuple[Callable[[float], bool], str]] = {
     "doppler_resolution_mps": (_non_negative, "a finite number >= 0 (0 = no quantisation)"),
     "ping_timeout_s": (_positive, "a finite number > 0"),
     "guard_s": (_non_negative, "a finite number >= 0"),
+    "doppler_bias_std_mps": (_non_negative, "a finite number >= 0"),
+    "water_sound_speed_mps": (_non_negative, "a finite number >= 0 (0 = sound_speed_mps)"),
+    "doppler_corr_std_mps": (_non_negative, "a finite number >= 0"),
+    "doppler_corr_tau_s": (_positive, "a finite number > 0"),
+    "doppler_outlier_prob": (_probability, "a probability in [0, 1]"),
+    "doppler_outlier_max_mps": (_non_negative, "a finite number >= 0"),
+    "doppler_dropout_prob": (_probability, "a probability in [0, 1]"),
+    "floater_wave_mps": (_non_negative, "a finite number >= 0"),
+    "floater_wave_period_s": (_positive, "a finite number > 0"),
 }
 _BOOL_FIELDS = ("doppler",)
 
@@ -160,6 +169,16 @@ class ChannelProfile:
     # The pause the Floater's scheduler leaves after each of its packets (TDMA guard). Not a
     # property of the water, but of how the paper's set-ups ran; the scenario can override it.
     guard_s: float = 0.05
+    # Doppler as a real modem gives it (docs/channel.md, "Doppler errors"); all off by default.
+    doppler_bias_std_mps: float = 0.0  # a fixed bias per link, drawn once (clock offsets)
+    water_sound_speed_mps: float = 0.0  # the water's, for the Doppler conversion (0: exact)
+    doppler_corr_std_mps: float = 0.0  # first-order Gauss-Markov noise per link: std ...
+    doppler_corr_tau_s: float = 30.0  # ... and correlation time
+    doppler_outlier_prob: float = 0.0  # a packet's Doppler is an outlier, uniform in +-max
+    doppler_outlier_max_mps: float = 3.0
+    doppler_dropout_prob: float = 0.0  # a delivered packet carries no Doppler
+    floater_wave_mps: float = 0.0  # the Floater's transducer moves with the waves: amplitude
+    floater_wave_period_s: float = 3.0  # ... and period (linear waves, pi H / T)
 
     def __post_init__(self) -> None:
         for name in _FLOAT_RULES:  # accept ints for float fields, as TOML and CLIs give them
@@ -259,6 +278,34 @@ PROFILES: dict[str, ChannelProfile] = {
 }
 
 
+# A Doppler as the modems give it (docs/channel.md): the sources of each number.
+# * resolution 0.1 m/s, range +-3 m/s: the WHOI Micro-Modem's $CACST Doppler field (Goby3
+#   src/acomms/protobuf/mm_driver.proto, ReceiveStatistics.doppler: min -3, max 3, precision 1;
+#   the logged real sentence there reads -1.2).
+# * sound speed: the modem converts the Doppler shift with its configured sound speed
+#   (``sound_speed_mps``, 1500 m/s); the water's follows Medwin's formula (as in RDI's ADCP
+#   manual, appendix C): 10 degC, salinity 30, 1 m: 1483.8 m/s, so every Doppler speed reads
+#   1.1 % high. (The same error scales the ranges; that is not modelled: it scales the map.)
+# * the Floater's transducer moves with the waves: horizontal orbital velocity pi H / T at the
+#   surface (linear, deep-water waves), H = 0.2 m, T = 3 s (a light chop): 0.21 m/s.
+# * per-link bias 0.02 m/s (std): a clock offset of eps between the two modems reads as c eps of
+#   radial speed, 1500 m/s x 13 ppm; a crystal's +-20 ppm is typical, a TCXO's +-2 ppm. Our
+#   assumption within that range, not a published modem figure.
+# * correlated noise 0.03 m/s over 30 s, outliers 2 %, dropouts 5 %: our assumptions (no
+#   published figure found), to exercise the estimator; white noise and resolution as the base.
+MODEM_DOPPLER: dict[str, Any] = {
+    "doppler": True, "doppler_resolution_mps": 0.1, "doppler_noise_std_mps": 0.05,
+    "doppler_bias_std_mps": 0.02, "water_sound_speed_mps": 1483.8,
+    "doppler_corr_std_mps": 0.03, "doppler_corr_tau_s": 30.0,
+    "doppler_outlier_prob": 0.02, "doppler_outlier_max_mps": 3.0, "doppler_dropout_prob": 0.05,
+    "floater_wave_mps": 0.21, "floater_wave_period_s": 3.0,
+}
+PROFILES["paper-modem-doppler"] = dataclasses.replace(
+    PROFILES["paper"], name="paper-modem-doppler", **MODEM_DOPPLER)
+PROFILES["field-modem-doppler"] = dataclasses.replace(
+    PROFILES["field"], name="field-modem-doppler", **MODEM_DOPPLER)
+
+
 def get_profile(name: str, **overrides: Any) -> ChannelProfile:
     """The preset ``name`` with ``overrides`` applied, validated."""
     base = PROFILES.get(name)
@@ -334,6 +381,9 @@ def _overlap(a0: float, a1: float, b0: float, b1: float) -> bool:
     return a0 < b1 and b0 < a1
 
 
+BEACON = "floater"  # the node whose transducer moves with the waves (floater_wave_mps)
+
+
 def _quantise(x: float, q: float) -> float:
     return x if q <= 0 else math.floor(x / q + 0.5) * q
 
@@ -393,6 +443,9 @@ class Medium:
         self.max_payload_bytes = max_payload_bytes
         self._max_airtime = max(profile.ping_airtime_s, profile.data_airtime(max_payload_bytes))
         self.counters: dict[str, int] = dict.fromkeys(_COUNTERS, 0)
+        self._links: dict[tuple[str, str], list[float]] = {}  # Doppler: [bias, ar, t_last]
+        self._doppler_rng: np.random.Generator | None = None
+        self._wave: tuple[float, float] | None = None  # Floater wave: (direction, phase)
         # Injected faults (acoustic_channel_emulator/faults.py FaultPlan), None: none.
         self.faults = faults
 
@@ -663,19 +716,76 @@ class Medium:
                 ev = BroadcastEvent(src=tx.src, payload=tx.payload, t=now, doppler_mps=doppler)
             out.append(Output(node, tx.kind, ev))
 
-    def _doppler(self, rx: _Rx) -> float:
+    def _doppler(self, rx: _Rx) -> float | None:
         p = self.profile
         pr = self._pos(rx.node)
         dx, dy = pr[0] - rx.tx.src_pos[0], pr[1] - rx.tx.src_pos[1]
         dist = math.hypot(dx, dy)
         radial = 0.0
         if dist > 0:
-            vr = self._velocity(rx.node)
-            vs = self._velocity(rx.tx.src)
+            vr = self._floater_wave(rx.node, self._velocity(rx.node), rx)
+            vs = self._floater_wave(rx.tx.src, self._velocity(rx.tx.src), rx)
             radial = ((vr[0] - vs[0]) * dx + (vr[1] - vs[1]) * dy) / dist
         if p.doppler_noise_std_mps > 0:
             radial += float(self._rng.normal(0.0, p.doppler_noise_std_mps))
+        if self._modem_errors():
+            return self._modem_doppler(rx, radial)
         return _quantise(radial, p.doppler_resolution_mps)
+
+    def _modem_errors(self) -> bool:
+        p = self.profile
+        return bool(p.doppler_bias_std_mps or p.water_sound_speed_mps or p.doppler_corr_std_mps
+                    or p.doppler_outlier_prob or p.doppler_dropout_prob or p.floater_wave_mps)
+
+    def _drng(self) -> np.random.Generator:
+        """The Doppler errors' own generator (drawn from the medium's once, on first use, so
+        that a profile without them keeps every other draw as it was)."""
+        if self._doppler_rng is None:
+            self._doppler_rng = np.random.default_rng(int(self._rng.integers(2**63)))
+        return self._doppler_rng
+
+    def _floater_wave(self, node: str, v: tuple[float, float], rx: _Rx) -> tuple[float, float]:
+        """The Floater's transducer velocity with the waves' orbital motion, averaged over the
+        packet (the modem measures the Doppler over its whole airtime)."""
+        p = self.profile
+        if node != BEACON or p.floater_wave_mps <= 0:
+            return v
+        if self._wave is None:
+            g = self._drng()
+            self._wave = (float(g.uniform(0, 2 * math.pi)), float(g.uniform(0, 2 * math.pi)))
+        direction, phase = self._wave
+        w = 2 * math.pi / p.floater_wave_period_s
+        t1, t0 = rx.end, rx.start
+        span = max(t1 - t0, 1e-9)
+        mean = (math.sin(w * t1 + phase) - math.sin(w * t0 + phase)) / (w * span)
+        u = p.floater_wave_mps * mean
+        return v[0] + u * math.cos(direction), v[1] + u * math.sin(direction)
+
+    def _modem_doppler(self, rx: _Rx, radial: float) -> float | None:
+        p, g = self.profile, self._drng()
+        if p.doppler_dropout_prob and float(g.random()) < p.doppler_dropout_prob:
+            self.counters["doppler_dropouts"] = self.counters.get("doppler_dropouts", 0) + 1
+            return None
+        link = self._links.get((rx.tx.src, rx.node))
+        if link is None:
+            link = [float(g.normal(0.0, p.doppler_bias_std_mps)) if p.doppler_bias_std_mps
+                    else 0.0, 0.0, rx.end]
+            if p.doppler_corr_std_mps:
+                link[1] = float(g.normal(0.0, p.doppler_corr_std_mps))
+            self._links[(rx.tx.src, rx.node)] = link
+        if p.doppler_corr_std_mps:  # first-order Gauss-Markov, exact discretisation
+            a = math.exp(-max(0.0, rx.end - link[2]) / p.doppler_corr_tau_s)
+            link[1] = a * link[1] + math.sqrt(1 - a * a) * float(
+                g.normal(0.0, p.doppler_corr_std_mps))
+        link[2] = rx.end
+        if p.water_sound_speed_mps:  # the modem converts the shift with its own c
+            radial *= p.sound_speed_mps / p.water_sound_speed_mps
+        value = radial + link[0] + link[1]
+        if p.doppler_outlier_prob and float(g.random()) < p.doppler_outlier_prob:
+            self.counters["doppler_outliers"] = self.counters.get("doppler_outliers", 0) + 1
+            value = float(g.uniform(-p.doppler_outlier_max_mps, p.doppler_outlier_max_mps))
+        lim = p.doppler_outlier_max_mps or math.inf
+        return _quantise(max(-lim, min(lim, value)), p.doppler_resolution_mps)
 
     def _on_answer(self, obj: tuple[str, _Exchange], out: list[Output]) -> None:
         node, ex = obj

@@ -123,9 +123,19 @@ class RangeTrack:
     """
 
     def __init__(self, noise: RateNoise | None = None, *, kalman: bool = False,
-                 carry: bool = True, horizon_s: float = 120.0) -> None:
+                 carry: bool = True, horizon_s: float = 120.0,
+                 estimate_bias: bool = False, bias_q: float = 1e-7) -> None:
         self.noise = noise or RateNoise()
         self.kalman = kalman
+        # Doppler bias (beyond the paper, issue 12): with ``estimate_bias`` the Kalman filter has
+        # a second state, a constant bias ``b`` of the Doppler speeds (clock offsets, sound-speed
+        # error, see docs/channel.md), observed through the ranges: r(t_m) = r(t_a) +
+        # integral(d - b). ``bias_q``: its random-walk variance per second.
+        self.estimate_bias = estimate_bias
+        self.bias_q = bias_q
+        self.bias = 0.0
+        self.p_bias = 0.05 ** 2
+        self.p_rb = 0.0
         self.carry = carry
         self.horizon_s = horizon_s
         self._t: list[float] = []
@@ -197,12 +207,26 @@ class RangeTrack:
             self.t_anchor, self.r_anchor = float(t_m), float(r)
             self.p_anchor = self.noise.range_var()
             return
-        pred = self.r_anchor + self.integral(self.t_anchor, t_m)
-        p = self.p_anchor + self.noise.doppler_var() * self._spacing() * (t_m - self.t_anchor)
-        var_r = self.noise.range_var()
-        gain = p / (p + var_r) if p + var_r > 0 else 1.0
-        self.r_anchor = pred + gain * (r - pred)
-        self.p_anchor = (1.0 - gain) * p
+        dt = t_m - self.t_anchor
+        pred = self.r_anchor + self.integral(self.t_anchor, t_m) - self.bias * dt
+        p = self.p_anchor + self.noise.doppler_var() * self._spacing() * dt
+        var_r = max(self.noise.range_var(), 1e-6 if self.estimate_bias else 0.0)
+        if self.estimate_bias:  # two states (r, b): F = [[1, -dt], [0, 1]], H = [1, 0]
+            p_rr = p - 2 * dt * self.p_rb + dt * dt * self.p_bias
+            p_rb = self.p_rb - dt * self.p_bias
+            p_bb = self.p_bias + self.bias_q * dt
+            s = p_rr + var_r
+            k_r, k_b = p_rr / s, p_rb / s
+            innov = r - pred
+            self.r_anchor = pred + k_r * innov
+            self.bias += k_b * innov
+            self.p_anchor = (1.0 - k_r) * p_rr
+            self.p_rb = (1.0 - k_r) * p_rb
+            self.p_bias = p_bb - k_b * p_rb
+        else:
+            gain = p / (p + var_r) if p + var_r > 0 else 1.0
+            self.r_anchor = pred + gain * (r - pred)
+            self.p_anchor = (1.0 - gain) * p
         self.t_anchor = float(t_m)
         self.innovations += 1
 
@@ -212,4 +236,5 @@ class RangeTrack:
             return None
         if not self.carry:
             return self.r_anchor
-        return max(0.0, self.r_anchor + self.integral(self.t_anchor, t))
+        return max(0.0, self.r_anchor + self.integral(self.t_anchor, t)
+                   - self.bias * (t - self.t_anchor))

@@ -68,6 +68,8 @@ class BehaviourParams:
     speed_mps: float | None = None  # HEB Milling: the agent's speed model (None: learnt)
     range_rate: str = "differenced"  # differenced | doppler | fused (agent/range_rate.py)
     carry_range: bool = True  # doppler/fused: carry the own range forward by the Doppler
+    doppler_bias: bool = True  # fused: estimate a Doppler bias online from the ranges
+    doppler_gate_mps: float = 1.0  # a Doppler speed beyond this is an outlier (not used)
     rate_noise: RateNoise = field(default_factory=RateNoise)  # modem noise, for fused weights
     max_theta_std_deg: float | None = None  # HEB: noise-aware conditioning test (estimator)
     # Failsafes (docs/reliability.md): no valid own range for max(failsafe_timeout_s,
@@ -167,7 +169,9 @@ class AgentService:
         self.doppler_updates = 0
         self.undated = 0
         self.track = RangeTrack(params.rate_noise, kalman=params.range_rate == "fused",
-                                carry=params.carry_range)
+                                carry=params.carry_range,
+                                estimate_bias=params.range_rate == "fused" and params.doppler_bias)
+        self.doppler_rejected = 0  # Doppler speeds beyond doppler_gate_mps
         self._last_seq: int | None = None
         self._last_tm: float | None = None
         self._last_out: bool | None = None
@@ -374,8 +378,12 @@ class AgentService:
                                   noise.differenced_weight(tm - t_prev, length)))
         psi_rx = self.history.at(ev.t)
         d = ev.doppler_mps
+        if d is not None and abs(d) > self.params.doppler_gate_mps:
+            self.doppler_rejected += 1  # faster than the agent and the Floater can go
+            d = None
         if d is not None and psi_rx is not None:
             self.track.on_doppler(ev.t, d)
+            d -= self.track.bias  # fused: the bias the ranges show (0 otherwise)
             pairs.append((d, psi_rx, noise.doppler_weight()))
             self.doppler_updates += 1
         r = self.track.range_at(ev.t)

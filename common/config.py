@@ -73,6 +73,8 @@ class ControllerConfig:
     predict: bool = True  # HEB Milling: carry theta and r forward to now (beyond the paper)
     track: bool = True  # HEB Milling: track (r, theta) between updates, Eq. 11 every tick
     carry_range: bool = True  # doppler/fused range rate: carry the own range by the Doppler
+    doppler_bias: bool = True  # fused: estimate and remove a Doppler bias online (range_rate.py)
+    doppler_gate_mps: float = 1.0  # doppler/fused: a Doppler speed beyond this is an outlier
     rate_floor_mps: float = 0.01  # fused range rate: noise floor of every pair (range_rate.py)
     max_theta_std_deg: float = 15.0  # doppler/fused: largest bearing std error of a fit
     doppler_window: int = 10  # doppler/fused: HEB FIFO length (pairs come every broadcast)
@@ -329,6 +331,9 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
         raise ConfigError("controller.track", c.track, "true or false")
     if not isinstance(c.carry_range, bool):
         raise ConfigError("controller.carry_range", c.carry_range, "true or false")
+    if not isinstance(c.doppler_bias, bool):
+        raise ConfigError("controller.doppler_bias", c.doppler_bias, "true or false")
+    _num("controller.doppler_gate_mps", c.doppler_gate_mps, lo=0.0, lo_open=True, hi=10.0)
     _num("controller.rate_floor_mps", c.rate_floor_mps, lo=0.0, hi=10.0)
     _num("controller.max_theta_std_deg", c.max_theta_std_deg, lo=0.0, lo_open=True, hi=90.0)
     if c.rate_floor_mps == 0 and profile.doppler_noise_std_mps == 0 and (

@@ -125,7 +125,9 @@ def scheduler_config(cfg: ScenarioConfig, profile: ChannelProfile) -> SchedulerC
 def rate_noise(cfg: ScenarioConfig) -> RateNoise:
     """The modem noise figures an agent weighs its range rates with (agent/range_rate.py)."""
     p = get_profile(cfg.profile, **cfg.channel)
-    return RateNoise(doppler_noise_std_mps=p.doppler_noise_std_mps,
+    # the modem's documented white and correlated Doppler noise together (docs/channel.md)
+    return RateNoise(doppler_noise_std_mps=math.hypot(p.doppler_noise_std_mps,
+                                                      p.doppler_corr_std_mps),
                      doppler_resolution_mps=p.doppler_resolution_mps,
                      range_noise_std_m=p.range_noise_std_m, range_quantum_m=p.range_quantum_m,
                      rate_floor_mps=cfg.controller.rate_floor_mps)
@@ -159,6 +161,7 @@ def behaviour_params(cfg: ScenarioConfig) -> BehaviourParams:
         max_correction_deg=c.max_correction_deg, inside=c.inside,
         inside_period_s=c.inside_period_s, estimator_fallback=c.estimator_fallback,
         predict=c.predict, track=c.track, range_rate=cfg.range_rate,
+        doppler_bias=c.doppler_bias, doppler_gate_mps=c.doppler_gate_mps,
         speed_mps=speed_model(cfg) if c.track else None, carry_range=c.carry_range,
         rate_noise=rate_noise(cfg),
         max_theta_std_deg=None if cfg.range_rate == "differenced" else c.max_theta_std_deg,

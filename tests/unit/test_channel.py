@@ -584,7 +584,8 @@ def test_same_seed_same_outputs() -> None:
 
 
 def test_every_profile_validates() -> None:
-    assert set(PROFILES) == {"paper", "pool", "field"}
+    assert set(PROFILES) == {"paper", "pool", "field", "paper-modem-doppler",
+                             "field-modem-doppler"}
     for name, prof in PROFILES.items():
         prof.validate()
         assert prof.name == name
@@ -613,7 +614,8 @@ def test_get_profile_overrides_without_touching_the_preset() -> None:
 
 
 def test_get_profile_rejects_unknown_name() -> None:
-    with pytest.raises(ChannelConfigError, match=r"'sea'.*allowed field, paper, pool"):
+    with pytest.raises(ChannelConfigError,
+                       match=r"'sea'.*allowed field, field-modem-doppler, paper"):
         get_profile("sea")
 
 
@@ -648,3 +650,35 @@ def test_bad_values_name_field_value_and_what_is_allowed(
     with pytest.raises(ChannelConfigError):
         kwargs: dict[str, Any] = {field_name: value}
         dataclasses.replace(PROFILES["field"], **kwargs)
+
+
+def test_modem_doppler_errors_as_documented() -> None:
+    # The paper-modem-doppler profile: 0.1 m/s resolution (Micro-Modem $CACST), 1.1 % scale
+    # error (Medwin's sound speed at 10 degC), a fixed bias per link, correlated noise, outliers,
+    # dropouts, the Floater's wave motion. The agent recedes at 0.3 m/s.
+    from acoustic_channel_emulator.channel import MODEM_DOPPLER
+
+    prof = get_profile("paper-modem-doppler")
+    assert prof.doppler and prof.doppler_resolution_mps == 0.1
+    sim = Sim(prof, {"floater": ((0.0, 0.0), STILL), "agent1": ((100.0, 0.0), (0.3, 0.0))},
+              seed=3)
+    n = 1500
+    for k in range(n):
+        sim.request(k * 1.5, "floater", "broadcast", payload=b"d")
+    sim.run()
+    got = [o.message.doppler_mps for _, o in sim.got("agent1", "broadcast")]  # type: ignore[attr-defined]
+    assert len(got) == n
+    missing = sum(d is None for d in got)
+    assert 0.03 * n < missing < 0.07 * n  # dropouts 5 %
+    vals = np.array([d for d in got if d is not None])
+    assert np.allclose(vals / 0.1, np.round(vals / 0.1))  # the modem's resolution
+    outliers = np.abs(vals - 0.3) > 0.6
+    drawn = sim.medium.counters["doppler_outliers"]
+    assert 0.01 * n < drawn < 0.04 * n  # 2 %, uniform in +-3 m/s (some land near the truth)
+    assert 0.5 * drawn < outliers.sum() <= drawn
+    good = vals[~outliers]
+    # errors that do not average out: a link bias, slow correlated noise, the scale error
+    assert good.std() > 0.05
+    off = get_profile("paper", doppler=True)
+    assert off.doppler_bias_std_mps == 0 and off.floater_wave_mps == 0
+    assert MODEM_DOPPLER["water_sound_speed_mps"] < off.sound_speed_mps

@@ -260,3 +260,33 @@ def test_polar_tracker_loses_track_when_the_ranges_disagree() -> None:
         trk.propagate(2.0 * k, 0.0)
         trk.on_range(2.0 * k, 20.0 - 0.6 * k, 1e-4)
     assert trk.lost == 1 and trk.theta is None
+
+
+# ----------------------------------------------------------------------------- Doppler bias
+
+
+def test_fused_range_track_learns_the_doppler_bias_from_the_ranges() -> None:
+    # The agent recedes at 0.3 m/s; its modem reads every Doppler 0.06 m/s high (a clock offset
+    # and the sound-speed error); own ranges every 10.6 s (10 agents), noisy 0.05 m.
+    from agent.range_rate import RangeTrack, RateNoise
+
+    rng = np.random.default_rng(4)
+    noise = RateNoise(doppler_noise_std_mps=0.05, doppler_resolution_mps=0.1,
+                      range_noise_std_m=0.05)
+    trk = RangeTrack(noise, kalman=True, estimate_bias=True)
+    plain = RangeTrack(noise, kalman=True)
+    errs, errs_plain = [], []
+    for k in range(600):
+        t = 1.06 * k
+        d = 0.3 + 0.06 + float(rng.normal(0, 0.05))
+        trk.on_doppler(t, d)
+        plain.on_doppler(t, d)
+        if k % 10 == 0:
+            r = 20.0 + 0.3 * t + float(rng.normal(0, 0.05))
+            trk.on_range(t, r)
+            plain.on_range(t, r)
+        if k > 300 and k % 10 == 9:  # just before the next own range: the longest carry
+            errs.append(abs((trk.range_at(t) or 0.0) - (20.0 + 0.3 * t)))
+            errs_plain.append(abs((plain.range_at(t) or 0.0) - (20.0 + 0.3 * t)))
+    assert abs(trk.bias - 0.06) < 0.015
+    assert max(errs) < 0.5 * max(errs_plain)
