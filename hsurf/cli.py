@@ -85,7 +85,8 @@ def _scenario_args(p: argparse.ArgumentParser) -> None:
                                    "polygon:x1,y1;x2,y2;...")
     p.add_argument("--agents", type=int, metavar="N")
     p.add_argument("--duration", type=_finite, metavar="S", help="simulated seconds")
-    p.add_argument("--profile", help="acoustic channel profile: paper | pool | field")
+    p.add_argument("--profile", help="acoustic channel profile: paper | pool | field | "
+                                     "paper-modem-doppler | field-modem-doppler")
     p.add_argument("--seed", type=int)
     p.add_argument("--range-rate", choices=RANGE_RATE_SOURCES,
                    help="HEB range rate: differenced (the paper) | doppler | fused "
