@@ -271,7 +271,7 @@ class Egress:
 
 
 def egress_round(j: Judge, user: str, forms: list[str], alive_forms: list[str],
-                 data_keys: list[str]) -> Egress:
+                 data_keys: list[str], must: set[tuple[str, str]] | None = None) -> Egress:
     """The user subscribes (data and liveliness) on ``forms`` and serves a queryable on the
     fleet; the router publishes ``data_keys``, holds tokens and queries. What arrived."""
     router = j.session
@@ -311,6 +311,16 @@ def egress_round(j: Judge, user: str, forms: list[str], alive_forms: list[str],
         got.clear()
         for k in data_keys:
             router.put(k, b"data", congestion_control=BLOCK)
+        # A declaration takes effect at the router on its own time (seen here: one of 300
+        # subscriptions a few ms after the sentinel's): what must arrive is put again until
+        # it has (the upper bound below is checked on everything that ever arrived).
+        for _ in range(int(WAIT_S / 0.05)):
+            missing = {k for e, k in (must or set())} - {k for _, k, p in got if p == "data"}
+            if not missing:
+                break
+            for k in sorted(missing):
+                router.put(k, b"data", congestion_control=BLOCK)
+            end.wait(0.05)  # retry pacing (nothing sets ``end`` yet)
         tokens = [router.liveliness().declare_token(k) for k in (
             K.alive("agent1"), K.alive("emulator"), KG.alive("agent1"))]
         replies = list(router.get(K.fleet_all()))  # ends at once when no queryable matches
@@ -341,9 +351,9 @@ ALL_KEYS = [*CONCRETE, *families(KG)]
 def test_egress_only_what_the_role_needs_arrives(judge: Judge, user: str) -> None:
     """Every form at once: only what the role needs arrives; the rest is dropped at the
     router. (A sample that reaches the session goes to every local subscriber it matches.)"""
-    r = egress_round(judge, user, FORMS, ALIVE_FORMS, ALL_KEYS)
     may = {(e, k) for e in FORMS for k in ALL_KEYS if may_receive(user, e, k)}
     must = {(e, k) for e, k in may if declared(user, e)}
+    r = egress_round(judge, user, FORMS, ALIVE_FORMS, ALL_KEYS, must)
     assert r.data <= may, f"{user}: arrived but not needed {sorted(r.data - may)[:8]}"
     assert must <= r.data, f"{user}: needed but dropped {sorted(must - r.data)[:8]}"
     # Liveliness: only the tokens of this fleet the role watches (all of them: egress_round).
@@ -369,6 +379,6 @@ def test_a_wide_subscription_alone_is_refused_unless_the_role_declares_it(
     for e in WIDE:
         sentinel = NEEDS_SUB[user][0].replace("**", "x").replace("*", FLOATER)
         keys = [k for k in ALL_KEYS if k != sentinel]
-        r = egress_round(judge, user, [e], [], keys)
         want = {(e, k) for k in keys if declared(user, e) and may_receive(user, e, k)}
+        r = egress_round(judge, user, [e], [], keys, want)
         assert r.data == want, (user, e, sorted(r.data ^ want)[:6])
