@@ -37,7 +37,8 @@ faults     put ``sim/fault`` (run-time fault injection by a test or a developer)
 =========  ====================================================================================
 
 A node receives every modem event and status addressed to it, not only those its services
-read: the lockstep barrier (``common/lockstep.py``) counts each one.
+read: the lockstep barrier (``common/lockstep.py``) counts each one. With its drivers a node has
+no lockstep keys (``clock/**``, the inbox ``hsurf/<fleet>/*/<me>/**``, ``alive/emulator``).
 
 *watch*: receive every key of the fleet (``hsurf/<fleet>/**``, the ground truth included) and
 see every liveliness token (``alive/**``); put, delete, token, query, reply and queryable
@@ -140,11 +141,15 @@ def grant(keys: Keys, role: str, node: str | None = None, *, nodes: Sequence[str
         raise ValueError(f"role {role!r} needs its node")
     check_node(node)
     # Everything the world addresses to this node: the lockstep barrier counts every modem
-    # event and status the emulator sends it, so it must receive all of them (its own only).
+    # event and status the emulator sends it, so it must receive all of them (its own only);
+    # with its own drivers they come from its own process.
     world = (*(keys.modem_rx(node, k) for k in MODEM_RX_KINDS), keys.modem_status(node))
-    # Lockstep (common/lockstep.py): its grants in, its reports out, the time master's token.
-    clock_in, clock_out = (keys.clock_grant(node),), (keys.clock_report(node),)
-    master, inbox = (keys.alive(EMULATOR),), (keys.lockstep_inbox(node),)
+    # Lockstep (common/lockstep.py), simulation only (hardware and --hil run on the wall or
+    # scaled clock): its grants in, its reports out, its inbox, the time master's token.
+    clock_in: tuple[str, ...] = () if drivers else (keys.clock_grant(node),)
+    clock_out: tuple[str, ...] = () if drivers else (keys.clock_report(node),)
+    master: tuple[str, ...] = () if drivers else (keys.alive(EMULATOR),)
+    inbox: tuple[str, ...] = () if drivers else (keys.lockstep_inbox(node),)
     driver_put: tuple[str, ...] = ()
     driver_receive: tuple[str, ...] = ()
     if drivers:

@@ -82,9 +82,12 @@ def test_watchers_put_nothing_but_their_one_key() -> None:
 def test_drivers_widen_only_the_own_node() -> None:
     sim = grant(K, "agent", "agent1", nodes=NODES)
     hw = grant(K, "agent", "agent1", nodes=NODES, drivers=True)
-    assert set(sim.put) < set(hw.put) and set(sim.receive) < set(hw.receive)
+    assert set(hw.put) - set(sim.put) and set(hw.receive) - set(sim.receive)
     for k in (*hw.put, *hw.receive, *hw.token):
         assert "/agent1/" in k or k.endswith("/agent1"), k
+    # Lockstep is simulation only: the real vehicle has no clock keys, no inbox, no master.
+    assert set(sim.put) - set(hw.put) == {K.clock_report("agent1")}
+    assert not hw.declare and not hw.watch_alive and K.clock_grant("agent1") not in hw.receive
     emu = grant(K, "emulator", nodes=["floater", "agent1"], drivers=True)
     assert set(emu.put) == {K.sim_truth("floater"), K.sim_truth("agent1")} and not emu.receive
 
