@@ -1138,13 +1138,14 @@ class GpsDevice:
         self._stopped = asyncio.Event()
         endpoint.set_receiver(lambda _b: None)
 
-    def fix(self) -> bytes:
-        now = self.clock.now()
-        self.world.advance_to(now)
-        x, y = self.world.floater_position()
-        vx, vy = self.world.floater_ground_velocity()
+    def fix(self, t: float | None = None) -> bytes:
+        """The sentences of the fix at simulated time ``t`` (default: now). Like a real receiver
+        the fix is dated at its epoch (k / rate_hz) and gives the position of that instant,
+        however late the host let us send it."""
+        t = self.clock.now() if t is None else t
+        (x, y), (vx, vy) = self.world.floater_at(t)
         lat, lon = self.plane.to_latlon(x, y)
-        return gps_sentences(GPS_EPOCH_UNIX + now, lat, lon, math.hypot(vx, vy),
+        return gps_sentences(GPS_EPOCH_UNIX + t, lat, lon, math.hypot(vx, vy),
                              math.atan2(vy, vx))
 
     async def run(self) -> None:
@@ -1155,7 +1156,7 @@ class GpsDevice:
                     k * self.period_s - self.clock.now()))
             if self._stopped.is_set():
                 return
-            self.endpoint.write(self.fix())
+            self.endpoint.write(self.fix(k * self.period_s))
             k += 1
 
     def stop(self) -> None:

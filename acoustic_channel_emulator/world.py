@@ -90,13 +90,17 @@ class World:
         return (x, y), (0.0, 0.0)
 
     def floater_position(self) -> tuple[float, float]:
-        dt = self.t - self._t0
+        return self.floater_at(self.t)[0]
+
+    def floater_at(self, t: float) -> tuple[tuple[float, float], tuple[float, float]]:
+        """The Floater's position and ground velocity at simulated time ``t``, which need not be
+        the world's: its motion is a function of time alone (a constant velocity or waypoints).
+        A GPS fix is dated at its epoch whenever the receiver got to compute it."""
+        dt = t - self._t0
         if self._waypoints is not None:
-            return self._leg(dt)[0]
-        return (
-            self._floater0[0] + self.floater_velocity[0] * dt,
-            self._floater0[1] + self.floater_velocity[1] * dt,
-        )
+            return self._leg(dt)
+        return ((self._floater0[0] + self.floater_velocity[0] * dt,
+                 self._floater0[1] + self.floater_velocity[1] * dt), self.floater_velocity)
 
     def position(self, node: str) -> tuple[float, float]:
         if node == FLOATER:

@@ -296,7 +296,7 @@ def cmd_node(a: argparse.Namespace) -> int:
 
 
 def cmd_sim(a: argparse.Namespace) -> int:
-    from hsurf.launcher import LaunchError, run_distributed
+    from hsurf.launcher import LaunchError, RunIncomplete, run_distributed
     from hsurf.nodes import check_endpoint, check_time
 
     cfg = load(a.scenario, _overrides(a))
@@ -307,6 +307,8 @@ def cmd_sim(a: argparse.Namespace) -> int:
         raise ConfigError("HSURF_CLOCK", clock, "allowed: lockstep, scaled")
     if a.time_scale is not None:
         check_time(None, a.time_scale)
+    if not 0 < a.stop_timeout <= 600:
+        raise ConfigError("--stop-timeout", a.stop_timeout, "allowed: 0 < S <= 600 (seconds)")
     if a.listen is not None:  # the launcher connects to it: TCP only
         check_endpoint("--listen", a.listen, ("tcp",))
     check_out_dir(a.out)
@@ -317,20 +319,33 @@ def cmd_sim(a: argparse.Namespace) -> int:
     bar = tqdm(total=cfg.duration_s, unit="sim s", desc="hsurf sim", disable=a.quiet)
     last = [0.0]
 
-    def progress(t: float) -> None:
+    def progress(t: float, status: str = "") -> None:
         bar.update(max(0.0, min(t, cfg.duration_s) - last[0]))
         last[0] = min(t, cfg.duration_s)
+        bar.set_postfix_str(status, refresh=False)
+
+    def say(line: str) -> None:  # above the progress line, which stays at the bottom
+        bar.write(line, file=sys.stderr)
 
     try:
         metrics = run_distributed(cfg, Path(a.out), listen=a.listen, time_scale=a.time_scale,
                                   progress=progress, secure=not a.insecure, record=a.record,
-                                  hil=a.hil_modem if a.hil else None, clock=clock)
+                                  hil=a.hil_modem if a.hil else None, clock=clock, say=say,
+                                  stop_timeout_s=a.stop_timeout)
+    except RunIncomplete as e:
+        bar.close()
+        print(f"hsurf sim: run incomplete: {e}; what was recorded is in {a.out}/metrics.json "
+              f"(incomplete: the reason) and trajectory.csv; logs in {a.out}/logs",
+              file=sys.stderr)
+        return e.exit_code
     except LaunchError as e:
         bar.close()
         print(f"hsurf sim: error: {e} (logs in {a.out}/logs)", file=sys.stderr)
         return 1
     bar.close()
     print(json.dumps(metrics["run"], indent=2, sort_keys=True))
+    for ev in metrics.get("distributed", {}).get("events", []):
+        print(f"hsurf sim: t = {ev['t']:.1f} s: {ev['node']} {ev['event']}", file=sys.stderr)
     print(f"wrote {a.out}/metrics.json, trajectory.csv, figure.png, distributed.json")
     return 0
 
@@ -378,7 +393,8 @@ def _fleet(name: str) -> str:
 
 
 def _run_until_signal(main: Any) -> int:
-    """Run ``main(stop_event)`` until it returns or SIGINT/SIGTERM sets the event."""
+    """Run ``main(stop_event)`` until it returns or SIGINT, SIGTERM or SIGHUP sets the event
+    (``main`` then closes its session and files in ``finally``)."""
     import asyncio
     import contextlib
     import signal
@@ -386,7 +402,7 @@ def _run_until_signal(main: Any) -> int:
     async def go() -> int:
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
             with contextlib.suppress(NotImplementedError, RuntimeError):
                 loop.add_signal_handler(sig, stop.set)
         return int(await main(stop))
@@ -747,6 +763,10 @@ def parser() -> argparse.ArgumentParser:
     sm.add_argument("--insecure", action="store_true",
                     help="no authentication and no access control on the router")
     sm.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    sm.add_argument("--stop-timeout", type=float, default=2.0, metavar="S",
+                    help="on SIGINT/SIGTERM/SIGHUP or at the end, every process is stopped "
+                         "within S wall seconds, agents first; SIGKILL for the slow ones "
+                         "(default 2)")
     sm.add_argument("--record", metavar="FILE.mcap",
                     help="record every bus sample of the run to an MCAP file")
     sm.add_argument("--hil", action="store_true",

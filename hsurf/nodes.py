@@ -195,9 +195,47 @@ def _connect(opts: NodeOptions) -> tuple[list[str], dict[str, Any] | None]:
     return eps, {"connect/timeout_ms": int(opts.wait_s * 1000), **(opts.zenoh_config or {})}
 
 
+SUPERVISOR_ENV = "HSURF_SUPERVISOR_PID"  # set by hsurf.launcher in its children's environment
+SUPERVISOR_POLL_ENV = "HSURF_SUPERVISOR_POLL"  # set: watch the parent's pid, not PDEATHSIG
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def watch_supervisor() -> bool:
+    """A child of ``hsurf sim`` dies with it: on Linux the kernel sends it SIGTERM when the
+    launcher exits, even by SIGKILL (``prctl(PR_SET_PDEATHSIG)``), so it stops as on any
+    SIGTERM (thrust to zero first). PDEATHSIG follows the *thread* that started the child, so a
+    child started from another thread (a test's callback), or on another system, has a
+    watchdog thread instead that sends itself SIGTERM once the parent's pid changes. Returns
+    False if the launcher is already gone. A node started by hand has no supervisor."""
+    pid = os.environ.pop(SUPERVISOR_ENV, None)
+    poll = os.environ.pop(SUPERVISOR_POLL_ENV, None) is not None
+    if not pid:
+        return True
+    parent = int(pid)
+    if sys.platform.startswith("linux") and not poll:
+        import ctypes
+
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM))
+    else:
+        import threading
+
+        threading.Thread(target=_watch_parent, args=(parent,), daemon=True,
+                         name="supervisor-watch").start()
+    return os.getppid() == parent  # after prctl: a parent gone just before is seen here
+
+
+def _watch_parent(parent: int) -> None:
+    import time as _time
+
+    while os.getppid() == parent:
+        _time.sleep(0.5)
+    os.kill(os.getpid(), signal.SIGTERM)
+
+
 def _install_signals(stop: Callable[[], None]) -> None:
     loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(sig, stop)
 
@@ -365,6 +403,9 @@ def _mute_the_dead(master: Any, services: list[Any]) -> None:
 
 
 def main_node(opts: NodeOptions, cfg: ScenarioConfig) -> int:
+    if not watch_supervisor():
+        print(f"hsurf {opts.kind}: the launcher that started it is gone", file=sys.stderr)
+        return 1
     try:
         if opts.clock == "lockstep" and opts.kind != "router":
             from common.clock import run_on

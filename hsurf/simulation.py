@@ -449,7 +449,8 @@ def write_results(cfg: ScenarioConfig, out: Path, metrics: dict[str, Any], rec: 
     """metrics.json, trajectory.csv, scenario.json (fleet key redacted) and figure.png.
 
     Each file is written whole (temporary file + rename) and metrics.json last, after the
-    previous run's is removed: a folder with a metrics.json holds one complete run."""
+    previous run's is removed: a folder with a metrics.json holds one whole run (``hsurf sim``
+    marks one that ended early ``distributed.complete: false``, with its reason)."""
     from common.files import write_atomic
 
     out.mkdir(parents=True, exist_ok=True)

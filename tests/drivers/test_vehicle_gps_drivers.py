@@ -139,4 +139,8 @@ async def test_serial_gps_gives_local_xy_of_the_floater(rig_factory) -> None:
         assert f.speed_mps == pytest.approx(0.5, abs=0.01)
         assert f.source == "serial"
     assert fixes[2].sats == 10 and fixes[2].hdop == pytest.approx(0.8)  # of the latest GGA
-    assert fixes[1].t_fix - fixes[0].t_fix == pytest.approx(0.5, abs=0.02)  # one per epoch
+    # One fix per epoch (2 Hz), dated at the epoch as a receiver does: what the sentences say,
+    # not when the host got to send them (a loaded machine delays those, not these).
+    epochs = [(f.t_fix - 1_704_067_200.0) / 0.5 for f in fixes]
+    assert epochs == pytest.approx([round(e) for e in epochs], abs=1e-6)
+    assert [round(e) for e in epochs] == list(range(round(epochs[0]), round(epochs[0]) + 3))

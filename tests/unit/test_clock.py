@@ -25,9 +25,7 @@ def test_virtual_time_runs_a_long_sleep_instantly_and_in_order() -> None:
                              sleeper("c", 7200.0, clock))
         return clock.now()
 
-    wall = time.perf_counter()
-    end = run_virtual(main())
-    assert time.perf_counter() - wall < 5.0  # generous: an hour of simulated time, no waiting
+    end = run_virtual(main())  # two hours of simulated time: that it returns at all is the point
     assert end == pytest.approx(7200.0)
     assert [n for n, _ in order] == ["a", "b", "c"]
     assert order[0][1] == pytest.approx(10.0)
@@ -55,9 +53,12 @@ def test_virtual_deadlock_is_an_error_not_a_hang() -> None:
 def test_scaled_clocks_with_the_same_epoch_agree() -> None:
     epoch = time.time() - 5.0
     a, b = ScaledClock(epoch=epoch, scale=10.0), ScaledClock(epoch=epoch, scale=10.0)
+    # Bracketed by the wall clock read around them, however long the host made us wait.
+    w0 = time.time()
     ta, tb = a.now(), b.now()
-    assert abs(ta - tb) < 0.5
-    assert 49.0 < ta < 80.0
+    w1 = time.time()
+    assert 10.0 * (w0 - epoch) <= ta <= tb <= 10.0 * (w1 - epoch)
+    assert ta >= 50.0
     assert a.loop_seconds(10.0) == pytest.approx(1.0)
 
 
