@@ -119,3 +119,18 @@ def test_hsurf_access_files_are_private(tmp_path: Path) -> None:
     assert stat.S_IMODE(out.stat().st_mode) == 0o700
     for p in holders:
         assert stat.S_IMODE(p.stat().st_mode) == 0o600, p
+
+
+def test_hsurf_access_for_docker_compose_is_private(tmp_path: Path) -> None:
+    """``hsurf access --sim`` (the compose file's one-shot access service)."""
+    out = tmp_path / "access"
+    r = subprocess.run([sys.executable, "-m", "hsurf.cli", "access", "--sim", "--out", str(out),
+                        "--agents", "2"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    passwords = [ln.split(":", 1)[1] for ln in (out / "credentials.txt").read_text().splitlines()]
+    assert len(passwords) == 4  # floater, agent1, agent2, emulator
+    leaks, holders = scan(tmp_path, passwords)
+    assert leaks == [] and len(holders) >= 5, (leaks, holders)  # dictionary + 4 user files
+    assert stat.S_IMODE(out.stat().st_mode) == 0o700
+    for p in holders:
+        assert stat.S_IMODE(p.stat().st_mode) == 0o600, p
