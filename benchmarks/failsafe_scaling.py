@@ -1,11 +1,10 @@
 """Failsafes on a lossless channel, large swarms: the learned timeout against a fixed one.
 
-For each case (HEB Fencing, circle 30 m, ``paper`` profile with Doppler on as in
-benchmarks/scaling.py): the run with the default failsafe (``max(30 s, 4 learned cycles)``),
-the same with the failsafe off (``failsafe_timeout_s = 0``) and with the fixed 30 s timeout of
-before (``failsafe_cycles = 0``). With the learned timeout no failsafe fires and the run is the
-same, metric for metric, as with the failsafe off: the HEB Fencing rows of docs/scaling.md
-(measured before the failsafes existed) hold with the failsafes on.
+127 agents (HEB Fencing, circle 30 m, ``paper`` profile with Doppler on as in
+benchmarks/scaling.py, differenced range rate, 250 s: the first cycle is 135 s): the default
+failsafe (``max(30 s, 4 learned cycles)``) against the fixed 30 s timeout of before
+(``failsafe_cycles = 0``). 30 and 60 agents are in the tests
+(tests/integration/test_failsafe.py).
 Usage: ``python benchmarks/failsafe_scaling.py [--out docs/figures/scaling]``
 """
 
@@ -18,9 +17,8 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
-CASES = ((50, "doppler", 1000.0), (127, "differenced", 400.0))
-VARIANTS = {"learned (default)": {}, "off": {"controller.failsafe_timeout_s": 0.0},
-            "fixed 30 s (before)": {"controller.failsafe_cycles": 0.0}}
+CASES = ((127, "differenced", 250.0),)  # the largest swarm, past its first whole cycle (135 s)
+VARIANTS = {"learned (default)": {}, "fixed 30 s (before)": {"controller.failsafe_cycles": 0.0}}
 
 
 def run_one(job: tuple[int, str, float, str]) -> dict[str, Any]:
