@@ -386,6 +386,13 @@ class NodeClock(Coordinator):
         if to_master:
             self.sent += 1
 
+    def _link_up(self) -> bool:
+        """Whether this session still has its router (zenoh's own view of the transport)."""
+        try:
+            return bool(list(self.bus.session.info.routers_zid()))
+        except Exception:  # zenoh.ZError on a closing session: count it as down
+            return False
+
     def on_arrived(self, sample: Sample) -> None:
         if sample.key == self._k_grant:
             self.on_grant(sample.payload)
@@ -427,6 +434,11 @@ class NodeClock(Coordinator):
                 continue  # a wildcard token (hsurf/f/alive/*) is not the master's
             if s.payload == b"+":
                 self.master_seen = True
+            elif self.master_seen and not self._link_up():
+                # Our own link is down (every remote token went with it): not the master's
+                # death. Wait for the link; the master takes us back when it returns.
+                log.warning("%s: lost the router at t = %.3f s; waiting for it", self.node, now)
+                self.master_seen = False
             elif self.master_seen:
                 log.error("%s: the time master (emulator) is gone at t = %.3f s: ending",
                           self.node, now)
