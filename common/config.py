@@ -261,9 +261,10 @@ def _build(cls: type, section: str, data: Any) -> Any:
         raise ConfigError(section, data, "must be a table")
     kinds = _kinds(cls)
     for k, v in data.items():
+        shown = "<hidden>" if section == "security" and k != "auth" else v  # maybe a key
         if k not in kinds:
-            raise ConfigError(f"{section}.{k}", v, f"unknown field; allowed: {sorted(kinds)}")
-        _check_type(f"{section}.{k}", v, kinds[k])
+            raise ConfigError(f"{section}.{k}", shown, f"unknown field; allowed: {sorted(kinds)}")
+        _check_type(f"{section}.{k}", v, kinds[k])  # a key is a string: it passes
     return cls(**data)
 
 

@@ -273,6 +273,12 @@ def test_hsurf_run_result_files_carry_a_redacted_scenario(tmp_path: Path) -> Non
         assert KEY.encode() not in p.read_bytes(), p
 
 
+def test_a_mistyped_key_field_does_not_print_the_key() -> None:
+    line = assert_refused(["run", "--set", f"security.keyhex={KEY}"], "security.keyhex",
+                          "unknown field")
+    assert KEY not in line
+
+
 def test_redacted_dict_keeps_an_empty_key_empty() -> None:
     assert load(None).redacted_dict()["security"]["key_hex"] == ""
     assert load(None).redacted_dict() == load(None).to_dict()
