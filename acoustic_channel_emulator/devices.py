@@ -579,7 +579,7 @@ class MicroModemModemDevice(_ModemDevice):
     VERSION = "0.93.0.52"
     REV_PERIOD_S = 10.0  # "the classic CAREV period" (acomms messageparams.Casst)
     MINI_BYTES = 2  # a mini-packet, ping or cycle init on air: 13 bits
-    DECODE_S = 0.2  # from CARXP to the decoded frames
+    DECODE_S = 0.2  # from CARXP (the packet's end) to the decoded frames: the driver's rx_decode_s
     DEFAULTS: ClassVar[dict[str, str]] = {
         "SRC": "0", "CST": "1", "REV": "1", "RXP": "1", "XST": "0", "DTO": "5", "TAT": "50",
         "ASD": "0", "PCM": "0", "AGC": "1", "BR1": "3", "CTO": "10", "MOD": "0", "NRV": "0",

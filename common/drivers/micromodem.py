@@ -107,6 +107,10 @@ class MicroModemDriver(SerialModemDriver):
     # Waited for an agent's status mini-packet beyond its airtime and travel: two serial lines
     # and the pinged host's reaction.
     status_margin_s = 0.3
+    # From the end of a received packet to its first decoded line ($CACYC): the emulated
+    # modem's; a receptions' time (rx/broadcast t, the agents' heading at reception and the age
+    # of their ranges) is its end, so measure your modem's if it differs.
+    rx_decode_s = 0.2
 
     def _reset(self) -> None:
         # The packet rate: the configuration's, unless set on the driver since.
@@ -372,7 +376,8 @@ class MicroModemDriver(SerialModemDriver):
         if self._held is not None and ev.src == self._held[0].address and ev.dest == self.address:
             self._release(unpack_status(ev.data))
             return
-        self._received(ev.src, ev.dest, ev.data.to_bytes(2, "big"), None)
+        self._received(ev.src, ev.dest, ev.data.to_bytes(2, "big"), None,
+                       self._t_line - self._line_len * self._byte_s())
 
     def _data_request(self, ev: mm.DataRequest) -> None:
         c = next((c for c in self._cycles if c.dest == ev.dest and c.loaded < len(c.frames)
@@ -406,16 +411,21 @@ class MicroModemDriver(SerialModemDriver):
             self.status("busy", "tx ping")
 
     # -- receiving ------------------------------------------------------------------------------
+    def _rx_end_time(self) -> float:
+        """When the packet being reported ended in the water: its first decoded line's start
+        on the serial line, less the modem's decode latency."""
+        return self._t_line - self._line_len * self._byte_s() - self.rx_decode_s
+
     def _rx_start(self, ev: mm.CycleInit) -> None:
         self._rx_flush()
-        self._rx = _Rx(ev.src, ev.dest, ev.npkts, t=self.now())
+        self._rx = _Rx(ev.src, ev.dest, ev.npkts, t=self._rx_end_time())
 
     def _rx_frame(self, ev: mm.ReceivedData) -> None:
         rx = self._rx
         if rx is None or (rx.src, rx.dest) != (ev.src, ev.dest):
             # A frame without its cycle (an old modem, or a lost CACYC): one frame, one packet.
             self._rx_flush()
-            self._rx = rx = _Rx(ev.src, ev.dest, 1, t=self.now())
+            self._rx = rx = _Rx(ev.src, ev.dest, 1, t=self._rx_end_time())
         rx.frames[ev.frame] = ev.data
         if len(rx.frames) >= rx.npkts and rx.timer is None:
             # CACST comes next; a modem with CST off never sends it.
@@ -447,13 +457,14 @@ class MicroModemDriver(SerialModemDriver):
         if not rx.frames:
             return
         data = b"".join(rx.frames[k] for k in sorted(rx.frames))
-        self._received(rx.src, rx.dest, data, doppler)
+        self._received(rx.src, rx.dest, data, doppler, rx.t)
 
-    def _received(self, src_addr: int, dest: int, data: bytes, doppler: float | None) -> None:
+    def _received(self, src_addr: int, dest: int, data: bytes, doppler: float | None,
+                  t: float | None = None) -> None:
         src = self.peer(src_addr)
         if src is None or not data:
             return
-        now = self.now()
+        now = self.now() if t is None else t
         if doppler is not None and not math.isfinite(doppler):
             doppler = None
         if dest == mm.BROADCAST:

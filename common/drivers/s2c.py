@@ -310,7 +310,8 @@ class S2CDriver(SerialModemDriver):
         src = self.peer(ev.src)
         if src is None:
             return
-        now = self.now()
+        # The message ended in the water when its RECVIM line began on the serial line.
+        now = self._t_line - self._line_len * self.byte_time_s()
         if ev.ack:
             if ev.dst == self.address:
                 self.publish("ping", m.PingEvent(src=src, t=now))

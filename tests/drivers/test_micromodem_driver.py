@@ -180,3 +180,33 @@ def test_s2c_range_is_dated_when_the_agent_acknowledged_within_10_ms(status: boo
         await b.close()
 
     run_bench(main)
+
+
+@pytest.mark.parametrize("kind", ["micromodem", "s2c"])
+def test_a_reception_is_dated_when_the_packet_ended_within_10_ms(kind: str) -> None:
+    # What the agents date their ranges by and read their heading at (agent/service.py).
+    async def main(loop: VirtualTimeLoop) -> None:
+        b = Bench(loop)
+        b.modem("floater", kind=kind)
+        b.modem("agent1", kind=kind)
+        truth: list[float] = []
+        dev_event = b.devices["agent1"]._event
+
+        def spy(o: Any) -> None:  # the medium's truth: the end of the packet at agent1
+            if o.kind == "broadcast":
+                truth.append(o.message.t)
+            dev_event(o)
+
+        b.devices["agent1"]._event = spy  # type: ignore[method-assign]
+        sub = b.bus.subscribe(b.keys.modem_rx("agent1", "broadcast"))
+        await asyncio.sleep(1.0)
+        errors = []
+        for i in range(3):
+            b.put("floater", "broadcast", m.BroadcastRequest(payload=bytes([i]) * 64))
+            ev = m.decode(m.BroadcastEvent, (await next_sample(sub)).payload)
+            errors.append(ev.t - truth[-1])
+            await asyncio.sleep(2.0)
+        assert max(abs(e) for e in errors) < 0.010, errors
+        await b.close()
+
+    run_bench(main)
