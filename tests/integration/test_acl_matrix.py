@@ -268,12 +268,14 @@ class Egress:
     tokens: set[tuple[str, str]]  # (liveliness subscription, token key)
     served: list[str]  # queries that reached the user's queryable
     replies: list[object]  # replies the router's query got
+    alive_replies: set[tuple[str, str]]  # (liveliness query, token) the user's queries got
 
 
 def egress_round(j: Judge, user: str, forms: list[str], alive_forms: list[str],
                  data_keys: list[str], must: set[tuple[str, str]] | None = None) -> Egress:
     """The user subscribes (data and liveliness) on ``forms`` and serves a queryable on the
-    fleet; the router publishes ``data_keys``, holds tokens and queries. What arrived."""
+    fleet; the router publishes ``data_keys``, holds tokens and queries; the user queries the
+    tokens on ``alive_forms``. What arrived."""
     router = j.session
     sentinel = NEEDS_SUB[user][0].replace("**", "x").replace("*", FLOATER)
     assert "*" not in sentinel and ke(NEEDS_SUB[user][0]).includes(ke(sentinel))
@@ -335,13 +337,17 @@ def egress_round(j: Judge, user: str, forms: list[str], alive_forms: list[str],
             end.clear()
             end.wait(0.05)  # polls the record; nothing sets it now
         assert must <= set(seen_tokens), (user, must - set(seen_tokens))
+        # Liveliness queries (a refused one is answered at once, with nothing).
+        alive_replies = {(e, str(x.ok.key_expr)) for e in alive_forms
+                         for x in s.liveliness().get(e, timeout=WAIT_S) if x.ok}
     finally:
         for t in tokens:
             t.undeclare()  # type: ignore[attr-defined]
         for h in held:
             h.undeclare()  # type: ignore[attr-defined]
         s.close()
-    return Egress({(e, k) for e, k, p in got if p == "data"}, set(seen_tokens), served, replies)
+    return Egress({(e, k) for e, k, p in got if p == "data"}, set(seen_tokens), served, replies,
+                  alive_replies)
 
 
 ALL_KEYS = [*CONCRETE, *families(KG)]
@@ -361,6 +367,10 @@ def test_egress_only_what_the_role_needs_arrives(judge: Judge, user: str) -> Non
                if ke(e).intersects(ke(k)) and any(ke(n).includes(ke(k))
                                                   for n in NEEDS_WATCH[user])}
     assert r.tokens <= tok_may, f"{user}: tokens not needed {r.tokens - tok_may}"
+    # Liveliness queries on every form reveal no token the role does not watch. (What they do
+    # return is not asserted: the session also answers from the tokens it already knows, and
+    # the router's answers came late now and then.)
+    assert r.alive_replies <= tok_may, (user, r.alive_replies - tok_may)
     # Nobody may serve queries: the router's query never reached the user's queryable.
     assert r.served == [] and not any(x.ok for x in r.replies), user  # type: ignore[attr-defined]
 
