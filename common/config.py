@@ -553,9 +553,9 @@ def load(path: str | Path | None, overrides: dict[str, Any] | None = None) -> Sc
                 key_file_base = Path(".")  # a command-line path is the shell's
         else:
             merged[k] = v
-    sec = merged.get("security")
-    if isinstance(sec, dict) and sec.get("key_file"):
-        merged["security"] = {**sec, **_read_key_file(sec, key_file_base)}
+    security = merged.get("security")
+    if isinstance(security, dict) and security.get("key_file"):
+        merged["security"] = {**security, **_read_key_file(security, key_file_base)}
     return from_dict(merged)
 
 

@@ -24,7 +24,7 @@ import os
 import re
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from common.config import BEHAVIOURS, RANGE_RATE_SOURCES, ConfigError, load
 from common.files import check_out_dir, check_out_file, is_dir, is_file, private_dir
@@ -48,7 +48,7 @@ class Parser(argparse.ArgumentParser):
         super().__init__(*args, **kwargs)
         self._negative_number_matcher = NEGATIVE_VALUE
 
-    def error(self, message: str) -> Any:  # type: ignore[override]
+    def error(self, message: str) -> NoReturn:
         """One line and exit 2, like every other bad input of hsurf."""
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
