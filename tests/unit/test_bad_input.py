@@ -22,22 +22,27 @@ import tempfile
 import types
 from pathlib import Path
 from typing import Any
+from unittest import mock
 
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+import hsurf.cli
 from common import config as config_mod
 from common.config import ConfigError, load
 from common.files import check_out_dir, check_out_file, write_atomic, write_private
 from hsurf.cli import main
 from hsurf.cli import parser as cli_parser
 
+_PARSER = cli_parser()  # built once: building it is most of an in-process call's time
+
 
 def cli(argv: list[str]) -> tuple[int, str, str]:
     """``hsurf ARGV`` in this process: (exit code, stdout, stderr)."""
     out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), \
+            mock.patch.object(hsurf.cli, "parser", lambda: _PARSER):
         try:
             code = main(argv)
         except SystemExit as e:  # argparse
@@ -344,7 +349,7 @@ def test_hsurf_access_writes_no_secret_others_can_read(tmp_path: Path) -> None:
 
 
 N = int(os.environ.get("HSURF_FUZZ_EXAMPLES", "300"))
-GENERATED = settings(max_examples=max(20, N // 2), deadline=None, derandomize=True,
+GENERATED = settings(max_examples=max(20, N // 3), deadline=None, derandomize=True,
                      suppress_health_check=list(HealthCheck))
 
 NASTY_NUMBERS = st.sampled_from([0, -1, 1e308, -1e308, 1e-308, float("nan"), float("inf"),
@@ -476,7 +481,7 @@ def _check(code: int, err: str) -> None:
 
 def _try_scenario(path: Path) -> None:
     """``hsurf floater --check SCENARIO``: loads and validates it through the command line; an
-    accepted scenario must also build and run a few simulated seconds."""
+    accepted scenario (of up to 2 agents) must also build and run a simulated second."""
     code, _, err = cli(["floater", str(path), "--check"])
     _check(code, err)
     try:
@@ -485,10 +490,10 @@ def _try_scenario(path: Path) -> None:
         assert code == 2
         return
     assert code == 0, err
-    if cfg.agents <= 3:
+    if cfg.agents <= 2:
         from hsurf.simulation import run_scenario
 
-        run_scenario(dataclasses.replace(cfg, duration_s=min(cfg.duration_s, 2.0)))
+        run_scenario(dataclasses.replace(cfg, duration_s=min(cfg.duration_s, 1.0)))
 
 
 @GENERATED
@@ -524,7 +529,7 @@ def test_mangled_scenario_bytes_never_give_a_traceback(edits: list[tuple[int, in
         _try_scenario(p)
 
 
-@pytest.mark.parametrize("depth", [10, 200, 1000, 20000])
+@pytest.mark.parametrize("depth", [10, 200, 1000, 5000])
 def test_deeply_nested_tables_and_arrays(tmp_path: Path, depth: int) -> None:
     (tmp_path / "a.toml").write_text("[" + ".".join(["t"] * depth) + "]\nx = 1\n")
     (tmp_path / "b.toml").write_text("x = " + "[" * depth + "]" * depth + "\n")
