@@ -664,3 +664,23 @@ def test_a_node_password_others_can_read_is_warned_about(tmp_path: Path) -> None
     assert "router.password_file agent1.password" in err and "chmod 600" in err
     assert "--password is on the command line" in err
     assert "hunter2" not in err
+
+
+def _number_fields() -> list[tuple[str, Any]]:
+    out = []
+    for sec, cls in [(None, config_mod.ScenarioConfig), *config_mod._SECTIONS.items()]:
+        for name, (t, _) in config_mod._kinds(cls).items():
+            if t in (int, float) and name != "seed":  # a seed may be any 63-bit integer
+                out.append((name if sec is None else f"{sec}.{name}", t))
+    return out
+
+
+@pytest.mark.parametrize(("key", "kind"), _number_fields())
+def test_every_number_field_has_bounds(key: str, kind: type) -> None:
+    """A field added later without its range is caught here: a huge value, either sign, is a
+    ConfigError naming that field (a typo must not become a run that never ends)."""
+    huge = 2**62 if kind is int else 1e300
+    for v in (huge, -huge):
+        with pytest.raises(ConfigError) as e:
+            load(None, {key: v})
+        assert e.value.field.startswith(key), (key, e.value)
