@@ -37,7 +37,28 @@ def test_same_seed_twice_gives_byte_identical_results_and_those_of_hsurf_run(
     # The field profile: random loss and noise, so any difference of order would show.
     cfg = _cfg(profile="field")
     a = run_distributed(cfg, tmp_path / "a")
-    b = run_distributed(cfg, tmp_path / "b")
+    # The second run has a watcher on every key of the fleet (as a dashboard or a recorder):
+    # observers are never part of the barrier, so it changes nothing.
+    watched: list[int] = []
+    sessions: list[Any] = []
+    subs: list[Any] = []
+
+    def watch(la: Launcher) -> None:
+        conf = json.loads(la.zenoh_files["observer"].read_text())
+        zs = zenoh.open(make_config(mode="client", connect=[connect_endpoint(la.listen)],
+                                    config_json=conf))
+        sessions.append(zs)
+        subs.append(zs.declare_subscriber(Keys(FLEET).fleet_all(),
+                                          lambda _s: watched.append(1)))
+
+    try:
+        b = run_distributed(cfg, tmp_path / "b", ready=watch)
+    finally:
+        for sub in subs:
+            sub.undeclare()
+        for zs in sessions:
+            zs.close()
+    assert len(watched) > 1000  # it saw the run go by
     for f in ("trajectory.csv", "metrics.json"):
         assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
     for d in (a, b):
