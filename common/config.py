@@ -37,6 +37,7 @@ MAX_RANGE_M = 10000.0  # five times an acoustic modem's range at sea (2 km)
 MIN_RANGE_M = 0.1
 MAX_SCENARIO_BYTES = 1_000_000  # a scenario file is a few kB
 MAX_NAME_CHARS = 200
+MAX_CHANNEL_VALUE = 1e6  # no channel field (m, s, m/s, probabilities) comes near it
 REDACTED = "<redacted>"
 
 
@@ -301,6 +302,12 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
     if cfg.behaviour.startswith("rvb") and shape.name != "circle":
         raise ConfigError("shape", cfg.shape, f"{cfg.behaviour} supports only circle:R (RVB is "
                           "range-only, section 2.2)")
+    for k, v in cfg.channel.items():  # the profile checks each field's own rule; this, typos
+        if isinstance(v, int | float) and not isinstance(v, bool) and abs(v) > MAX_CHANNEL_VALUE:
+            raise ConfigError(f"channel.{k}", v, f"at most {MAX_CHANNEL_VALUE:g} in magnitude")
+    if "name" in cfg.channel:  # the preset is `profile`; get_profile takes the name itself
+        raise ConfigError("channel.name", cfg.channel["name"], "not a channel field: choose the "
+                          "preset with profile = \"paper\" | \"pool\" | \"field\"")
     try:
         profile = get_profile(cfg.profile, **cfg.channel)
     except ChannelConfigError as e:

@@ -102,6 +102,8 @@ FOUND = [
     ("[initial]\nlayout = \"explicit\"\npositions = [[1e308, 0, 0]]\n", ["initial.positions[0]"]),
     ("[floater]\nwaypoints = [[1e308, 0, 0]]\n", ["floater.waypoints[0]"]),
     ("[channel]\nrange_noise_std_m = nan\n", ["range_noise_std_m"]),
+    ('[channel]\nname = "pool"\n', ["channel.name", "profile"]),  # was a TypeError
+    ("[channel]\nmax_range_m = 1e300\n", ["max_range_m"]),
 ]
 
 
@@ -408,7 +410,7 @@ FIELD_NAMES = sorted({f.name for f in TOP} | set(config_mod._SECTIONS)
                         for f in dataclasses.fields(c)} | {"channel", "faults", "scenario"})
 KEYS = st.sampled_from(FIELD_NAMES) | st.text(min_size=1, max_size=6)
 CHANNEL = st.dictionaries(st.sampled_from(["range_noise_std_m", "guard_s", "loss_base",
-                                           "ping_airtime_s", "max_range_m"]),
+                                           "ping_airtime_s", "max_range_m", "name"]),
                           st.floats(0.01, 0.9), max_size=2)
 FAULT = st.fixed_dictionaries({"kind": st.sampled_from(["loss", "blackout", "mute"]),
                                "start_s": st.floats(0, 10), "end_s": st.floats(10, 20)})
@@ -672,6 +674,9 @@ def _number_fields() -> list[tuple[str, Any]]:
         for name, (t, _) in config_mod._kinds(cls).items():
             if t in (int, float) and name != "seed":  # a seed may be any 63-bit integer
                 out.append((name if sec is None else f"{sec}.{name}", t))
+    from acoustic_channel_emulator.channel import PROFILE_FIELDS
+
+    out += [(f"channel.{f}", float) for f in PROFILE_FIELDS if f not in ("name", "doppler")]
     return out
 
 
