@@ -15,6 +15,7 @@ derived from :mod:`hsurf.access`: the table under test must give exactly that.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import threading
 from collections.abc import Iterator
@@ -25,7 +26,7 @@ import pytest
 import zenoh
 
 from common.keys import FLOATER, MODEM_RX_KINDS, MODEM_TX_KINDS, Keys
-from hsurf.access import write_credentials
+from hsurf.access import write_access, write_credentials
 from hsurf.launcher import free_tcp_port
 
 F, OTHER = "f", "g"
@@ -170,10 +171,9 @@ class Judge:
             return self.closed.setdefault(zid, threading.Event())
 
 
-@pytest.fixture(scope="module")
-def judge(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Judge]:
-    tmp = tmp_path_factory.mktemp("acl")
-    files = write_credentials(tmp / "zenoh", F, PROCESSES)
+@contextlib.contextmanager
+def running_judge(files: dict[str, Path]) -> Iterator[Judge]:
+    """A router in this process with ``files["router"]``'s settings, and its own observers."""
     port = free_tcp_port()
     rc = json.loads(files["router"].read_text())
     rc |= {"mode": "router", "listen/endpoints": [f"tcp/127.0.0.1:{port}"],
@@ -210,7 +210,14 @@ def judge(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Judge]:
         router.close()
 
 
-def attack(j: Judge, user: str) -> None:
+@pytest.fixture(scope="module")
+def judge(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Judge]:
+    tmp = tmp_path_factory.mktemp("acl")
+    with running_judge(write_credentials(tmp / "zenoh", F, PROCESSES)) as j:
+        yield j
+
+
+def attack(j: Judge, user: str, tokens_needed: set[str] | None = None) -> None:
     """Put, delete, query every form; hold a token on every alive form; close (the sentinel)."""
     s = j.client(user)
     zid = str(s.info.zid())
@@ -223,7 +230,7 @@ def attack(j: Judge, user: str) -> None:
             s.get(k, handler=lambda _r: None)
         tokens = [s.liveliness().declare_token(k) for k in ALIVE_FORMS]
         # A token is seen by the judge only while it exists: wait for the ones that must pass.
-        mine = NEEDS_TOKEN.get(user, set())
+        mine = NEEDS_TOKEN.get(user, set()) if tokens_needed is None else tokens_needed
         while mine and not mine <= set(j.tokens):
             assert not done.is_set()
             threading.Event().wait(0.01)  # poll the judge's record (a condition, not a delay)
@@ -392,3 +399,30 @@ def test_a_wide_subscription_alone_is_refused_unless_the_role_declares_it(
         want = {(e, k) for k in keys if declared(user, e) and may_receive(user, e, k)}
         r = egress_round(judge, user, [e], [], keys, want)
         assert r.data == want, (user, e, sorted(r.data ^ want)[:6])
+
+
+def test_on_the_real_vehicles_a_node_also_publishes_its_own_drivers_keys(
+        tmp_path: Path) -> None:
+    """``hsurf access`` for the real Floater (the nodes run their modem, vehicle and GPS
+    drivers, no emulator, no lockstep): each node may put its own drivers' keys, still only its
+    own, and the watchers nothing."""
+    users = {"floater": "floater", "agent1": "agent", "agent2": "agent", "alice": "operator",
+             "deck": "viewer"}
+    files = write_access(tmp_path / "access", F, users, listen=[])
+    drivers = {FLOATER: {K.modem_status(FLOATER), K.floater_gps(),
+                         *(K.modem_rx(FLOATER, x) for x in MODEM_RX_KINDS)},
+               **{a: {K.modem_status(a), K.vehicle_state(a),
+                      *(K.modem_rx(a, x) for x in MODEM_RX_KINDS)} for a in AGENTS}}
+    needs = {u: (NEEDS_PUT[u] - {K.clock_report(u)}) | drivers[u] for u in NODES}
+    needs |= {"alice": {K.operator_command()}, "deck": set()}
+    with running_judge(files) as j:
+        for user in users:
+            attack(j, user, {K.alive(user)} if user in NODES else set())
+        with j.lock:
+            samples = list(j.samples)
+    puts: dict[str, set[str]] = {u: set() for u in users}
+    for kind, key, who in samples:
+        assert kind == "SampleKind.PUT", f"a delete on {key} passed"
+        puts[who].add(key)
+    for user in users:
+        assert puts[user] == needs[user], (user, sorted(puts[user] ^ needs[user]))
