@@ -245,13 +245,17 @@ class Swarm:
     recorder: TruthRecorder
 
     @classmethod
-    def build(cls, cfg: ScenarioConfig, bus: Bus, clock: Clock) -> Swarm:
+    def build(cls, cfg: ScenarioConfig, bus: Bus, clock: Clock, *,
+              truth_on_bus: bool = False) -> Swarm:
+        """``truth_on_bus``: publish ``sim/truth/*`` on the bus too (a recorder or a dashboard
+        on the same bus needs it); by default it goes straight to the run's own recorder."""
         keys = Keys(cfg.fleet)
         profile = get_profile(cfg.profile, **cfg.channel)
         world = build_world(cfg, clock.now())
         emulator, vehicles = emulator_services(cfg, bus, clock, keys, world, profile)
         recorder = TruthRecorder(bus, keys)
-        vehicles.truth_sink = recorder.take
+        if not truth_on_bus:
+            vehicles.truth_sink = recorder.take
         floater = floater_service(cfg, bus, clock, keys, profile)
         agents = [agent_service(cfg, bus, clock, keys, i, profile)
                   for i in range(1, cfg.agents + 1)]

@@ -43,7 +43,7 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, 
     loop = VirtualTimeLoop()
     clock = VirtualClock(loop)
     bus = InProcessBus()
-    swarm = Swarm.build(cfg, bus, clock)
+    swarm = Swarm.build(cfg, bus, clock, truth_on_bus=True)
     keys = Keys(cfg.fleet)
     rec = McapRecorder(bus, keys, path, chunk_bytes=16 * 1024, epoch=EPOCH, clock=clock)
     seen = bus.subscribe(keys.fleet_all())
