@@ -73,6 +73,8 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 # Set in every child's environment: the node dies with the launcher (hsurf.nodes.watch_supervisor).
 SUPERVISOR_ENV = "HSURF_SUPERVISOR_PID"
 SUPERVISOR_POLL_ENV = "HSURF_SUPERVISOR_POLL"
+END_STOP_S = 30.0  # the stop timeout after a run that went to its end
+END_WAIT_S = 60.0  # lockstep's end: how long the nodes may take to end by themselves
 AGENTS_SHARE = 0.3  # of the stop timeout, for the agents (thrust to zero) before the others
 
 
@@ -576,7 +578,7 @@ async def _record(launcher: Launcher, epoch: float, progress: Any,
                              "before the end of the run")
                 if lockstep and lost == "emulator":
                     # The nodes see the master's token go and end by themselves (exit 3).
-                    deadline = time.monotonic() + 5.0
+                    deadline = time.monotonic() + END_WAIT_S
                     while time.monotonic() < deadline and any(
                             p.popen.poll() is None for p in launcher.procs
                             if p.name != "router"):
@@ -589,8 +591,8 @@ async def _record(launcher: Launcher, epoch: float, progress: Any,
                 st.info["lockstep"] = follow.result()
             except LaunchError as e:
                 st.reason = str(e)
-            else:  # the nodes end by themselves at the end grant
-                deadline = time.monotonic() + 5.0
+            else:  # the nodes end by themselves at the end grant (slowly on a loaded machine)
+                deadline = time.monotonic() + END_WAIT_S
                 while time.monotonic() < deadline and any(
                         p.popen.poll() is None for p in launcher.procs if p.name != "router"):
                     await asyncio.sleep(0.05)
@@ -623,7 +625,8 @@ async def _record(launcher: Launcher, epoch: float, progress: Any,
             # The nodes going offline at the end belong in the recording: stop them first
             # (agents first: their last command, thrust zero, is recorded too).
             st.t_stop = st.t_stop or time.monotonic()
-            budget = launcher.stop_timeout_s
+            budget = launcher.stop_timeout_s if st.reason else max(launcher.stop_timeout_s,
+                                                                   END_STOP_S)
             await asyncio.to_thread(launcher.stop_all, 0.7 * budget, keep_router=True)
             await mcap.wait_offline(5.0 if st.reason is None else max(
                 0.1, st.t_stop + 0.8 * budget - time.monotonic()))
@@ -805,7 +808,9 @@ def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None
         for s in previous:
             signal.signal(s, note_stop)
         t_stop = st.t_stop or time.monotonic()
-        codes = launcher.stop_all()
+        # A signal or a failure: within the stop timeout. The run's normal end: no hurry, every
+        # process may exit by itself (a loaded machine is slow to, and exit codes tell).
+        codes = launcher.stop_all(None if st.reason else max(stop_timeout_s, END_STOP_S))
         stop_s = time.monotonic() - t_stop  # from the signal (or the run's end) to no child left
         for s, h in previous.items():
             signal.signal(s, h)

@@ -411,10 +411,16 @@ def main_node(opts: NodeOptions, cfg: ScenarioConfig) -> int:
             from common.clock import run_on
             from common.lockstep import LockstepLoop
 
-            return run_on(LockstepLoop(0.0), serve(opts, cfg))
-        return asyncio.run(serve(opts, cfg))
+            code = run_on(LockstepLoop(0.0), serve(opts, cfg))
+        else:
+            code = asyncio.run(serve(opts, cfg))
     except KeyboardInterrupt:
-        return 0
+        code = 0
     except Exception as e:  # a router that cannot be reached, a port in use...
         print(f"hsurf {opts.kind}: error: {e}", file=sys.stderr)
-        return 1
+        code = 1
+    # Done, thrust zero and session closed: a SIGTERM during the interpreter's teardown (slow
+    # on a loaded machine) must not turn this exit code into "killed" (SIGKILL still ends us).
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, signal.SIG_IGN)
+    return code

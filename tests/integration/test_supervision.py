@@ -304,8 +304,10 @@ def test_stop_goes_by_rank_and_kills_what_ignores_sigterm(tmp_path: Path) -> Non
     from common.config import load
     from hsurf.launcher import Launcher, Proc
 
+    # A generous timeout: the well-behaved ones must exit by themselves however loaded the
+    # machine (the one that ignores SIGTERM costs 30 % of it, then the kill comes at 85 %).
     la = Launcher(load(None, {"agents": 1}), tmp_path, "tcp/127.0.0.1:1", 1.0,
-                  stop_timeout_s=1.0)
+                  stop_timeout_s=20.0)
     order = tmp_path / "order"
     code = ("import signal, sys, time\n"
             "name, ignore = sys.argv[1], sys.argv[2] == '1'\n"
