@@ -567,12 +567,19 @@ async def _record(launcher: Launcher, epoch: float, progress: Any,
             wait = 0.25 if lockstep else min(
                 0.25, max(0.01, (cfg.duration_s - t) / launcher.time_scale))
             s = await alive.get_timeout(wait)
-            if t >= cfg.duration_s:  # lockstep's end grant: the nodes end by themselves now
+            if now() >= cfg.duration_s:  # lockstep's end grant: the nodes end by themselves now
                 continue
             while s is not None:
                 on_token(s)
                 s = alive.get_nowait()
             lost = poll()
+            if lost == "emulator" and lockstep:
+                # The master exits right after its end grant, which may still be on its way.
+                end = time.monotonic() + 2.0
+                while now() < cfg.duration_s and time.monotonic() < end:
+                    await asyncio.sleep(0.05)
+                if now() >= cfg.duration_s:
+                    continue
             if lost is not None:
                 st.reason = (f"the {_critical(lost, lockstep)} died at t = {now():.1f} s "
                              "before the end of the run")
