@@ -152,10 +152,11 @@ def test_failed_runs_are_kept_and_retried_on_request(tmp_path: Path) -> None:
 def test_reproduce_paper_is_a_sweep(tmp_path: Path) -> None:
     from hsurf.reproduce import ROWS, reproduce_paper
 
-    rows = (ROWS[0], ROWS[8])  # a fencing and a milling row
+    by_id = {r.id: r for r in ROWS}  # by name: rows are added to the table over time
+    rows = (by_id["t6-heb-fencing-1"], by_id["t7-heb-milling-1"])  # a fencing, a milling row
     entries = reproduce_paper(tmp_path, seeds=2, duration_s=40.0, jobs=2, rows=rows,
                               progress=False)
-    assert [e["id"] for e in entries] == [ROWS[0].id, ROWS[8].id]
+    assert [e["id"] for e in entries] == [r.id for r in rows]
     assert set(entries[1]["ours"]) == {"mre_m", "sigma_m", "mu_m"}
     assert all(len(e["runs"]) == 2 for e in entries)
     for e in entries:
