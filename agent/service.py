@@ -435,6 +435,11 @@ class AgentService:
         elif self.state == "failsafe" and self.failsafe == "no_range":
             log.info("%s: ranging back, resuming", self.node)
             self.state, self.failsafe = "running", None
+            # The vehicle stopped (thrust off) meanwhile: a controller that carries the agent's
+            # state by its speed model (HEB Milling's tracker) would have it far off.
+            tracker = getattr(self.controller, "tracker", None)
+            if tracker is not None:
+                tracker.clear()
             self.failsafe_log.append((self.clock.now(), "running", None))
             self._send_vehicle()
             self._send_status()
