@@ -19,6 +19,7 @@ import json
 import os
 import platform
 import resource
+import shutil
 import statistics
 import subprocess
 import sys
@@ -66,6 +67,7 @@ def main() -> None:
     ap.add_argument("--cases", default="run3,run3-nofig,run100",
                     help=f"comma-separated, of {', '.join(CASES)}")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--keep", type=Path, help="copy every run's output folder here")
     a = ap.parse_args()
     names = a.cases.split(",")
     trees = {"base": a.base.resolve(), "new": a.new.resolve()}
@@ -85,6 +87,8 @@ def main() -> None:
                     res[n][label].append(run_once(trees[label], CASES[n][0], out,
                                                   tmp / f"pyc-{label}"))
                     load.append(os.getloadavg()[0])
+                    if a.keep is not None:
+                        shutil.copytree(out, a.keep / out.name, dirs_exist_ok=True)
     print(f"# {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; "
           f"{a.repeats} interleaved repeats; load average {min(load):.1f}-{max(load):.1f}")
     print("| case | target | wall base (s) | wall new (s) | wall ratio | CPU base (s) "
