@@ -821,7 +821,7 @@ def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None
         stop_s = time.monotonic() - t_stop  # from the signal (or the run's end) to no child left
         for s, h in previous.items():
             signal.signal(s, h)
-    rec = st.rec if st.rec is not None else _NoRecord()
+    rec: Any = st.rec if st.rec is not None else _NoRecord()
     try:
         metrics = compute_metrics(cfg, _trim(rec, cfg.duration_s))
     except Exception as e:  # nothing recorded: the run ended before t = 0
