@@ -19,7 +19,10 @@ def test_hil_swarm_runs_on_the_serial_drivers(tmp_path: Path, modem: str, agents
                       "output.figure": False})
     # Scale 2: pty and process wake-up latency count in simulated time, and CI's two cores also
     # run the rest of the suite's processes; at 5 a loaded machine lost most pings.
-    met = run_distributed(cfg, tmp_path, time_scale=2.0, start_delay_s=5.0, hil=modem)
+    # The scaled clock needs every process up by t = 0: 20 s of allowance, because on a loaded
+    # machine the processes and their ptys came up later than a fixed 5 s ("not alive by the
+    # epoch").
+    met = run_distributed(cfg, tmp_path, time_scale=2.0, start_delay_s=20.0, hil=modem)
     d = met["distributed"]
     assert d["hil"] == modem
     assert set(d["exit_codes"].values()) == {0}, d["exit_codes"]
