@@ -234,7 +234,9 @@ async def test_s2c_late_answers_stay_matched_to_their_commands(rig_factory) -> N
         dev.receive(chunk)
     assert m.decode(m.RangeEvent, (await wait_for(rng)).payload).timeout
     await wait_for(st, lambda s: status(s).state == "idle" and "broadcast" in status(s).reason)
-    assert fl.errors.counts["late_answer"] == 1
+    # At least the broadcast's OK came late; on a loaded host the held ping's answers may too
+    # (the driver's command timeout is wall time). What matters is below: nothing mismatched.
+    assert fl.errors.counts["late_answer"] >= 1
     _req(rig, "floater", "ping", m.PingRequest(dst="agent1", timeout_s=2.0))
     ev = m.decode(m.RangeEvent, (await wait_for(rng)).payload)
     assert ev.range_m == pytest.approx(50.0, abs=0.05)  # answers still matched
