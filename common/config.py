@@ -11,6 +11,7 @@ See ``docs/scenarios.md`` for every field.
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import functools
 import math
@@ -591,3 +592,14 @@ def _read_key_file(sec: dict[str, Any], base: Path) -> dict[str, str]:
     if given and given not in (REDACTED, text):  # a resolved scenario carries both, equal
         raise ConfigError("security.key_file", f, "give key_hex or key_file, not both")
     return {"key_hex": text, "key_file": str(p.resolve())}
+
+
+def cli_value(text: str) -> Any:
+    """A value as ``--set`` reads it: numbers, booleans, list literals, else the string."""
+    low = text.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text

@@ -18,7 +18,6 @@ the field, the value and what is allowed), 1 an unexpected failure.
 from __future__ import annotations
 
 import argparse
-import ast
 import json
 import os
 import re
@@ -26,7 +25,7 @@ import sys
 from pathlib import Path
 from typing import Any, NoReturn
 
-from common.config import BEHAVIOURS, RANGE_RATE_SOURCES, ConfigError, load
+from common.config import BEHAVIOURS, RANGE_RATE_SOURCES, ConfigError, cli_value, load
 from common.files import check_out_dir, check_out_file, is_dir, is_file, private_dir
 
 HIL_TIME_SCALE = 5.0  # hsurf sim --hil: the pty round trips stay small in simulated time
@@ -64,17 +63,6 @@ def _finite(text: str) -> float:
     if not math.isfinite(v):
         raise argparse.ArgumentTypeError(f"{text!r} is invalid: a finite number is required")
     return v
-
-
-def _value(text: str) -> Any:
-    """``--set`` values: numbers, booleans, lists as Python/TOML literals, else the string."""
-    low = text.lower()
-    if low in ("true", "false"):
-        return low == "true"
-    try:
-        return ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-        return text
 
 
 def _scenario_args(p: argparse.ArgumentParser) -> None:
@@ -118,7 +106,7 @@ def _overrides(a: argparse.Namespace) -> dict[str, Any]:
         if "=" not in item:
             raise ConfigError("--set", item, "expected SECTION.FIELD=VALUE")
         k, v = item.split("=", 1)
-        o[k.strip()] = _value(v.strip())
+        o[k.strip()] = cli_value(v.strip())
     return o
 
 

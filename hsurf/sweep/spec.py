@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from common.config import ConfigError, ScenarioConfig, load
+from common.config import ConfigError, ScenarioConfig, cli_value, load
 
 MODES = ("grid", "random")
 MAX_RUNS = 100_000  # runs in one sweep (as --seeds)
@@ -141,17 +141,6 @@ class Run:
     seed: int
     cfg: ScenarioConfig
     run_id: str
-
-
-def cli_value(text: str) -> Any:
-    """A value as ``--set`` reads it: numbers, booleans, list literals, else the string."""
-    low = text.lower()
-    if low in ("true", "false"):
-        return low == "true"
-    try:
-        return ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-        return text
 
 
 def _split_top(text: str) -> list[str]:
