@@ -76,6 +76,10 @@ EMULATOR = "emulator"  # the time master's node name (its liveliness token alive
 EXIT_MASTER_GONE = 3
 RESOLUTION_S = 1e-9  # VirtualTimeLoop's clock resolution: timers closer than this run together
 REPEAT_REPORT_S = 2.0  # wall seconds a blocked node waits before it repeats its report
+# Wall seconds a node waits after the master's token went before it takes that as the master's
+# death: when our own link is cut, Zenoh may drop the remote tokens a moment before it reports
+# the router gone (seen on a loaded machine: the agent ended where it should have waited).
+MASTER_GRACE_S = 3.0
 
 _CC = zenoh.CongestionControl
 # One priority for everything a lockstep process publishes (see the module doc): FIFO across
@@ -378,6 +382,7 @@ class NodeClock(Coordinator):
         self._last: tuple[Any, ...] | None = None
         self._join_sent = -math.inf
         self.master_seen = False
+        self._master_gone_wall: float | None = None  # when the master's token went (monotonic)
         self.discarded = 0
         self._granted_once = False
         self._reported_at = -math.inf
@@ -434,12 +439,17 @@ class NodeClock(Coordinator):
                 continue  # a wildcard token (hsurf/f/alive/*) is not the master's
             if s.payload == b"+":
                 self.master_seen = True
-            elif self.master_seen and not self._link_up():
+                self._master_gone_wall = None
+            elif self.master_seen and self._master_gone_wall is None:
+                self._master_gone_wall = time.monotonic()
+        if self._master_gone_wall is not None:
+            if not self._link_up():
                 # Our own link is down (every remote token went with it): not the master's
                 # death. Wait for the link; the master takes us back when it returns.
                 log.warning("%s: lost the router at t = %.3f s; waiting for it", self.node, now)
                 self.master_seen = False
-            elif self.master_seen:
+                self._master_gone_wall = None
+            elif time.monotonic() - self._master_gone_wall > MASTER_GRACE_S:
                 log.error("%s: the time master (emulator) is gone at t = %.3f s: ending",
                           self.node, now)
                 self.finish("master gone")

@@ -102,7 +102,9 @@ def test_a_sweep_killed_half_way_resumes_without_rerunning(tmp_path: Path) -> No
     runs = out / "runs"
 
     def finished() -> list[Path]:
-        return sorted(runs.glob("*/metrics.json")) if runs.is_dir() else []
+        # Not the .tmp-* folder of a run being written (pathlib's * matches dot names too).
+        return sorted(f for f in runs.glob("*/metrics.json") if not f.parent.name.startswith(".")
+                      ) if runs.is_dir() else []
 
     deadline = time.monotonic() + 300
     while len(finished()) < 2 and p.poll() is None and time.monotonic() < deadline:

@@ -100,9 +100,13 @@ async def wait_exit(proc: subprocess.Popen[str], timeout: float) -> int:
 async def net() -> AsyncIterator[tuple[str, ZenohBus, ZenohBus, ZenohBus]]:
     """(endpoint, router, client a, client b)."""
     ep = f"tcp/127.0.0.1:{free_port()}"
-    router = await within(ZenohBus.open(mode="router", listen=[ep]))
-    a = await within(ZenohBus.open(mode="client", connect=[ep]))
-    b = await within(ZenohBus.open(mode="client", connect=[ep]))
+    # These tests judge matching and order, not congestion: most keys are DROP, and a DROP put
+    # that finds the queue full waits only 1 ms (Zenoh's default) before it is lost, which a
+    # starved machine exceeds (a wildcard test lost a sample in CI with both cores busy).
+    conf = {"transport/link/tx/queue/congestion_control/drop/wait_before_drop": 1_000_000}
+    router = await within(ZenohBus.open(mode="router", listen=[ep], config_json=conf))
+    a = await within(ZenohBus.open(mode="client", connect=[ep], config_json=conf))
+    b = await within(ZenohBus.open(mode="client", connect=[ep], config_json=conf))
     try:
         yield ep, router, a, b
     finally:
