@@ -5,9 +5,7 @@ the operator's refused value highlighted and not resent. The test plays the Floa
 
 from __future__ import annotations
 
-import tempfile
 from collections.abc import AsyncIterator
-from pathlib import Path
 from typing import Any
 
 import pytest
@@ -17,30 +15,20 @@ from common import messages as m
 from common.bus import InProcessBus
 from common.keys import Keys
 from hsurf.monitor.server import Monitor
+from tests.browser import chromium_context, needs_chromium
 
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                  "--disable-component-update", "--disable-sync", "--no-first-run"]
 K = Keys("pg")
 
 pytestmark = [
     pytest.mark.asyncio(loop_scope="module"),
-    pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="needs Debian's chromium"),
+    needs_chromium,
 ]
 
 
 @pytest_asyncio.fixture(loop_scope="module", scope="module")
 async def browser() -> AsyncIterator[Any]:
-    from playwright.async_api import async_playwright
-
-    async with async_playwright() as pw:
-        ctx = await pw.chromium.launch_persistent_context(
-            tempfile.mkdtemp(prefix="hsurf-chromium-"), executable_path=CHROMIUM,
-            headless=True, args=CHROMIUM_FLAGS, viewport={"width": 1500, "height": 1000})
-        try:
-            yield ctx
-        finally:
-            await ctx.close()
+    async with chromium_context() as ctx:
+        yield ctx
 
 
 def mission(t: float, shape: str) -> bytes:

@@ -16,7 +16,6 @@ import signal
 import socket
 import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import AsyncIterator, Iterator
 from dataclasses import dataclass
@@ -41,17 +40,15 @@ from hsurf.launcher import (
     free_tcp_port,
     write_credentials,
 )
+from tests.browser import chromium_context, needs_chromium
 
 FLEET = "op"
 K = Keys(FLEET)
 AGENTS = ("agent1", "agent2", "agent3")
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                  "--disable-component-update", "--disable-sync", "--no-first-run"]
 
 pytestmark = [
     pytest.mark.asyncio(loop_scope="module"),
-    pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="needs Debian's chromium (.ci/run)"),
+    needs_chromium,
 ]
 
 
@@ -129,16 +126,8 @@ def fleet(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Fleet]:
 
 @pytest_asyncio.fixture(loop_scope="module", scope="module")
 async def browser() -> AsyncIterator[Any]:
-    from playwright.async_api import async_playwright
-
-    async with async_playwright() as pw:
-        ctx = await pw.chromium.launch_persistent_context(
-            tempfile.mkdtemp(prefix="hsurf-chromium-"), executable_path=CHROMIUM,
-            headless=True, args=CHROMIUM_FLAGS, viewport={"width": 1500, "height": 1000})
-        try:
-            yield ctx
-        finally:
-            await ctx.close()
+    async with chromium_context() as ctx:
+        yield ctx
 
 
 async def observer(fleet: Fleet) -> ZenohBus:
