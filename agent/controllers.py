@@ -34,7 +34,7 @@ from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
-from agent.estimator import BearingEstimator, Estimate, PolarTracker
+from agent.estimator import BearingEstimator, DeadReckoning, Estimate, PolarTracker
 from common.angles import wrap_2pi, wrap_pi
 
 __all__ = [
@@ -272,26 +272,113 @@ class _Base:
 
 
 class _FencingBase(_Base):
-    """Shared in-boundary handling of the fencing behaviours."""
+    """Shared in-boundary handling of the fencing behaviours, and the guard.
 
-    def __init__(self, inside: InsideBehaviour) -> None:
+    **Guard** (``guard=True``, beyond the paper): Algs. 1 and 3 act only when a range arrives,
+    and a range comes once a TDMA cycle (32 s with 30 agents). An agent that crosses the fence
+    just after a range is then outside for up to a cycle before it knows, and as long again to
+    come back: more than 60 s. The guard carries the agent's position between ranges by dead
+    reckoning from its ranges, compass and speed model (:class:`agent.estimator.DeadReckoning`)
+    and, at every tick, acts on the *present* position: as soon as any hypothesis it keeps is
+    beyond ``R_d`` it commands a heading that closes on the Floater under all of them (the
+    fencing command of Alg. 3, ``theta + 180 deg``, on the predicted bearing), and it lets the
+    in-boundary behaviour go on once every hypothesis is ``guard_margin_m`` back inside.
+    """
+
+    def __init__(self, inside: InsideBehaviour, guard: bool = False,
+                 speed_mps: float | None = None, guard_margin_m: float = 1.0) -> None:
         super().__init__()
         self.inside = inside
+        self.guard = bool(guard)
+        if speed_mps is not None:
+            _check_positive("speed_mps", speed_mps)
+        self.speed_mps = speed_mps
+        self.guard_margin_m = _check_nonneg("guard_margin_m", guard_margin_m)
+        self.tracker = DeadReckoning()
+        self._guarding = False
+        self.guard_turns = 0  # times the guard turned the agent back (tests, telemetry)
+
+    @property
+    def _guard_on(self) -> bool:
+        return self.guard and self.speed_mps is not None
 
     def reset(self) -> None:
         super().reset()
+        self.tracker.clear()
+        self._guarding = False
+        self.guard_turns = 0
         reset = getattr(self.inside, "reset", None)
         if callable(reset):
             reset()
+
+    def _r_d(self, theta: float | None) -> float:
+        raise NotImplementedError
+
+    def _dr_range(self, ev: RangeUpdate, prior_theta: float | None = None) -> float:
+        """Feed the dead reckoning with this range; return the controller's present time."""
+        now = ev.t_now if ev.t_now is not None else ev.t
+        if self._guard_on:
+            assert self.speed_mps is not None
+            self.tracker.propagate(now, ev.current_heading_rad, self.speed_mps)
+            self.tracker.on_range(ev.t, ev.range_m, prior_theta)
+        return now
+
+    def _beyond(self, t: float, margin: float = 0.0) -> bool:
+        """Some hypothesis of the dead reckoning is beyond ``R_d - margin`` at ``t``."""
+        hs = [h for h in self.tracker.predict(t) if h[2] >= 0.05]
+        if not hs:
+            worst = self.tracker.worst_range(t)
+            return worst is not None and worst > self._r_d(None) - margin
+        return any(math.hypot(x, y) > self._r_d(math.atan2(y, x) % _TAU) - margin
+                   for x, y, _ in hs)
+
+    def _closes_all(self, t: float, heading: float, min_cos: float = 0.3) -> bool:
+        """``heading`` closes on the Floater at ``min_cos`` u or faster under every
+        hypothesis."""
+        for x, y, w in self.tracker.predict(t):
+            n = math.hypot(x, y)
+            if w >= 0.05 and n > 1e-9 and -(x * math.cos(heading) + y * math.sin(heading)) / n \
+                    < min_cos:
+                return False
+        return True
+
+    def _guard_tick(self, t: float, current_heading: float) -> float | None:
+        """The guard at a tick: the inbound heading if the agent is (predicted) beyond the
+        fence, else None; releases once every hypothesis is ``guard_margin_m`` inside."""
+        if not self._guard_on:
+            return None
+        assert self.speed_mps is not None
+        self.tracker.propagate(t, current_heading, self.speed_mps)  # from the launch on
+        if self.tracker.fix is None:
+            return None
+        if self._beyond(t):
+            if not self._guarding:
+                self.guard_turns += 1
+            self._guarding = True
+        elif self._guarding and not self._beyond(t, self.guard_margin_m):
+            self._guarding = False
+        if not self._guarding:
+            return None
+        cmd = self.tracker.inbound_heading(t)
+        if cmd is not None and self._cmd is not None and abs(wrap_pi(cmd - self._cmd)) < \
+                self.REAIM_RAD:
+            return self._cmd  # close enough: do not make the vehicle slew for a few degrees
+        return cmd
+
+    REAIM_RAD: ClassVar[float] = math.radians(10.0)
 
     def _inside_cmd(self, t: float, current_heading: float) -> float | None:
         return self.inside.command(t, self._cmd, current_heading)
 
     def on_tick(self, t: float, current_heading: float) -> float | None:
-        """Inside the fence, give a timed in-boundary behaviour its chance; else nothing."""
-        if self._outside is not False:
+        """Inside the fence, give a timed in-boundary behaviour its chance (unless the guard
+        turns the agent back); outside, the guard re-aims a resolved inbound heading."""
+        cmd = self._guard_tick(t, current_heading) if not self._outside or (
+            self.tracker.resolved) else None
+        if cmd is None and self._outside is not False:
             return None
-        cmd = self._inside_cmd(t, current_heading)
+        if cmd is None:
+            cmd = self._inside_cmd(t, current_heading)
         if cmd is None or _same_angle(cmd, self._cmd):
             return None
         self._cmd = wrap_2pi(cmd)
@@ -328,6 +415,9 @@ class RvbFencing(_FencingBase):
         self._dpsi = math.radians(self.dpsi_deg)
         self._ranges: deque[float] = deque(maxlen=3)
         self.direction = self.initial_direction
+
+    def _r_d(self, theta: float | None) -> float:
+        return self.shape_radius_m
 
     def reset(self) -> None:
         super().reset()
@@ -399,8 +489,11 @@ class RvbFencingTurnBack(_FencingBase):
         escalate_after: int = 4,
         hold_fraction: float = 0.8,
         settle_updates: int = 3,
+        guard: bool = False,
+        speed_mps: float | None = None,
+        guard_margin_m: float = 1.0,
     ) -> None:
-        super().__init__(_check_inside("inside", inside))
+        super().__init__(_check_inside("inside", inside), guard, speed_mps, guard_margin_m)
         self.shape_radius_m = _check_positive("shape_radius_m", shape_radius_m)
         self.dpsi_deg = _check_positive("dpsi_deg", dpsi_deg)
         self.initial_direction = _check_direction("initial_direction", initial_direction)
@@ -428,10 +521,14 @@ class RvbFencingTurnBack(_FencingBase):
         self.turnbacks = 0
         self._clear()
 
+    def _r_d(self, theta: float | None) -> float:
+        return self.shape_radius_m
+
     def on_range(self, ev: RangeUpdate) -> ControlOutput:
         if not self._accept(ev):
             return self._ignored()
         r = ev.range_m
+        now = self._dr_range(ev)
         rate = None
         if self._prev is not None and ev.t > self._prev[0]:
             rate = (r - self._prev[1]) / (ev.t - self._prev[0])
@@ -439,9 +536,25 @@ class RvbFencingTurnBack(_FencingBase):
         self._prev = (ev.t, r)
         if r <= self.shape_radius_m:
             self._excursion()
+            self._outside = False
+            guard = self._guard_tick(now, ev.current_heading_rad)
+            if guard is not None:
+                return self._emit(guard, False, None)
             return self._emit(self._inside_cmd(ev.t, ev.current_heading_rad), False, None)
+        if self._guard_on and self.tracker.ready:
+            # Dead reckoning (guard): straight in if the side is known, else the heading that
+            # closes under both mirror hypotheses, when it does (Alg. 1's aim, without probing).
+            cmd = self.tracker.inbound_heading(now)
+            if cmd is not None and (self.tracker.resolved or self._closes_all(now, cmd)):
+                self._guarding = True
+                self._excursion()
+                return self._emit(cmd, True, None)
         base = self._cmd if self._cmd is not None else ev.current_heading_rad
         if rate is None:
+            back = self.tracker.inbound_heading(now) if self._guard_on else None
+            if back is not None:  # the first range, outside: back the way it came (guard)
+                self._guarding = True
+                return self._emit(back, True, None)
             return self._emit(base + self._dpsi * self.direction, True, None)
         psi = ev.heading_rad if ev.heading_rad is not None else ev.current_heading_rad
         if abs(wrap_pi(psi - base)) > self._dpsi and self._unsettled < self.settle_updates:
@@ -452,7 +565,10 @@ class RvbFencingTurnBack(_FencingBase):
         if self._last is not None:
             r1, psi1 = self._last
             delta = wrap_pi(psi - psi1)
-            if abs(delta) > math.radians(5.0) and abs(rate - r1) > 0.02 * speed:
+            # Two headings more than 120 deg apart say nothing reliable about the side (the
+            # sign of a near-180 deg turn is arbitrary); only nearer pairs teach it.
+            if (math.radians(5.0) < abs(delta) <= math.radians(120.0)
+                    and abs(rate - r1) > 0.02 * speed):
                 self._side = (1 if delta > 0 else -1) * (1 if rate < r1 else -1)
         self._last = (rate, psi)
         self._growing = self._growing + 1 if rate >= 0.0 else 0
@@ -573,8 +689,10 @@ class HebFencing(_HebBase, _FencingBase):
     def __init__(
         self, shape: PathShape, window: int = 5, inside: InsideBehaviour | None = None,
         estimator_fallback: str = "speed-prior", max_theta_std_deg: float | None = None,
+        guard: bool = False, speed_mps: float | None = None, guard_margin_m: float = 1.0,
     ) -> None:
-        _FencingBase.__init__(self, _check_inside("inside", inside))
+        _FencingBase.__init__(self, _check_inside("inside", inside), guard, speed_mps,
+                              guard_margin_m)
         self.shape = _check_shape("shape", shape)
         self.window = _check_window("window", window)
         self.estimator = BearingEstimator(self.window, fallback=estimator_fallback,
@@ -584,15 +702,32 @@ class HebFencing(_HebBase, _FencingBase):
         _FencingBase.reset(self)
         self.estimator.clear()
 
+    def _r_d(self, theta: float | None) -> float:
+        if theta is None:  # bearing unknown: the nearest point of the boundary
+            return min(self.shape.r_d(k * _TAU / 72) for k in range(72))
+        return self.shape.r_d(theta)
+
     def on_range(self, ev: RangeUpdate) -> ControlOutput:
         if not self._accept(ev):
             return self._ignored()
         est = self._update_estimate(ev)
+        now = self._dr_range(ev, est.theta if est is not None else None)
         if est is None:
-            return self._emit(None, None, None)
+            # No bearing yet (Alg. 3 needs a rate): only the guard can act.
+            return self._emit(self._guard_tick(now, ev.current_heading_rad), None, None)
         theta = est.theta
-        if ev.range_m > self.shape.r_d(theta):
+        if self._guard_on and self.tracker.resolved:
+            # Guard: Alg. 3 on the dead-reckoned present (r, theta), not the stale FIFO fit.
+            x, y, _ = self.tracker.predict(now)[0]
+            theta = math.atan2(y, x) % _TAU
+            if math.hypot(x, y) > self.shape.r_d(theta) or ev.range_m > self.shape.r_d(theta):
+                return self._emit(theta + math.pi, True, theta)
+        elif ev.range_m > self.shape.r_d(theta):
             return self._emit(theta + math.pi, True, theta)
+        self._outside = False
+        guard = self._guard_tick(now, ev.current_heading_rad)
+        if guard is not None:
+            return self._emit(guard, False, theta)
         return self._emit(self._inside_cmd(ev.t, ev.current_heading_rad), False, theta)
 
 

@@ -66,7 +66,7 @@ import numpy as np
 
 from common.angles import wrap_2pi
 
-__all__ = ["BearingEstimator", "Estimate", "PolarTracker"]
+__all__ = ["BearingEstimator", "DeadReckoning", "Estimate", "PolarTracker"]
 
 
 @dataclass(frozen=True)
@@ -368,3 +368,179 @@ class PolarTracker:
             self.theta = wrap_2pi(theta)
             self.p[1, 1] = var
             self.p[0, 1] = self.p[1, 0] = 0.0
+
+
+class DeadReckoning:
+    """Where the agent is relative to the Floater between range updates, from ranges alone plus
+    its own compass and speed model (beyond the paper; used by the fencing guard).
+
+    The agent integrates its own displacement ``D(t) = int u (cos psi, sin psi) dt`` (x north,
+    y east; Eq. 5's kinematics with the compass heading ``psi`` and the speed model ``u``).
+    Two ranges ``r_p`` (at ``t_p``) and ``r_m`` (at ``t_m``) and the displacement between them,
+    ``s = D(t_m) - D(t_p)``, fix the earlier position up to a mirror about ``s``:
+
+        r_m^2 = r_p^2 + |s|^2 + 2 r_p |s| cos(theta_p - phi_s)
+
+    (the law of cosines; for a short straight leg it is Eq. 5, ``dr = |s| cos(theta - psi)``),
+    so ``theta_p = phi_s +- acos(...)``, and the positions now are those plus ``s`` and the
+    displacement since. Both hypotheses are carried, each with a weight; at every new range the
+    carried ones predict it (a Gaussian likelihood, ``sigma = sigma_m + sigma_per_m |s|``) and
+    the new mirror pair inherits the weight of the carried hypothesis it lies near. A leg that
+    is not collinear with the last one tells the mirror apart (the wrong hypothesis predicts a
+    wrong range); ``resolved`` is a weight of ``resolve_at`` or more. ``prior_theta`` (HEB: the
+    bearing of the FIFO fit, Eq. 9) tilts the weights towards that bearing.
+
+    Before two ranges with a displacement between them the bearing is unknown; ``predict``
+    then gives no hypothesis and ``worst_range`` the bound ``r + |d|``.
+    """
+
+    def __init__(self, *, sigma_m: float = 0.5, sigma_per_m: float = 0.05,
+                 min_leg_m: float = 0.3, resolve_at: float = 0.9, history_s: float = 900.0,
+                 prior_kappa: float = 2.0) -> None:
+        self.sigma_m, self.sigma_per_m = sigma_m, sigma_per_m
+        self.min_leg_m, self.resolve_at = min_leg_m, resolve_at
+        self.history_s, self.prior_kappa = history_s, prior_kappa
+        self.clear()
+
+    def clear(self) -> None:
+        self._path: deque[tuple[float, float, float]] = deque()  # (t, Dx, Dy)
+        self._psi: float | None = None
+        self.fix: tuple[float, float, float, float] | None = None  # (t, r, Dx, Dy) last range
+        self.hyps: list[tuple[float, float, float]] = []  # (x, y, w) at the last range's time
+
+    # -- displacement -----------------------------------------------------------------------
+    def propagate(self, t: float, psi: float, speed: float) -> None:
+        """Integrate the own displacement to ``t`` (heading: mean of the last and this one)."""
+        if not (math.isfinite(t) and math.isfinite(psi)):
+            return
+        if not self._path:
+            self._path.append((t, 0.0, 0.0))
+            self._psi = psi
+            return
+        t0, x0, y0 = self._path[-1]
+        if t <= t0:
+            self._psi = psi
+            return
+        psi0 = self._psi if self._psi is not None else psi
+        psi_m = math.atan2(math.sin(psi0) + math.sin(psi), math.cos(psi0) + math.cos(psi))
+        dt = t - t0
+        u = speed if math.isfinite(speed) and speed > 0 else 0.0
+        self._path.append((t, x0 + u * math.cos(psi_m) * dt, y0 + u * math.sin(psi_m) * dt))
+        self._psi = psi
+        while len(self._path) > 2 and self._path[1][0] < t - self.history_s:
+            self._path.popleft()
+
+    def displacement_at(self, t: float) -> tuple[float, float]:
+        """``D(t)``, linearly interpolated (held before the first and after the last sample)."""
+        path = self._path
+        if not path:
+            return 0.0, 0.0
+        last = path[-1]
+        if t >= last[0]:
+            return last[1], last[2]
+        if t <= path[0][0]:
+            return path[0][1], path[0][2]
+        i = len(path) - 2
+        while i > 0 and path[i][0] > t:  # ranges are recent: search from the end
+            i -= 1
+        prev, nxt = path[i], path[i + 1]
+        a = (t - prev[0]) / (nxt[0] - prev[0])
+        return prev[1] + a * (nxt[1] - prev[1]), prev[2] + a * (nxt[2] - prev[2])
+
+    # -- ranges -----------------------------------------------------------------------------
+    def on_range(self, t_m: float, r_m: float, prior_theta: float | None = None) -> None:
+        if not (math.isfinite(t_m) and math.isfinite(r_m)) or r_m < 0:
+            return
+        dx, dy = self.displacement_at(t_m)
+        fix, self.fix = self.fix, (t_m, r_m, dx, dy)
+        if fix is None:
+            return
+        sx, sy = dx - fix[2], dy - fix[3]
+        leg = math.hypot(sx, sy)
+        sig = self.sigma_m + self.sigma_per_m * leg
+        carried = []
+        for x, y, w in self.hyps:
+            cx, cy = x + sx, y + sy
+            e = math.hypot(cx, cy) - r_m
+            carried.append((cx, cy, w * math.exp(-0.5 * (e / sig) ** 2)))
+        new: list[tuple[float, float, float]] = []
+        r_p = fix[1]
+        if leg >= self.min_leg_m and r_p > 0:
+            c = (r_m ** 2 - r_p ** 2 - leg ** 2) / (2.0 * r_p * leg)
+            a = math.acos(max(-1.0, min(1.0, c)))
+            phi = math.atan2(sy, sx)
+            for th in (phi + a, phi - a):
+                new.append((r_p * math.cos(th) + sx, r_p * math.sin(th) + sy, 1.0))
+        elif carried:  # no usable leg: keep the carried ones at the measured range
+            for cx, cy, w in carried:
+                n = math.hypot(cx, cy)
+                k = r_m / n if n > 1e-9 else 0.0
+                new.append((cx * k, cy * k, w))
+        if carried and leg >= self.min_leg_m:
+            tot = sum(w for *_, w in carried) or 1.0
+            pos_sig = 2.0 * sig
+            out = []
+            for nx, ny, _ in new:
+                w = sum(cw / tot * math.exp(-0.5 * (math.hypot(nx - cx, ny - cy) / pos_sig) ** 2)
+                        for cx, cy, cw in carried)
+                out.append((nx, ny, w + 0.01))
+            new = out
+        if prior_theta is not None and math.isfinite(prior_theta):
+            new = [(x, y, w * math.exp(self.prior_kappa
+                                       * (math.cos(math.atan2(y, x) - prior_theta) - 1.0)))
+                   for x, y, w in new]
+        tot = sum(w for *_, w in new)
+        self.hyps = [(x, y, w / tot) for x, y, w in new] if tot > 0 else []
+
+    # -- what it says now ---------------------------------------------------------------------
+    @property
+    def ready(self) -> bool:
+        return bool(self.hyps)
+
+    @property
+    def resolved(self) -> bool:
+        return bool(self.hyps) and max(w for *_, w in self.hyps) >= self.resolve_at
+
+    def predict(self, t: float) -> list[tuple[float, float, float]]:
+        """The hypotheses ``(x, y, w)`` carried to ``t`` (heaviest first)."""
+        if self.fix is None:
+            return []
+        dx, dy = self.displacement_at(t)
+        ox, oy = dx - self.fix[2], dy - self.fix[3]
+        return sorted(((x + ox, y + oy, w) for x, y, w in self.hyps), key=lambda h: -h[2])
+
+    def worst_range(self, t: float, min_weight: float = 0.05) -> float | None:
+        """The largest range now of any hypothesis weighing ``min_weight`` or more; with no
+        hypothesis, the bound ``r + |d|`` from the last range."""
+        if self.fix is None:
+            return None
+        hs = [h for h in self.predict(t) if h[2] >= min_weight]
+        if hs:
+            return max(math.hypot(x, y) for x, y, _ in hs)
+        dx, dy = self.displacement_at(t)
+        return self.fix[1] + math.hypot(dx - self.fix[2], dy - self.fix[3])
+
+    def inbound_heading(self, t: float, min_weight: float = 0.05) -> float | None:
+        """A heading that closes on the Floater under every hypothesis weighing ``min_weight``:
+        straight in for one; for two, the bisector of their inward directions (it closes on
+        both unless they are nearly opposite). With none (one range so far), back along the
+        displacement since that range, or, less than 1 m from it, back towards where the agent
+        started (launched inside the fence). None if nothing is known."""
+        if self.fix is None:
+            return None
+        hs = [h for h in self.predict(t) if h[2] >= min_weight]
+        if not hs:
+            dx, dy = self.displacement_at(t)
+            ox, oy = dx - self.fix[2], dy - self.fix[3]
+            if math.hypot(ox, oy) < 1.0 and self._path:  # just measured: back to the launch
+                ox, oy = dx - self._path[0][1], dy - self._path[0][2]
+            return math.atan2(-oy, -ox) if math.hypot(ox, oy) > 1e-6 else None
+        vx = vy = 0.0
+        for x, y, _ in hs:
+            n = math.hypot(x, y)
+            if n > 1e-9:
+                vx, vy = vx - x / n, vy - y / n
+        if math.hypot(vx, vy) < 1e-6:
+            x, y, _ = hs[0]
+            return math.atan2(-y, -x)
+        return math.atan2(vy, vx)

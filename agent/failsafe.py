@@ -25,6 +25,17 @@ the failsafe slower, never spurious). The defaults (``floor_s = 30``, ``cycles =
 documented in docs/reliability.md: four whole cycles without an update, three updates in a row
 missed after the last good one, is the sign that the agent is lost or the Floater is gone;
 below the floor a small swarm would surface on a few lost packets.
+
+**The Floater heard, the agent not ranged.** After ``miss_limit`` (3) lost pings in a row the
+Floater's scheduler marks an agent inactive and pings it again only once every ``probe_every``
+(5) cycles (floater/scheduler.py): a healthy agent that lost three updates to packet loss
+(2 % of the cycles at 10 % loss per packet, a range needing three packets) is not asked for up to
+eight cycles, longer than four. It surfaced with thrust off, and fencing agents that were
+outside stayed outside for the failsafe's duration (issue 12). While it still hears the
+Floater's broadcasts the Floater is not gone and the agent is within reach; its position is
+carried by its controller between ranges (the fencing guard's dead reckoning, HEB Milling's
+tracker). So as long as a broadcast was heard within the last ``cycles`` cycles the agent waits
+``heard_cycles`` (16) cycles instead: three misses and two probe periods, both probes lost.
 """
 
 from __future__ import annotations
@@ -74,6 +85,10 @@ class CycleWatch:
         if self._slots:
             est.append(statistics.median(self._slots) * len(self._ids))
         return max(est) if est else None
+
+    def heard_within(self, t: float, window_s: float) -> bool:
+        """A broadcast was heard in the last ``window_s`` before ``t``: the Floater is there."""
+        return self._t_bcast is not None and t - self._t_bcast <= window_s
 
     def timeout_s(self, floor_s: float, cycles: float) -> float:
         """``max(floor_s, cycles * cycle_s)``; ``cycles <= 0``: the fixed ``floor_s``."""

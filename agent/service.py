@@ -58,6 +58,7 @@ class BehaviourParams:
     dpsi_deg: float = 20.0
     rvb_fencing: str = "turn-back"  # or "paper": Alg. 1 as written (agent/controllers.py)
     escalate_after: int = 4
+    fence_guard: bool = True  # fencing: dead-reckon between ranges (agent/controllers.py)
     window: int = 5
     max_correction_deg: float = 90.0
     inside: str = "random-turns"
@@ -65,7 +66,7 @@ class BehaviourParams:
     estimator_fallback: str = "speed-prior"
     predict: bool = False
     track: bool = False  # HEB Milling: propagate (r, theta) between updates, act every tick
-    speed_mps: float | None = None  # HEB Milling: the agent's speed model (None: learnt)
+    speed_mps: float | None = None  # the agent's speed model (HEB Milling, fence guard)
     range_rate: str = "differenced"  # differenced | doppler | fused (agent/range_rate.py)
     carry_range: bool = True  # doppler/fused: carry the own range forward by the Doppler
     doppler_bias: bool = True  # fused: estimate a Doppler bias online from the ranges
@@ -78,6 +79,7 @@ class BehaviourParams:
     # "failsafe" latched until an operator start.
     failsafe_timeout_s: float | None = 30.0
     failsafe_cycles: float = 4.0
+    failsafe_heard_cycles: float = 16.0  # ... while broadcasts are still heard (failsafe.py)
     failsafe_action: str = "surface"
     abort_radius_m: float | None = None
 
@@ -104,20 +106,23 @@ def build_controller(p: BehaviourParams, rng: np.random.Generator) -> Controller
     if p.behaviour == "heb-fencing":
         return HebFencing(shape, window=p.window, inside=inside,
                           estimator_fallback=p.estimator_fallback,
-                          max_theta_std_deg=p.max_theta_std_deg)
+                          max_theta_std_deg=p.max_theta_std_deg, guard=p.fence_guard,
+                          speed_mps=p.speed_mps)
     if p.behaviour == "heb-milling":
         return HebMilling(shape, direction=p.direction, k_deg_per_m=p.k_deg_per_m,
                           window=p.window, max_correction_deg=p.max_correction_deg,
                           estimator_fallback=p.estimator_fallback, predict=p.predict,
                           max_theta_std_deg=p.max_theta_std_deg, track=p.track,
-                          range_var_m2=p.rate_noise.range_var(), speed_mps=p.speed_mps)
+                          range_var_m2=p.rate_noise.range_var(),
+                          speed_mps=p.speed_mps if p.track else None)
     if not isinstance(shape, Circle):
         raise ShapeError(f"{p.behaviour} needs a circle (RVB is range-only), got {p.shape!r}")
     if p.behaviour == "rvb-fencing" and p.rvb_fencing == "paper":
         return RvbFencing(shape.radius, dpsi_deg=p.dpsi_deg, inside=inside)
     if p.behaviour == "rvb-fencing":
         return RvbFencingTurnBack(shape.radius, dpsi_deg=p.dpsi_deg, inside=inside,
-                                  escalate_after=p.escalate_after)
+                                  escalate_after=p.escalate_after, guard=p.fence_guard,
+                                  speed_mps=p.speed_mps)
     if p.behaviour == "rvb-milling":
         return RvbMilling(shape.radius, direction=p.direction, k_deg_per_m=p.k_deg_per_m,
                           k_rate_deg_s=p.k_rate_deg_s, max_correction_deg=p.max_correction_deg)
@@ -449,7 +454,13 @@ class AgentService:
         floor = self.params.failsafe_timeout_s
         if floor is None:
             return None
-        return self.cycle.timeout_s(floor, self.params.failsafe_cycles)
+        timeout = self.cycle.timeout_s(floor, self.params.failsafe_cycles)
+        heard = self.params.failsafe_heard_cycles
+        if heard > self.params.failsafe_cycles and self.cycle.heard_within(self.clock.now(),
+                                                                           timeout):
+            # The Floater is there, this agent is not being ranged (agent/failsafe.py).
+            return self.cycle.timeout_s(floor, heard)
+        return timeout
 
     def _check_failsafe(self) -> None:
         timeout = self.failsafe_timeout()

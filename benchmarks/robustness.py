@@ -58,6 +58,62 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def explain(behaviour: str, shape: str, agents: int, loss: float, seed: int,
+            duration: float, sets: list[str]) -> None:
+    """One run, per agent: its longest time outside and worst excursion (fencing) or MRE
+    (milling), and for the worst agent every range it acted on around its longest excursion:
+    when it came, when it was measured, the measured and true range, the true bearing, the
+    controller's bearing estimate and its command. How the defects of issue 12 were found."""
+    import math
+
+    import numpy as np
+
+    from agent import service as svc
+    from common.config import cli_value, load
+    from hsurf.simulation import run_scenario
+
+    log: dict[str, list[tuple[Any, ...]]] = {}
+    act = svc.AgentService._act
+
+    def logged(self: Any, upd: Any, t_range: float) -> None:
+        act(self, upd, t_range)
+        c = self.controller
+        log.setdefault(self.node, []).append((self.clock.now(), upd.t, upd.range_m,
+                                              getattr(c, "_outside", None),
+                                              getattr(c, "_theta", None), self.heading_cmd))
+
+    svc.AgentService._act = logged  # type: ignore[method-assign]
+    over: dict[str, Any] = {"behaviour": behaviour, "shape": shape, "agents": agents,
+                            "seed": seed, "duration_s": duration, "channel.loss_base": loss,
+                            "output.figure": False}
+    for kv in sets:
+        k, v = kv.split("=", 1)
+        over[k] = cli_value(v)
+    res = run_scenario(load(None, over))
+    svc.AgentService._act = act  # type: ignore[method-assign]
+    per = res.metrics["per_agent"]
+    fencing = behaviour.endswith("fencing")
+    key = "longest_outside_s" if fencing else "mre_m"
+    order = sorted(per, key=lambda n: -(per[n].get(key) or 0.0))
+    fs = res.metrics["counters"]["failsafe_time_s_per_agent"]
+    for n in order:
+        a = per[n]
+        print(n, " ".join(f"{k}={a[k]:.3g}" for k in ("longest_outside_s", "worst_excursion_m",
+                                                     "mre_m", "mu_m", "sigma_m")
+                          if isinstance(a.get(k), float)), f"failsafe={fs[n]:.0f}s")
+    worst = order[0]
+    tr = res.swarm.recorder.arrays(worst)
+    t, r = tr["t"], np.hypot(tr["x"], tr["y"])
+    th = np.degrees(np.arctan2(tr["y"], tr["x"])) % 360
+    print(f"\n{worst}: ranges it acted on (now, measured at, r measured, r true, outside, "
+          "theta est, theta true, command)")
+    for now, tm, rm, out, theta, cmd in log.get(worst, []):
+        i = min(int(np.searchsorted(t, now)), len(t) - 1)
+        est = "-" if theta is None else f"{math.degrees(theta) % 360:.0f}"
+        c = "-" if cmd is None else f"{math.degrees(cmd) % 360:.0f}"
+        print(f"{now:7.1f} {tm:7.1f} {rm:6.2f} {r[i]:6.2f} {out!s:5} {est:>4} {th[i]:4.0f} {c:>4}")
+
+
 def jobs_for(a: argparse.Namespace) -> list[dict[str, Any]]:
     sizes = [int(s) for s in a.sizes.split(",")]
     jobs = []
@@ -147,7 +203,15 @@ def main() -> None:
     ap.add_argument("--behaviours", default=",".join(BEHAVIOURS))
     ap.add_argument("--summarise-only", action="store_true",
                     help="rebuild robustness.json and the table from runs.jsonl")
+    ap.add_argument("--explain", nargs=5, metavar=("BEHAVIOUR", "SHAPE", "AGENTS", "LOSS", "SEED"),
+                    help="one run: per-agent figures and the worst agent's timeline")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="with --explain: a scenario override (e.g. controller.fence_guard=false)")
     a = ap.parse_args()
+    if a.explain:
+        b, shape, n, loss, seed = a.explain
+        explain(b, shape, int(n), float(loss), int(seed), a.duration, a.set)
+        return
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     log = out / "runs.jsonl"

@@ -70,6 +70,7 @@ class ControllerConfig:
     dpsi_deg: float = 20.0  # RVB fencing rotation step (section 2.4.1)
     rvb_fencing: str = "turn-back"  # turn-back (default) | paper (Alg. 1 as written)
     escalate_after: int = 4  # turn-back: growing ranges in a row before a 180 deg turn
+    fence_guard: bool = True  # fencing: dead-reckon between ranges, turn back at the fence
     window: int = 5  # HEB FIFO length (Table 3)
     estimator_fallback: str = "speed-prior"  # poorly conditioned HEB window; see agent/estimator
     predict: bool = True  # HEB Milling: carry theta and r forward to now (beyond the paper)
@@ -87,6 +88,7 @@ class ControllerConfig:
     depth_m: float = 1.0
     failsafe_timeout_s: float = 30.0  # no own range this long (the floor) -> failsafe (0: off)
     failsafe_cycles: float = 4.0  # ... or this many learned TDMA cycles if longer (0: fixed)
+    failsafe_heard_cycles: float = 16.0  # ... cycles while the Floater's broadcasts are heard
     failsafe_action: str = "surface"  # surface (thrust off, depth 0) | stop (thrust off)
     abort_radius_m: float = 0.0  # own range beyond this -> failsafe, surfaced, latched (0: off)
 
@@ -338,6 +340,8 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
         raise ConfigError("controller.predict", c.predict, "true or false")
     if not isinstance(c.track, bool):
         raise ConfigError("controller.track", c.track, "true or false")
+    if not isinstance(c.fence_guard, bool):
+        raise ConfigError("controller.fence_guard", c.fence_guard, "true or false")
     if not isinstance(c.carry_range, bool):
         raise ConfigError("controller.carry_range", c.carry_range, "true or false")
     if not isinstance(c.doppler_bias, bool):
@@ -356,6 +360,7 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
     _num("controller.depth_m", c.depth_m, lo=0.0, hi=100.0)
     _num("controller.failsafe_timeout_s", c.failsafe_timeout_s, lo=0.0, hi=3600.0)
     _num("controller.failsafe_cycles", c.failsafe_cycles, lo=0.0, hi=100.0)
+    _num("controller.failsafe_heard_cycles", c.failsafe_heard_cycles, lo=0.0, hi=1000.0)
     _choice("controller.failsafe_action", c.failsafe_action, FAILSAFE_ACTIONS)
     _num("controller.abort_radius_m", c.abort_radius_m, lo=0.0, hi=100000.0)
     v = cfg.vehicle

@@ -35,22 +35,33 @@ class Row:
 FENCING = ("mre_m", "mpe_m", "art_s")
 MILLING = ("mre_m", "sigma_m", "mu_m")
 
+# The paper's HEB Fencing rows run Alg. 3 as printed: a range arrives, the agent acts. The
+# default guard (dead reckoning between ranges, agent/controllers.py) is beyond the paper and has
+# its own row.
+_ALG3: dict[str, Any] = {"controller.fence_guard": False}
+
 ROWS: tuple[Row, ...] = (
     Row("t6-heb-fencing-1", "Table 6", "HEB Fencing, circle 30 m, 1 agent", "heb-fencing",
-        "circle:30", 1, {"mre_m": 1.458, "mpe_m": 0.698, "art_s": 8.437},
+        "circle:30", 1, {"mre_m": 1.458, "mpe_m": 0.698, "art_s": 8.437}, _ALG3,
         note="calibration row"),
     Row("t6-heb-fencing-2", "Table 6", "HEB Fencing, circle 30 m, 2 agents", "heb-fencing",
-        "circle:30", 2, {"mre_m": 1.461, "mpe_m": 0.706, "art_s": 10.113}),
+        "circle:30", 2, {"mre_m": 1.461, "mpe_m": 0.706, "art_s": 10.113}, _ALG3),
     Row("t6-heb-fencing-3", "Table 6", "HEB Fencing, circle 30 m, 3 agents", "heb-fencing",
-        "circle:30", 3, {"mre_m": 1.905, "mpe_m": 0.778, "art_s": 13.531}),
+        "circle:30", 3, {"mre_m": 1.905, "mpe_m": 0.778, "art_s": 13.531}, _ALG3),
+    Row("t6-heb-fencing-3-guard", "Table 6", "HEB Fencing with the guard (the default), "
+        "circle 30 m, 3 agents", "heb-fencing", "circle:30", 3,
+        {"mre_m": 1.905, "mpe_m": 0.778, "art_s": 13.531},
+        note="beyond the paper: docs/robustness.md"),
     Row("t6-heb-fencing-2-paper-sim", "Table 6", "HEB Fencing, circle 30 m, 2 agents, "
         "paper-sim delay", "heb-fencing", "circle:30", 2,
         {"mre_m": 1.461, "mpe_m": 0.706, "art_s": 10.113},
-        {"scheduler.range_delay": "paper-sim"}, note="range delayed N s as in the paper's sim"),
+        {"scheduler.range_delay": "paper-sim", **_ALG3},
+        note="range delayed N s as in the paper's sim"),
     Row("t6-heb-fencing-3-paper-sim", "Table 6", "HEB Fencing, circle 30 m, 3 agents, "
         "paper-sim delay", "heb-fencing", "circle:30", 3,
         {"mre_m": 1.905, "mpe_m": 0.778, "art_s": 13.531},
-        {"scheduler.range_delay": "paper-sim"}, note="range delayed N s as in the paper's sim"),
+        {"scheduler.range_delay": "paper-sim", **_ALG3},
+        note="range delayed N s as in the paper's sim"),
     Row("s241-rvb-fencing-3", "Sec. 2.4.1", "RVB Fencing (Alg. 1 as written), circle 30 m, "
         "3 agents", "rvb-fencing", "circle:30", 3, {"mre_m": 4.0, "art_s": 22.4},
         {"controller.rvb_fencing": "paper"}, note="paper: MRE about 4 m, ART 22.4 s"),
@@ -58,9 +69,9 @@ ROWS: tuple[Row, ...] = (
         "circle 30 m, 3 agents", "rvb-fencing", "circle:30", 3, {"mre_m": 4.0, "art_s": 22.4},
         note="beyond the paper: docs/robustness.md"),
     Row("fig5-heb-fencing-square-3", "Fig. 5", "HEB Fencing, square 60 m, 3 agents",
-        "heb-fencing", "square:60", 3, {}, note="figure only in the paper"),
+        "heb-fencing", "square:60", 3, {}, _ALG3, note="figure only in the paper"),
     Row("fig5-heb-fencing-star-3", "Fig. 5", "HEB Fencing, star 30/10 m, 3 agents",
-        "heb-fencing", "star:30,10", 3, {}, note="figure only in the paper"),
+        "heb-fencing", "star:30,10", 3, {}, _ALG3, note="figure only in the paper"),
     Row("t7-heb-milling-1", "Table 7", "HEB Milling, circle 30 m, 1 agent", "heb-milling",
         "circle:30", 1, {"mre_m": 0.0, "sigma_m": 0.0177, "mu_m": -0.160}),
     Row("t7-heb-milling-2", "Table 7", "HEB Milling, circle 30 m, 2 agents", "heb-milling",

@@ -156,17 +156,18 @@ def behaviour_params(cfg: ScenarioConfig) -> BehaviourParams:
     return BehaviourParams(
         behaviour=cfg.behaviour, shape=cfg.shape, direction=c.direction,
         k_deg_per_m=c.k_deg_per_m, k_rate_deg_s=c.k_rate_deg_s, dpsi_deg=c.dpsi_deg,
-        rvb_fencing=c.rvb_fencing, escalate_after=c.escalate_after,
+        rvb_fencing=c.rvb_fencing, escalate_after=c.escalate_after, fence_guard=c.fence_guard,
         window=c.window if cfg.range_rate == "differenced" else c.doppler_window,
         max_correction_deg=c.max_correction_deg, inside=c.inside,
         inside_period_s=c.inside_period_s, estimator_fallback=c.estimator_fallback,
         predict=c.predict, track=c.track, range_rate=cfg.range_rate,
         doppler_bias=c.doppler_bias, doppler_gate_mps=c.doppler_gate_mps,
-        speed_mps=speed_model(cfg) if c.track else None, carry_range=c.carry_range,
+        speed_mps=speed_model(cfg) if c.track or c.fence_guard else None,
+        carry_range=c.carry_range,
         rate_noise=rate_noise(cfg),
         max_theta_std_deg=None if cfg.range_rate == "differenced" else c.max_theta_std_deg,
         failsafe_timeout_s=c.failsafe_timeout_s or None, failsafe_action=c.failsafe_action,
-        failsafe_cycles=c.failsafe_cycles,
+        failsafe_cycles=c.failsafe_cycles, failsafe_heard_cycles=c.failsafe_heard_cycles,
         abort_radius_m=c.abort_radius_m or None,
     )
 

@@ -165,7 +165,8 @@ def test_reproduce_paper_is_a_sweep(tmp_path: Path) -> None:
         assert (tmp_path / e["figure"]).stat().st_size > 1000
         assert all((tmp_path / r / "metrics.json").is_file() for r in e["runs"])
     table = (tmp_path / "results.csv").read_text().splitlines()
-    assert table[0].startswith("run,name,behaviour,shape,agents,seed,node,")
+    # the paper's fencing rows override controller.fence_guard: a column of its own
+    assert table[0].startswith("run,name,behaviour,shape,agents,controller.fence_guard,seed,node,")
     assert len(table) == 1 + 2 * (1 + 1) + 2 * (1 + 1)
     assert "| HEB Milling, circle 30 m, 1 agent | sigma_m |" in (tmp_path / "paper.md").read_text()
     # Started again: nothing is run, the same results.

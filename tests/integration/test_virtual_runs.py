@@ -194,3 +194,38 @@ def test_heb_milling_tight_on_small_circles(shape: str, agents: int) -> None:
     run = run_scenario(cfg).metrics["run"]
     assert run["agents_reached"] == agents
     assert run["mre_m"] <= 0.5 and abs(run["mu_m"]) <= 0.2 and run["sigma_m"] <= 0.2, run
+
+
+@pytest.mark.parametrize("behaviour, shape, agents, loss, seed", [
+    ("heb-fencing", "circle:30", 30, 0.0, 1),  # main: 64.5 s outside, 9.6 m (one range / 32 s)
+    ("rvb-fencing", "circle:30", 30, 0.1, 1),  # main: 166 s outside, 24 m
+    ("rvb-fencing", "circle:10", 10, 0.0, 5),  # main: 126 s outside, 8.8 m
+    ("heb-fencing", "circle:10", 10, 0.1, 4),  # main: 85 s outside, 13 m
+])
+def test_fencing_holds_between_sparse_ranges(behaviour: str, shape: str, agents: int,
+                                             loss: float, seed: int) -> None:
+    # Issue 12: no agent outside for more than 60 s up to 10 % loss. With N agents a range
+    # comes once a TDMA cycle (1.08 N s); Algs. 1 and 3 learn of a crossing up to a cycle late
+    # and need as long to come back. The guard (agent/controllers._FencingBase, dead reckoning
+    # between ranges) turns the agent back at the fence it predicts.
+    cfg = load(None, {"behaviour": behaviour, "shape": shape, "agents": agents, "seed": seed,
+                      "duration_s": 300.0, "channel.loss_base": loss, "output.figure": False})
+    res = run_scenario(cfg)
+    run = res.metrics["run"]
+    assert run["longest_outside_s"] < 40.0, run
+    assert run["worst_excursion_m"] < 4.0, run
+    assert sum(a.controller.guard_turns for a in res.swarm.agents) > 0
+
+
+def test_no_failsafe_while_the_floater_is_heard() -> None:
+    # Issue 12, 10 agents at 10 % loss (seed 5): three lost updates in a row make the Floater
+    # probe an agent only every 5 cycles (floater/scheduler.py), longer than the 4-cycle
+    # failsafe: on main agents surfaced with thrust off for 61 s of the run, outside the fence
+    # too. While the Floater's broadcasts are heard the agent waits 16 cycles (agent/failsafe.py).
+    cfg = load(None, {"behaviour": "rvb-fencing", "shape": "circle:30", "agents": 10,
+                      "seed": 5, "duration_s": 300.0, "channel.loss_base": 0.1,
+                      "output.figure": False})
+    met = run_scenario(cfg).metrics
+    c = met["counters"]
+    assert sum(c["failsafe_time_s_per_agent"].values()) == 0.0, c["failsafe_time_s_per_agent"]
+    assert met["run"]["longest_outside_s"] < 60.0

@@ -290,3 +290,77 @@ def test_fused_range_track_learns_the_doppler_bias_from_the_ranges() -> None:
             errs_plain.append(abs((plain.range_at(t) or 0.0) - (20.0 + 0.3 * t)))
     assert abs(trk.bias - 0.06) < 0.015
     assert max(errs) < 0.5 * max(errs_plain)
+
+
+# ----------------------------------------------------------------------------- fencing guard
+
+
+def test_turn_back_learns_no_side_from_a_half_turn() -> None:
+    # Issue 12, 10 agents on a 10 m fence (seed 5): two settled rates at headings 177 deg apart
+    # (340 then 157 deg), the second lower; the rule took that for "the side is +" and turned
+    # 82 deg onto the outward radial (the agent went 8.8 m out and stayed 126 s). The sign of
+    # a half turn is arbitrary: it must not teach the side.
+    from agent.controllers import RangeUpdate, RvbFencingTurnBack
+
+    c = RvbFencingTurnBack(10.0)
+    d = math.radians
+    seq = [(100.0, 4.0, 340.0), (110.7, 7.5, 340.0),  # inside: the agent's speed, 0.33 m/s
+           (177.2, 13.00, 340.0), (187.9, 13.44, 340.0), (198.5, 11.56, 157.0),
+           (209.1, 11.04, 157.0)]
+    out = None
+    for t, r, psi in seq:
+        c._cmd = d(psi)  # settled on the heading that produced the rate
+        out = c.on_range(RangeUpdate(t=t, range_m=r, range_rate_mps=None, heading_rad=d(psi),
+                                     current_heading_rad=d(psi)))
+    assert out is not None and out.heading_cmd_rad is not None
+    turn = math.degrees(math.remainder(out.heading_cmd_rad - d(157.0), 2 * math.pi))
+    assert c._side == 0
+    assert abs(turn) <= 20.0 + 1e-9, turn  # a probe (Alg. 1's step), not a jump to one side
+
+
+def _walk(dr: object, legs: list[tuple[float, float]], u: float = 0.34, t0: float = 0.0,
+          x0: float = 5.0, y0: float = 2.0,
+          range_every: float = 10.0) -> tuple[float, float, float]:
+    """Drive a point agent along ``legs`` (heading deg, seconds), feed ``dr`` the compass every
+    1 s and the true range every ``range_every`` s. Returns the final (t, x, y)."""
+    t, x, y = t0, x0, y0
+    next_r = t0
+    for heading, dur in legs:
+        psi = math.radians(heading)
+        for _ in range(int(dur)):
+            if t >= next_r:
+                dr.on_range(t, math.hypot(x, y))
+                next_r += range_every
+            dr.propagate(t, psi, u)  # the compass after an instant turn (same time: no leg)
+            t += 1.0
+            x, y = x + u * math.cos(psi), y + u * math.sin(psi)
+            dr.propagate(t, psi, u)
+    return t, x, y
+
+
+def test_dead_reckoning_finds_the_bearing_from_ranges_and_the_compass() -> None:
+    from agent.estimator import DeadReckoning
+
+    dr = DeadReckoning()
+    dr.propagate(0.0, 0.0, 0.34)
+    # A straight leg leaves the mirror about it open; the turn resolves it.
+    t, x, y = _walk(dr, [(30.0, 25), (120.0, 25), (200.0, 20)])
+    assert dr.resolved
+    px, py, _ = dr.predict(t)[0]
+    assert math.hypot(px - x, py - y) < 0.3
+    assert dr.worst_range(t) == pytest.approx(math.hypot(x, y), abs=0.3)
+    h = dr.inbound_heading(t)
+    assert h is not None and math.cos(h - math.atan2(-y, -x)) > 0.99  # straight at the Floater
+
+
+def test_dead_reckoning_inbound_heading_closes_under_both_mirrors() -> None:
+    from agent.estimator import DeadReckoning
+
+    dr = DeadReckoning()
+    dr.propagate(0.0, 0.0, 0.34)
+    t, _, _ = _walk(dr, [(40.0, 25)])  # one straight leg: two mirror hypotheses
+    assert dr.ready and not dr.resolved and len(dr.predict(t)) == 2
+    h = dr.inbound_heading(t)
+    assert h is not None
+    for hx, hy, _ in dr.predict(t):
+        assert -(hx * math.cos(h) + hy * math.sin(h)) / math.hypot(hx, hy) > 0.3
