@@ -865,8 +865,10 @@ class MicroModemModemDevice(_ModemDevice):
         now = time.time()
         toa = time.strftime("%Y%m%d%H%M%S", time.gmtime(now)) + f".{int(now % 1 * 1e6):06d}"
         # The channel's Doppler is positive when the two separate; the modem's Doppler speed
-        # is positive when they come closer (a compression of the signal).
-        dop = 0.0 if doppler_mps is None else -doppler_mps
+        # is positive when they come closer (a compression of the signal), and it is printed
+        # with one decimal (mm.DOPPLER_RESOLUTION_MPS): what the modem reports, not the channel.
+        res = mm.doppler_resolution(6)
+        dop = 0.0 if doppler_mps is None else round(round(-doppler_mps / res) * res, 6) + 0.0
         return mm.CycleStats(mode=mm.RX_GOOD, toa=toa, rate=rate, src=src, dest=dest,
                              packet_type=ptype, nframes=nframes, bad_frames=0,
                              snr_in_db=snr, snr_out_db=max(0.0, snr - 2.0),

@@ -13,10 +13,17 @@ The processes are those of ``hsurf sim`` with two changes:
 
 Everything else (the clock, the router, the credentials, the recorded truth and the metrics) is
 ``hsurf sim``'s, so the two runs of one scenario can be compared (``docs/benchmarks.md``).
+
+One scenario change, :func:`modem_scenario`: with Micro-Modems the channel's Doppler resolution
+is at least the one the modem prints in ``$CACST`` (0.1 m/s), so that the emulated modems, the
+driver and the agents' noise model (``agent/range_rate.py``, ``RateNoise``) all hold what the
+real modem gives; ``hsurf run --set channel.doppler_resolution_mps=0.1`` is the same scenario
+in one process.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -24,10 +31,24 @@ from typing import Any
 from acoustic_channel_emulator.channel import get_profile
 from common.config import ScenarioConfig
 from common.keys import FLOATER, agent_node
+from common.protocols import micromodem as mm
 from hsurf.deploy import MODEM_BROADCAST, to_toml
 
 HIL_MODEMS = tuple(MODEM_BROADCAST)
 GPS_DATUM = (43.7, 10.4)
+
+
+def modem_scenario(cfg: ScenarioConfig, modem: str) -> ScenarioConfig:
+    """``cfg`` as the modems of ``--hil-modem modem`` can run it: a Micro-Modem reports its
+    Doppler speed to 0.1 m/s (:data:`common.protocols.micromodem.DOPPLER_RESOLUTION_MPS`), so
+    a finer channel resolution becomes that one (the Doppler off, or coarser: unchanged)."""
+    if modem != "micromodem":
+        return cfg
+    p = get_profile(cfg.profile, **cfg.channel)
+    if not p.doppler or p.doppler_resolution_mps >= mm.DOPPLER_RESOLUTION_MPS:
+        return cfg
+    return dataclasses.replace(
+        cfg, channel={**cfg.channel, "doppler_resolution_mps": mm.DOPPLER_RESOLUTION_MPS})
 
 
 def addresses(cfg: ScenarioConfig) -> dict[str, int]:

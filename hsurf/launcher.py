@@ -747,6 +747,10 @@ def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None
         raise LaunchError("--hil runs on the scaled clock (serial devices cannot wait)")
     if time_scale is None:
         time_scale = 10.0
+    if hil is not None:  # what the emulated modems can report (a Micro-Modem's Doppler: 0.1 m/s)
+        from hsurf.hil import modem_scenario
+
+        cfg = modem_scenario(cfg, hil)
     out = Path(out).resolve()  # the nodes' command lines name absolute paths (logs/<node>.cmd)
     out.mkdir(parents=True, exist_ok=True)
     listen = listen or f"tcp/127.0.0.1:{free_tcp_port()}"

@@ -86,6 +86,7 @@ from common.protocols.nmea import (
 
 __all__ = [
     "BROADCAST",
+    "DOPPLER_RESOLUTION_MPS",
     "MAX_ADDRESS",
     "MAX_FRAME_BYTES",
     "RATES",
@@ -117,6 +118,7 @@ __all__ = [
     "TxFinished",
     "TxStarted",
     "UnknownSentence",
+    "doppler_resolution",
     "encode_command",
     "encode_event",
 ]
@@ -197,6 +199,21 @@ Command = Ping | CycleInit | TxData | MiniPacket | ConfigQuery | ConfigSet | Api
 RATES: dict[int, tuple[int, int]] = {
     0: (32, 1), 1: (64, 3), 2: (64, 3), 3: (256, 2), 4: (256, 2), 5: (256, 8), 6: (32, 6),
 }
+
+# The resolution of $CACST's Doppler field (m/s) as a Micro-Modem prints it. The classic modem's
+# firmware (CACST version 0 and 6, which is what we emulate and acomms and Goby parse) prints it
+# with one decimal: Goby's logged sentence reads -1.2, the umodem C library's example 0.0, and
+# Goby encodes the field with DCCL precision 1 over -3..3 m/s (mm_driver.proto,
+# ReceiveStatistics.doppler). A Micro-Modem 2's later CACST (version 8) prints two decimals
+# (0.01 in a public 2025 log), which :func:`encode_event` writes for version >= 8.
+DOPPLER_RESOLUTION_MPS = 0.1
+DOPPLER_RESOLUTION_V8_MPS = 0.01
+
+
+def doppler_resolution(version: int) -> float:
+    """The resolution of the Doppler field of a ``$CACST`` of ``version``."""
+    return DOPPLER_RESOLUTION_V8_MPS if version >= 8 else DOPPLER_RESOLUTION_MPS
+
 
 # $CACST packet types and receive modes (Goby's mm_driver.proto PacketType / ReceiveMode).
 PACKET_FSK, PACKET_FSK_MINI, PACKET_PSK, PACKET_PSK_MINI = 1, 2, 3, 4
@@ -329,7 +346,9 @@ class CycleStats:
 
     ``toa`` is the time of arrival on the modem's clock (``YYYYMMDDhhmmss.ffffff`` for
     version 6); ``doppler_mps`` the radial speed measured on the packet, m/s, positive when the
-    two modems come closer (a Doppler *compression*); ``dqf`` the data quality factor 0..255.
+    two modems come closer (a Doppler *compression*), written with the resolution of the
+    version (:func:`doppler_resolution`: 0.1 m/s, one decimal, before version 8); ``dqf`` the
+    data quality factor 0..255.
     """
 
     mode: int
@@ -787,10 +806,11 @@ def encode_event(ev: Event) -> bytes:
 
 
 def _cst_fields(c: CycleStats) -> tuple[object, ...]:
+    dop = f"{c.doppler_mps:.2f}" if c.version >= 8 else f"{c.doppler_mps:.1f}"
     body = (c.mfd_peak, c.mfd_pow, c.mfd_ratio, c.spl, c.agn, 0, 0, 0, 0, c.rate, c.src, c.dest,
             c.psk_error, c.packet_type, c.nframes, c.bad_frames, c.snr_rss,
             f"{c.snr_in_db:.1f}", f"{c.snr_out_db:.1f}", f"{c.snr_sym_db:.1f}",
-            f"{c.mse_db:.1f}", c.dqf, f"{c.doppler_mps:.2f}", c.noise, c.carrier_hz,
+            f"{c.mse_db:.1f}", c.dqf, dop, c.noise, c.carrier_hz,
             c.bandwidth_hz)
     if c.version >= 6:
         return (c.version, c.mode, c.toa, c.clock_mode, *body)

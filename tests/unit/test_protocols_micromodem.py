@@ -330,10 +330,28 @@ def test_cacst_version_6_is_what_acomms_reads() -> None:
                       packet_type=3, nframes=8, bad_frames=0, snr_in_db=12.5, snr_out_db=10.0,
                       mse_db=-9.5, dqf=180, doppler_mps=0.42)
     theirs = AcommsCycleStats.from_nmea_msg(Message(encode_event(c).decode()))
+    # The Doppler field has the classic modem's one decimal (0.1 m/s).
     assert (theirs["rate_num"], theirs["src"], theirs["dest"], theirs["num_frames"],
             theirs["bad_frames_num"], theirs["dqf"], theirs["dop"], theirs["snr_in"]) == \
-        (5, 2, 1, 8, 0, 180, 0.42, 12.5)
+        (5, 2, 1, 8, 0, 180, 0.4, 12.5)
     assert theirs["toa"].microsecond == 250000
+
+
+def test_cacst_doppler_has_the_resolution_of_its_version() -> None:
+    # Versions 0 and 6 (the classic Micro-Modem: Goby's logged "-1.2", DCCL precision 1) print
+    # one decimal; version 8 (a Micro-Modem 2's, "0.01" in a public log) two.
+    base = dict(mode=0, toa="20260101120000.250000", rate=1, src=2, dest=1, packet_type=3,
+                nframes=1, bad_frames=0, snr_in_db=12.5, snr_out_db=10.0, mse_db=-9.5, dqf=180,
+                doppler_mps=-0.27)
+    assert mm.doppler_resolution(0) == mm.doppler_resolution(6) == mm.DOPPLER_RESOLUTION_MPS
+    assert mm.DOPPLER_RESOLUTION_MPS == 0.1
+    for version, text in ((6, b",-0.3,"), (0, b",-0.3,"), (8, b",-0.27,")):
+        line = encode_event(mm.CycleStats(**base, version=version))  # type: ignore[arg-type]
+        assert text in line
+        p = MicroModemParser()
+        p.receive_data(line)
+        (cst,) = p.events()
+        assert isinstance(cst, mm.CycleStats) and cst.doppler_mps == float(text.strip(b","))
 
 
 def test_the_modem_side_treats_other_commands_as_unknown() -> None:

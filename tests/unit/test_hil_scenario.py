@@ -1,0 +1,31 @@
+"""``hsurf sim --hil``'s scenario: what the emulated modems can report."""
+
+from __future__ import annotations
+
+from acoustic_channel_emulator.channel import get_profile
+from common.config import load
+from common.protocols import micromodem as mm
+from hsurf.hil import modem_scenario
+from hsurf.simulation import rate_noise
+
+
+def test_micromodems_report_doppler_to_a_tenth_and_the_agents_know_it() -> None:
+    cfg = load(None, {"profile": "pool", "range_rate": "doppler"})
+    assert get_profile("pool").doppler_resolution_mps == 0.01
+    hil = modem_scenario(cfg, "micromodem")
+    # The channel, hence the emulated modems, and the agents' noise model: both 0.1 m/s.
+    assert get_profile(hil.profile, **hil.channel).doppler_resolution_mps == \
+        mm.DOPPLER_RESOLUTION_MPS
+    assert rate_noise(hil).doppler_resolution_mps == mm.DOPPLER_RESOLUTION_MPS
+    # The same scenario as `hsurf run --set channel.doppler_resolution_mps=0.1`.
+    assert hil == load(None, {"profile": "pool", "range_rate": "doppler",
+                              "channel.doppler_resolution_mps": 0.1})
+
+
+def test_other_modems_and_coarser_or_no_doppler_are_left_as_they_are() -> None:
+    pool = load(None, {"profile": "pool"})
+    assert modem_scenario(pool, "s2c") is pool
+    coarse = load(None, {"profile": "pool", "channel.doppler_resolution_mps": 0.2})
+    assert modem_scenario(coarse, "micromodem") is coarse
+    paper = load(None, {})  # Doppler off
+    assert modem_scenario(paper, "micromodem") is paper
