@@ -27,6 +27,8 @@ Physics
   answered. If a leg is lost, or the answer comes after ``ping_timeout_s``, ``s`` reports
   ``rx/range {peer, timeout: true}`` at ``ts + ping_timeout_s`` and only then. A second ping
   before the first resolved is rejected (``busy: ping pending``); data may be sent meanwhile.
+  With ``status_airtime_s`` (a modem that sends the status after its answer, as a Micro-Modem's
+  mini-packet) an answer that carries a reply payload lasts that much longer.
   During its turnaround a modem is committed to its answer and rejects transmit requests
   (``busy: answering ping``); a ping received while it is committed is not answered.
 * Broadcasts are delivered to every node that receives them; unicasts only to ``dst`` (the others'
@@ -143,6 +145,7 @@ _FLOAT_RULES: dict[str, tuple[Callable[[float], bool], str]] = {
     "doppler_dropout_prob": (_probability, "a probability in [0, 1]"),
     "floater_wave_mps": (_non_negative, "a finite number >= 0"),
     "floater_wave_period_s": (_positive, "a finite number > 0"),
+    "status_airtime_s": (_non_negative, "a finite number >= 0"),
 }
 _BOOL_FIELDS = ("doppler",)
 
@@ -179,6 +182,12 @@ class ChannelProfile:
     doppler_dropout_prob: float = 0.0  # a delivered packet carries no Doppler
     floater_wave_mps: float = 0.0  # the Floater's transducer moves with the waves: amplitude
     floater_wave_period_s: float = 3.0  # ... and period (linear waves, pi H / T)
+    # The airtime of an agent's status reply when its modem cannot carry it in the ping answer
+    # and sends it right after, as a packet of its own (a Micro-Modem's 13-bit mini-packet: its
+    # ping airtime). 0: the answer carries it (the paper's modem, the S2C's piggy-back message).
+    # With a reply payload set, the answer lasts this much longer; the range is still dated at
+    # the answer's start, and reported when the status has arrived.
+    status_airtime_s: float = 0.0
 
     def __post_init__(self) -> None:
         for name in _FLOAT_RULES:  # accept ints for float fields, as TOML and CLIs give them
@@ -441,7 +450,8 @@ class Medium:
         self._now = -math.inf
         # A modem whose packets hold more (the Micro-Modem's multi-frame packets) raises it.
         self.max_payload_bytes = max_payload_bytes
-        self._max_airtime = max(profile.ping_airtime_s, profile.data_airtime(max_payload_bytes))
+        self._max_airtime = max(profile.ping_airtime_s + profile.status_airtime_s,
+                                profile.data_airtime(max_payload_bytes))
         self.counters: dict[str, int] = dict.fromkeys(_COUNTERS, 0)
         self._links: dict[tuple[str, str], list[float]] = {}  # Doppler: [bias, ar, t_last]
         self._doppler_rng: np.random.Generator | None = None
@@ -677,7 +687,8 @@ class Medium:
             assert tx.exchange is not None
             pr = self._pos(node)
             tx.exchange.d_forward = math.hypot(pr[0] - tx.src_pos[0], pr[1] - tx.src_pos[1])
-            m.answer_until = now + p.turnaround_s + p.ping_airtime_s
+            m.answer_until = now + p.turnaround_s + p.ping_airtime_s + (
+                p.status_airtime_s if m.reply else 0.0)
             out.append(Output(node, "ping", PingEvent(src=tx.src, t=now)))
             self._schedule(now + p.turnaround_s, "answer", (node, tx.exchange))
         elif tx.kind == "answer":
@@ -794,7 +805,11 @@ class Medium:
         out.append(
             Output(node, "status", ModemStatus(state="busy", t=now, reason="answering ping"))
         )
-        self._transmit(now, node, "answer", ex.src, m.reply, self.profile.ping_airtime_s, ex)
+        p = self.profile
+        # A modem that sends the status after its answer (status_airtime_s) holds the water
+        # that much longer; the pinger has the range once both are in.
+        airtime = p.ping_airtime_s + (p.status_airtime_s if m.reply else 0.0)
+        self._transmit(now, node, "answer", ex.src, m.reply, airtime, ex)
 
     def _on_timeout(self, ex: _Exchange, out: list[Output]) -> None:
         if ex.resolved:

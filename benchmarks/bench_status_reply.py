@@ -9,7 +9,10 @@ the ping request to the range event is measured:
   whole window: mini-packet airtime + 2 tt + 0.3 s margin);
 * Micro-Modem with ``tx/reply``: the agent's mini-packet follows its answer; the range goes out
   when it arrives;
-* the same ping without any status hold (the range published at ``$CAMPR``): the reference.
+* the same ping without any status hold (the range published at ``$CAMPR``): the reference;
+* the whole status (heading, depth and flags too) by an uplink poll after that ping
+  (``MicroModemDriver.poll``: the Floater's cycle init, the agent's data packet): the ping
+  without hold plus the time from the poll to the status's ``rx/unicast``.
 
     python benchmarks/bench_status_reply.py [--pings 20]     (the pool profile)
 """
@@ -63,6 +66,34 @@ def measure(pings: int, *, reply: bool, hold: bool) -> list[float]:
     return out
 
 
+def measure_poll(pings: int) -> list[float]:
+    """Uplink polls of agent1's whole status: the poll -> the status's rx/unicast, each."""
+    out: list[float] = []
+
+    async def main(loop: VirtualTimeLoop) -> None:
+        b = Bench(loop)
+        fl = b.modem("floater")
+        b.modem("agent1")
+        uni = b.bus.subscribe(b.keys.modem_rx("floater", "unicast"))
+        await asyncio.sleep(1.0)
+        st = acoustic.StatusReply(behaviour=acoustic.BEHAVIOURS[0],
+                                  state=acoustic.AGENT_STATES[1], cmd_seq=7,
+                                  heading_rad=1.0, depth_m=1.5, flags=1)
+        b.put("agent1", "reply", m.ReplyPayload(payload=acoustic.encode_status(st)))
+        await asyncio.sleep(0.1)
+        for _ in range(pings):
+            t0 = b.clock.now()
+            assert fl.poll("agent1")
+            ev = m.decode(m.UnicastEvent, (await next_sample(uni)).payload)
+            assert ev.payload == acoustic.encode_status(st)
+            out.append(b.clock.now() - t0)
+            await asyncio.sleep(1.5)
+        await b.close()
+
+    run_bench(main)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--pings", type=int, default=20)
@@ -74,6 +105,8 @@ def main() -> None:
                               ("hold, agent sends no status", False, True)):
         med = statistics.median(measure(a.pings, reply=reply, hold=hold))
         rows.append((name, med))
+    rows.append(("whole status by uplink poll after the ping",
+                 ref + statistics.median(measure_poll(a.pings))))
     print("| Micro-Modem, pool profile, agent at 50 m | ping -> range, median (s) "
           "| cost on the slot (s) |")
     print("|---|---|---|")

@@ -17,8 +17,9 @@ Everything else (the clock, the router, the credentials, the recorded truth and 
 One scenario change, :func:`modem_scenario`: with Micro-Modems the channel's Doppler resolution
 is at least the one the modem prints in ``$CACST`` (0.1 m/s), so that the emulated modems, the
 driver and the agents' noise model (``agent/range_rate.py``, ``RateNoise``) all hold what the
-real modem gives; ``hsurf run --set channel.doppler_resolution_mps=0.1`` is the same scenario
-in one process.
+real modem gives, and the status reply's mini-packet has its airtime (``status_airtime_s``);
+``hsurf run --set channel.doppler_resolution_mps=0.1 --set channel.status_airtime_s=0.15`` (the
+pool profile) is the same scenario in one process.
 """
 
 from __future__ import annotations
@@ -39,16 +40,25 @@ GPS_DATUM = (43.7, 10.4)
 
 
 def modem_scenario(cfg: ScenarioConfig, modem: str) -> ScenarioConfig:
-    """``cfg`` as the modems of ``--hil-modem modem`` can run it: a Micro-Modem reports its
-    Doppler speed to 0.1 m/s (:data:`common.protocols.micromodem.DOPPLER_RESOLUTION_MPS`), so
-    a finer channel resolution becomes that one (the Doppler off, or coarser: unchanged)."""
+    """``cfg`` as the modems of ``--hil-modem modem`` run it, so that ``hsurf run`` of the
+    returned scenario models the same modem. For Micro-Modems:
+
+    * the Doppler resolution is at least the 0.1 m/s the modem prints in ``$CACST``
+      (:data:`common.protocols.micromodem.DOPPLER_RESOLUTION_MPS`; the Doppler off: unchanged);
+    * ``status_airtime_s`` is its mini-packet's airtime (the profile's ping airtime): the agent's
+      status follows the ping answer as a 13-bit mini-packet (``common/drivers/micromodem.py``),
+      which the in-process channel then charges as well.
+
+    Other modems, and fields already set coarser or longer, are left as they are."""
     if modem != "micromodem":
         return cfg
     p = get_profile(cfg.profile, **cfg.channel)
-    if not p.doppler or p.doppler_resolution_mps >= mm.DOPPLER_RESOLUTION_MPS:
-        return cfg
-    return dataclasses.replace(
-        cfg, channel={**cfg.channel, "doppler_resolution_mps": mm.DOPPLER_RESOLUTION_MPS})
+    channel = dict(cfg.channel)
+    if p.doppler and p.doppler_resolution_mps < mm.DOPPLER_RESOLUTION_MPS:
+        channel["doppler_resolution_mps"] = mm.DOPPLER_RESOLUTION_MPS
+    if p.status_airtime_s < p.ping_airtime_s:
+        channel["status_airtime_s"] = p.ping_airtime_s
+    return cfg if channel == cfg.channel else dataclasses.replace(cfg, channel=channel)
 
 
 def addresses(cfg: ScenarioConfig) -> dict[str, int]:

@@ -130,6 +130,8 @@ class MicroModemDriver(SerialModemDriver):
         self.turnaround_s = getattr(self, "turnaround_s", 0.05)
         self.address_confirmed = False
         self._reply: bytes | None = getattr(self, "_reply", None)
+        # Uplinks (another modem polled us for our data): answered, or not (nothing to send).
+        self.uplinks: dict[str, int] = getattr(self, "uplinks", {"answered": 0, "unanswered": 0})
         self._last_heard: float | None = None
         self._rev_seen = getattr(self, "_rev_seen", False)
         w = getattr(self, "_watchdog", None)
@@ -382,6 +384,9 @@ class MicroModemDriver(SerialModemDriver):
     def _data_request(self, ev: mm.DataRequest) -> None:
         c = next((c for c in self._cycles if c.dest == ev.dest and c.loaded < len(c.frames)
                   and ev.frame == c.loaded + 1), None)
+        if c is None and ev.src == self.address:
+            self._uplink(ev)
+            return
         if c is None or ev.src != self.address:
             self.device_error("unexpected_data_request", ev)
             return
@@ -393,6 +398,33 @@ class MicroModemDriver(SerialModemDriver):
             return
         c.loaded += 1
         self.write(self.codec.send(mm.TxData(self.address, c.dest, False, frame)))
+
+    def poll(self, dst: str) -> bool:
+        """Poll ``dst`` for its data with an uplink (``$CCCYC,0,<dst>,<ours>,<rate>,0,1``, as a
+        polling host such as Goby's AMAC does): ``dst``'s modem asks its host for a frame, and
+        the frame comes back as an ``rx/unicast`` from ``dst``; an agent's driver answers with
+        its whole status reply (:meth:`_uplink`). False if the request could not be written.
+        (The Floater's TDMA scheduler does not poll: it has no slot for it, docs/drivers.md.)"""
+        try:
+            cmd = self.codec.send(mm.CycleInit(self.book.address(dst), self.address, self.rate,
+                                               False, 1))
+        except (AddressError, mm.LocalProtocolError) as e:
+            self.status("error", f"bad request: {e}")
+            return False
+        return bool(self.write(cmd))
+
+    def _uplink(self, ev: mm.DataRequest) -> None:
+        """Another modem polled us (an uplink: its ``$CCCYC`` named us as the source, so our
+        modem asks for our data): an agent answers with its whole status reply, 6 bytes with
+        heading, depth and flags, which a mini-packet's 13 bits cannot hold. A node with
+        nothing to say (no status yet, or more than the frame holds) does not answer: its modem
+        gives up after its ``DTO`` and sends nothing."""
+        data = self._reply or b""
+        if not data or len(data) > ev.nbytes:
+            self.uplinks["unanswered"] += 1
+            return
+        self.uplinks["answered"] += 1
+        self.write(self.codec.send(mm.TxData(self.address, ev.dest, False, data)))
 
     def _echo(self, ev: mm.Echo) -> None:
         if ev.address == "CATXD":

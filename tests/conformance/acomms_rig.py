@@ -33,6 +33,8 @@ from acoustic_channel_emulator.world import World
 from agent.plant import PlantParams
 from common.bus import InProcessBus
 from common.clock import ScaledClock
+from common.drivers.micromodem import MicroModemDriver
+from common.drivers.modem import AddressBook, ModemSettings
 from common.keys import Keys
 
 SCALE = 4.0
@@ -53,6 +55,8 @@ class AcommsRig:
     modems: dict[str, Micromodem] = field(default_factory=dict)
     bridges: list[Any] = field(default_factory=list)
     log: UnifiedLog | None = None
+    bus: InProcessBus | None = None
+    drivers: dict[str, MicroModemDriver] = field(default_factory=dict)  # ours, not acomms
 
     def call(self, fn: Callable[[], Any]) -> Any:
         """Run ``fn`` on the emulator's loop and return its result."""
@@ -111,7 +115,9 @@ async def _bridge(pty: PtyEndpoint, url: str) -> asyncio.StreamWriter:
 
 @contextlib.contextmanager
 def acomms_rig(tmp: Path, transport: str, *, respond_to_uplinks: bool = True,
-               **profile: Any) -> Iterator[AcommsRig]:
+               ours: tuple[str, ...] = (), **profile: Any) -> Iterator[AcommsRig]:
+    """The rig; the nodes in ``ours`` are driven by our :class:`MicroModemDriver` (on the
+    emulator's loop, on the same bus) instead of acomms."""
     loop = asyncio.new_event_loop()
     thread = threading.Thread(target=loop.run_forever, name="emulator", daemon=True)
     thread.start()
@@ -129,9 +135,10 @@ def acomms_rig(tmp: Path, transport: str, *, respond_to_uplinks: bool = True,
     spec = {"addresses": ADDRESSES, "devices": devices}
     clock = ScaledClock(epoch=time.time(), scale=SCALE)
 
+    bus = InProcessBus()
+
     async def start() -> tuple[DeviceServer, list[Any]]:
-        srv = DeviceServer(InProcessBus(), clock, Keys("t"), world, prof,
-                           np.random.default_rng(1), spec)
+        srv = DeviceServer(bus, clock, Keys("t"), world, prof, np.random.default_rng(1), spec)
         await srv.start()
         asyncio.get_running_loop().create_task(srv.run())
         bridges: list[Any] = []
@@ -145,9 +152,19 @@ def acomms_rig(tmp: Path, transport: str, *, respond_to_uplinks: bool = True,
     srv, bridges = asyncio.run_coroutine_threadsafe(start(), loop).result(10)
     name = f"acomms_{transport}_{id(srv)}"
     log = UnifiedLog(log_path=str(tmp / "acomms_logs"), rootname=name)
-    rig = AcommsRig(tmp, transport, loop, srv, bridges=bridges, log=log)
+    rig = AcommsRig(tmp, transport, loop, srv, bridges=bridges, log=log, bus=bus)
     try:
+        for n in ours:
+            settings = ModemSettings(url=str(tmp / f"{n}-modem"), baudrate=19200,
+                                     book=AddressBook(ADDRESSES, 0),
+                                     airtime_s=prof.data_airtime_s,
+                                     reply_airtime_s=prof.ping_airtime_s)
+            drv = MicroModemDriver(bus, clock, Keys("t"), n, settings)
+            rig.drivers[n] = drv
+            loop.call_soon_threadsafe(lambda d=drv: loop.create_task(d.run()))
         for n in ADDRESSES:
+            if n in ours:
+                continue
             mod = Micromodem(name=n, unified_log=log, respond_to_uplinks=respond_to_uplinks)
             mod.connect_serial(str(tmp / f"{n}-modem"), 19200)
             rig.modems[n] = mod
@@ -156,6 +173,8 @@ def acomms_rig(tmp: Path, transport: str, *, respond_to_uplinks: bool = True,
         for mod in rig.modems.values():
             with contextlib.suppress(Exception):
                 mod.disconnect()
+        for drv in rig.drivers.values():
+            loop.call_soon_threadsafe(drv.stop)
 
         async def stop() -> None:
             srv.stop()

@@ -210,3 +210,37 @@ def test_a_reception_is_dated_when_the_packet_ended_within_10_ms(kind: str) -> N
         await b.close()
 
     run_bench(main)
+
+
+def test_an_uplink_poll_brings_the_agents_whole_status() -> None:
+    # A mini-packet holds 13 bits (command sequence, state, behaviour); an uplink poll brings the
+    # whole 6-byte status reply, heading, depth and flags too.
+    async def main(loop: VirtualTimeLoop) -> None:
+        b = Bench(loop)
+        fl = b.modem("floater")
+        ag = b.modem("agent1")
+        uni = b.bus.subscribe(b.keys.modem_rx("floater", "unicast"))
+        await asyncio.sleep(1.0)
+        assert fl.poll("agent1")  # nothing to send yet: the agent does not answer
+        with pytest.raises(asyncio.TimeoutError):
+            await next_sample(uni, within_s=8.0)
+        assert ag.uplinks == {"answered": 0, "unanswered": 1}
+        st = acoustic.StatusReply(behaviour="heb-milling", state="failsafe", cmd_seq=201,
+                                  heading_rad=1.0, depth_m=2.3, flags=3)
+        b.put("agent1", "reply", m.ReplyPayload(payload=acoustic.encode_status(st)))
+        await asyncio.sleep(0.1)
+        t0 = b.clock.now()
+        fl.poll("agent1")
+        ev = m.decode(m.UnicastEvent, (await next_sample(uni)).payload)
+        assert ev.src == "agent1" and ev.payload == acoustic.encode_status(st)
+        back = acoustic.decode(ev.payload)
+        assert isinstance(back, acoustic.StatusReply)
+        assert (back.depth_m, back.flags, back.cmd_seq) == (2.3, 3, 201)
+        assert back.heading_rad == pytest.approx(1.0, abs=0.013)  # 360/256 degree units
+        assert ag.uplinks["answered"] == 1
+        # What a poll costs (pool profile: its cycle init, the agent's packet and the lines):
+        # about 1.4 s, against 0.18 s for the status mini-packet (docs/drivers.md).
+        assert 1.0 < b.clock.now() - t0 < 2.5
+        await b.close()
+
+    run_bench(main)

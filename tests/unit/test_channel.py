@@ -151,6 +151,27 @@ def test_ping_exchange_timing_to_the_microsecond() -> None:
     assert sim.medium.counters["delivered"] == 2
 
 
+@pytest.mark.parametrize("reply", [b"\x07", b""])
+def test_a_status_sent_after_the_answer_costs_its_airtime_not_the_ranges_date(
+        reply: bytes) -> None:
+    # status_airtime_s: the answering modem sends the status as a packet of its own after the
+    # answer (a Micro-Modem's mini-packet); only an answer with a reply payload is longer.
+    sim = Sim(ideal(status_airtime_s=0.15),
+              {"floater": ((0.0, 0.0), STILL), "agent1": ((300.0, 400.0), STILL)})
+    if reply:
+        sim.request(0.0, "agent1", "reply", payload=reply)
+    sim.request(10.0, "floater", "ping", "agent1")
+    sim.run()
+    t_answer = 10.0 + 0.15 + 500.0 / C + 0.1
+    ((tr, out),) = sim.got("floater", "range")
+    assert tr == pytest.approx(t_answer + 0.15 + (0.15 if reply else 0.0) + 500.0 / C, abs=US)
+    assert isinstance(out.message, RangeEvent)
+    assert out.message.t == pytest.approx(t_answer, abs=US)
+    assert out.message.range_m == pytest.approx(500.0, abs=1e-9)
+    assert statuses(sim, "agent1")[-1][:2] == (
+        pytest.approx(t_answer + 0.15 + (0.15 if reply else 0.0), abs=US), "idle")
+
+
 def test_broadcast_timing_to_the_microsecond_and_per_byte_airtime() -> None:
     prof = ideal(data_airtime_s=0.5, data_airtime_per_byte_s=0.01)
     sim = Sim(

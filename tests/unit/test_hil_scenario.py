@@ -17,15 +17,20 @@ def test_micromodems_report_doppler_to_a_tenth_and_the_agents_know_it() -> None:
     assert get_profile(hil.profile, **hil.channel).doppler_resolution_mps == \
         mm.DOPPLER_RESOLUTION_MPS
     assert rate_noise(hil).doppler_resolution_mps == mm.DOPPLER_RESOLUTION_MPS
-    # The same scenario as `hsurf run --set channel.doppler_resolution_mps=0.1`.
+    # The status mini-packet's airtime is charged in one process too.
+    assert get_profile(hil.profile, **hil.channel).status_airtime_s == 0.15
+    # The same scenario as `hsurf run --set channel.doppler_resolution_mps=0.1 --set
+    # channel.status_airtime_s=0.15`.
     assert hil == load(None, {"profile": "pool", "range_rate": "doppler",
-                              "channel.doppler_resolution_mps": 0.1})
+                              "channel.doppler_resolution_mps": 0.1,
+                              "channel.status_airtime_s": 0.15})
 
 
 def test_other_modems_and_coarser_or_no_doppler_are_left_as_they_are() -> None:
     pool = load(None, {"profile": "pool"})
     assert modem_scenario(pool, "s2c") is pool
-    coarse = load(None, {"profile": "pool", "channel.doppler_resolution_mps": 0.2})
+    coarse = load(None, {"profile": "pool", "channel.doppler_resolution_mps": 0.2,
+                         "channel.status_airtime_s": 0.3})
     assert modem_scenario(coarse, "micromodem") is coarse
-    paper = load(None, {})  # Doppler off
+    paper = load(None, {})  # Doppler off, pings of no airtime
     assert modem_scenario(paper, "micromodem") is paper
