@@ -78,7 +78,10 @@ def floater_rig(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPat
 def test_an_acomms_host_polls_our_agent_for_its_whole_status(agent_rig: AcommsRig) -> None:
     rig = agent_rig
     _put(rig, "agent1", "reply", m.ReplyPayload(payload=acoustic.encode_status(STATUS)))
-    time.sleep(0.2)
+    deadline = time.monotonic() + 30.0
+    while rig.drivers["agent1"]._reply != acoustic.encode_status(STATUS):  # the bus delivered
+        assert time.monotonic() < deadline, "the driver never got its tx/reply"
+        time.sleep(0.05)
     fl = rig.modems["floater"]
     fl.send_uplink_request(ADDRESSES["agent1"], rate_num=1)  # $CCCYC,0,2,1,1,0,1
     data = fl.wait_for_data_packet(timeout=20)
