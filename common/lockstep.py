@@ -84,10 +84,14 @@ MASTER_GRACE_S = 3.0
 _CC = zenoh.CongestionControl
 # One priority for everything a lockstep process publishes (see the module doc): FIFO across
 # keys. BLOCK where a loss would break the barrier or the results; telemetry stays DROP (nobody
-# in the simulation reads it, and a dead dashboard must not stall the run).
+# in the simulation reads it, and a dead dashboard must not stall the run). None is express:
+# Zenoh's batching costs no latency on a free link (it sends what is queued at once) and a put
+# then costs the publisher a few microseconds instead of an immediate write of its own (about
+# 90 us: docs/benchmarks.md); the master puts tens of thousands of truth samples and grants.
 LOCKSTEP_PRIORITY = zenoh.Priority.DATA
-_LOSSLESS = QoS(_CC.BLOCK, LOCKSTEP_PRIORITY, True)
-_LOSSY = QoS(_CC.DROP, LOCKSTEP_PRIORITY, True)
+LOCKSTEP_EXPRESS = False
+_LOSSLESS = QoS(_CC.BLOCK, LOCKSTEP_PRIORITY, LOCKSTEP_EXPRESS)
+_LOSSY = QoS(_CC.DROP, LOCKSTEP_PRIORITY, LOCKSTEP_EXPRESS)
 
 
 def lockstep_qos(key: str) -> QoS:
@@ -131,11 +135,15 @@ class _LockstepSelector(selectors.DefaultSelector):
             loop.advance(timeout)
             return ready
         nxt = loop.next_timer()
+        blocked = False
         while True:
             if coord.on_idle(loop.time(), nxt) == PROCEED:
                 return []
             if coord.free:
                 return []
+            if not blocked:  # a wait for another process (diagnostics: round trips)
+                blocked = True
+                coord.blocks += 1
             ready = super().select(coord.poll_s)
             if ready:
                 return ready
@@ -328,6 +336,8 @@ class Coordinator:
         self.free = False  # set when the run is over: the loop goes back to plain virtual time
         self.finished: asyncio.Future[str] = loop.create_future()
         self.grants = 0
+        self.blocks = 0  # times the loop had to wait for another process
+        self.reports = 0  # reports sent (a node) or taken (the master)
         self.order_errors = 0  # samples that overtook a grant or a report (must stay 0)
         self.truth: collections.Counter[str] = collections.Counter()
         trace = os.environ.get("HSURF_LOCKSTEP_TRACE")  # a folder: one event file per process
@@ -429,6 +439,7 @@ class NodeClock(Coordinator):
         self.inbox.append(g)
 
     def _report(self, now: float, next_t: float | None, join: bool) -> None:
+        self.reports += 1
         r = m.ClockReport(node=self.node, t=now, next_t=next_t, sent=self.sent,
                           received=self.received, incarnation=self.incarnation, join=join)
         self.bus.put(self._k_report, r.encode())
@@ -438,6 +449,8 @@ class NodeClock(Coordinator):
             if s.key != self._k_master:
                 continue  # a wildcard token (hsurf/f/alive/*) is not the master's
             if s.payload == b"+":
+                if not self.master_seen:
+                    self._join_sent = -math.inf  # a master (re)appeared: ask it at once
                 self.master_seen = True
                 self._master_gone_wall = None
             elif self.master_seen and self._master_gone_wall is None:
@@ -479,7 +492,8 @@ class NodeClock(Coordinator):
                 self.received += 1
             return PROCEED
         if not self.joined.done():
-            # Ask for the present (again every few seconds, in case the master came up later).
+            # Ask for the present; again as soon as the master's token appears (its inbox is
+            # declared before its token), and every few seconds in case a join was lost.
             wall = time.monotonic()
             if wall - self._join_sent > 2.0:
                 self._join_sent = wall
@@ -654,6 +668,7 @@ class MasterClock(Coordinator):
                       r.sent, mem.recv_from)
         mem.sent, mem.received, mem.next_t, mem.t = r.sent, r.received, r.next_t, r.t
         mem.reported = True
+        self.reports += 1
 
     def _take_alive(self, now: float) -> None:
         while (s := self._alive.get_nowait()) is not None:

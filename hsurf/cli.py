@@ -244,7 +244,14 @@ def cmd_node(a: argparse.Namespace) -> int:
         from hsurf.deploy import cmd_configured
 
         return cmd_configured(a)
-    cfg = load(None) if kind == "router" else load(a.scenario, _overrides(a))
+    if kind == "router":
+        # A router runs no scenario: the bare defaults (only its fleet is read), not load(),
+        # whose checks import numpy and the channel profiles (start-up of hsurf sim).
+        from common.config import ScenarioConfig
+
+        cfg = ScenarioConfig()
+    else:
+        cfg = load(a.scenario, _overrides(a))
     zcfg = None
     if a.zenoh_config:
         try:

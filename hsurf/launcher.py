@@ -659,6 +659,7 @@ async def _follow_lockstep(launcher: Launcher, bus: Any, progress: Any, rec: Any
     t = 0.0
     n = 0
     t_wall = time.monotonic()
+    ready_at: float | None = None  # Unix time of the master's first grant (t = 0 to every node)
     last_progress = -math.inf
     step = max(1.0, launcher.cfg.duration_s / 100)
     while True:
@@ -668,6 +669,8 @@ async def _follow_lockstep(launcher: Launcher, bus: Any, progress: Any, rec: Any
         if s.key != keys.clock_progress():
             continue  # a wildcard key (hsurf/f/clock/*) is not the master's progress
         g = m.decode(m.ClockGrant, s.payload, s.key)
+        if ready_at is None:
+            ready_at = time.time()
         n += 1
         t = max(t, g.t)
         granted[0] = t
@@ -691,6 +694,7 @@ async def _follow_lockstep(launcher: Launcher, bus: Any, progress: Any, rec: Any
                 got = {k: len(rec.rows.get(k, ())) for k in want}
                 raise LaunchError(f"ground truth incomplete after the end: {got} of {want}")
             return {"progress_samples": n, "end_t": t, "wall_s": round(wall, 3),
+                    "ready_at": ready_at,
                     "sim_s_per_wall_s": round(t / wall, 1) if wall > 0 else None,
                     "events": g.events or []}
 
@@ -835,6 +839,10 @@ def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None
     if "alive_at" in st.info:
         # Start-up: from spawning the router to every node's token (the processes start together).
         st.info["startup_s"] = round(st.info.pop("alive_at") - t_wall, 3)
+    ready_at = (st.info.get("lockstep") or {}).pop("ready_at", None)
+    if ready_at is not None:
+        # Lockstep: from spawning the router to the master's t = 0 grant (every node joined).
+        st.info["ready_s"] = round(ready_at - t_wall, 3)
     dist: dict[str, Any] = {
         "clock": clock, "wall_s": round(time.time() - t_wall, 2),
         "exit_codes": codes, "stop_s": round(stop_s, 3), "listen": listen,

@@ -22,13 +22,25 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
 from common.clock import ScaledClock
 from common.config import ConfigError, ScenarioConfig
 from common.keys import FLOATER, Keys, agent_node
 
 log = logging.getLogger("hsurf.nodes")
+
+
+def since_process_start() -> float:
+    """Wall seconds since this process was created (Linux: ``/proc/self/stat``; elsewhere since
+    this module was imported): the start-up phases of a lockstep node (``HSURF_LOCKSTEP_STATS``)."""
+    try:
+        with open("/proc/self/stat") as f:
+            start_ticks = int(f.read().rsplit(")", 1)[1].split()[19])
+        return time.clock_gettime(time.CLOCK_BOOTTIME) - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, AttributeError):
+        return time.monotonic() - _IMPORTED
+
+
+_IMPORTED = time.monotonic()
 
 NODE_KINDS = ("router", "emulator", "floater", "agent")
 CLOCKS = ("lockstep", "scaled")
@@ -170,6 +182,8 @@ def _services(opts: NodeOptions, cfg: ScenarioConfig, bus: Any, clock: Any) -> l
     if opts.kind == "emulator":
         world = build_world(cfg, max(0.0, clock.now()))
         if opts.devices:
+            import numpy as np
+
             from acoustic_channel_emulator.devices import DeviceServer, device_spec
 
             rng = np.random.default_rng([cfg.seed, 1])
@@ -314,6 +328,8 @@ async def _serve_lockstep(opts: NodeOptions, cfg: ScenarioConfig, stopped: async
         NodeClock,
     )
 
+    stats = bool(os.environ.get("HSURF_LOCKSTEP_STATS"))
+    phases = [("imports", since_process_start())] if stats else []
     loop = asyncio.get_running_loop()
     if not isinstance(loop, LockstepLoop):
         raise RuntimeError("a lockstep node runs on a LockstepLoop (see main_node)")
@@ -328,6 +344,8 @@ async def _serve_lockstep(opts: NodeOptions, cfg: ScenarioConfig, stopped: async
     bus = await LockstepBus.open_lockstep(
         keys.lockstep_inbox(None if master else opts.node), mode="client",
         connect=connect, user=opts.user, password=opts.password, config_json=zconf)
+    if stats:
+        phases.append(("session", since_process_start()))
     clock = VirtualClock(loop)
     services: list[Any] = []
     coord: MasterClock | NodeClock
@@ -342,6 +360,8 @@ async def _serve_lockstep(opts: NodeOptions, cfg: ScenarioConfig, stopped: async
         services = _services(opts, cfg, bus, clock)
         if isinstance(coord, MasterClock):
             _mute_the_dead(coord, services)
+        if stats:
+            phases.append(("services", since_process_start()))
         if ready:
             ready()
         gate: asyncio.Future[Any] = (coord.start_future if isinstance(coord, MasterClock)
@@ -349,6 +369,11 @@ async def _serve_lockstep(opts: NodeOptions, cfg: ScenarioConfig, stopped: async
         stopper: asyncio.Future[Any] = asyncio.ensure_future(stopped.wait())
         finished: asyncio.Future[Any] = coord.finished
         await asyncio.wait({gate, stopper, finished}, return_when=asyncio.FIRST_COMPLETED)
+        if stats:  # wall seconds from the process's creation to the end of each phase
+            phases.append(("first grant", since_process_start()))
+            print(f"lockstep: {opts.node}: start-up " + ", ".join(
+                f"{name} {t:.3f} s" for name, t in phases)
+                + f" (CPU {time.process_time():.3f} s)", file=sys.stderr, flush=True)
         if not gate.done():
             coord.finish("stopped")
             stopper.cancel()
@@ -365,7 +390,10 @@ async def _serve_lockstep(opts: NodeOptions, cfg: ScenarioConfig, stopped: async
         for r in failed:
             log.error("%s: service failed: %r", opts.node, r)
         if os.environ.get("HSURF_LOCKSTEP_STATS"):
-            print(f"lockstep: {opts.node}: {reason} after {coord.grants} grants, CPU "
+            print(f"lockstep: {opts.node}: {reason} after {coord.grants} grants, "
+                  f"{coord.blocks} waits, {coord.reports} reports, "
+                  f"{getattr(coord, 'releases', 0)} releases, {bus.published} puts, "
+                  f"{bus.wakeups} wake-ups, CPU "
                   f"{time.process_time():.2f} s (main thread {time.thread_time():.2f} s), "
                   f"order errors {coord.order_errors}",
                   file=sys.stderr, flush=True)

@@ -40,8 +40,9 @@ def test_one_priority_for_every_key_and_no_loss_but_telemetry() -> None:
         q = lockstep_qos(key)
         assert q.priority == LOCKSTEP_PRIORITY and q.congestion_control == \
             zenoh.CongestionControl.BLOCK, key
+        assert q.express is False, key  # one queue, batched: FIFO across keys, cheap puts
     tel = lockstep_qos(K.agent_telemetry("agent1"))
-    assert tel.priority == LOCKSTEP_PRIORITY
+    assert tel.priority == LOCKSTEP_PRIORITY and tel.express is False
     assert tel.congestion_control == zenoh.CongestionControl.DROP
 
 

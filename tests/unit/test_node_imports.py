@@ -32,3 +32,24 @@ def test_a_node_imports_no_plotting_web_or_recording_library() -> None:
     assert "zenoh" in mods and "numpy" in mods  # the probe did import a node's stack
     bad = sorted(m for m in mods if any(m == f or m.startswith(f + ".") for f in FORBIDDEN))
     assert bad == [], bad
+
+
+ROUTER_PROBE = """
+import json, sys
+import hsurf.cli
+code = hsurf.cli.main(["router", "--listen", "tcp/127.0.0.1:7447", "--check"])
+print(json.dumps([code, sorted(sys.modules)]))
+"""
+
+
+def test_a_router_imports_no_scenario_stack() -> None:
+    # It runs no scenario: no numpy, no channel profiles, shapes or services (each costs the
+    # CPU that the nodes starting beside it need).
+    p = subprocess.run([sys.executable, "-c", ROUTER_PROBE], capture_output=True, text=True,
+                       timeout=120, check=True)
+    code, mods = json.loads(p.stdout.strip().splitlines()[-1])
+    assert code == 0
+    heavy = ("numpy", "acoustic_channel_emulator", "agent", "floater", "hsurf.simulation",
+             "common.shapes", *FORBIDDEN)
+    bad = sorted(m for m in mods if any(m == f or m.startswith(f + ".") for f in heavy))
+    assert bad == [], bad
