@@ -107,7 +107,7 @@ def main() -> None:
                           "seed": a.seed, "output.figure": False})
         for clock in a.scales.split(","):
             scale = None if clock == "lockstep" else float(clock)
-            walls, virt_walls, startups, identical = [], [], [], []
+            walls, virt_walls, startups, readies, identical = [], [], [], [], []
             events: list[Any] = []  # nodes dropped from / rejoining the barrier (lockstep)
             for _ in range(a.repeats):
                 t0 = time.monotonic()
@@ -124,6 +124,7 @@ def main() -> None:
                     identical.append((Path(d) / "trajectory.csv").read_text()
                                      == trajectory_csv(same_order.swarm.recorder))
                 startups.append(dist["distributed"]["startup_s"])
+                readies.append(dist["distributed"].get("ready_s"))
                 events += (dist["distributed"].get("lockstep") or {}).get("events", [])
             v_ranges = statistics.median(
                 v["successes"] for v in virt["counters"]["schedule"].values())
@@ -133,6 +134,8 @@ def main() -> None:
                 "agents": n, "clock": clock, "wall_s": round(wall, 1),
                 "run_wall_s": round(vwall, 1), "ratio": round(wall / vwall, 2),
                 "startup_s": round(statistics.median(startups), 2),
+                "ready_s": (round(statistics.median(readies), 2) if None not in readies
+                            else None),
                 "identical_to_run_order_lockstep": all(identical),
                 "identical_runs": f"{sum(identical)} of {len(identical)}",
                 "lockstep_events": events,
@@ -151,7 +154,8 @@ def main() -> None:
             }
             rows.append(row)
             print(json.dumps(row), flush=True)
-    print("\n| agents | clock | hsurf sim wall (s) | start-up (s) | hsurf run wall (s) | ratio | "
+    print("\n| agents | clock | hsurf sim wall (s) | start-up: tokens / first grant (s) | "
+          "hsurf run wall (s) | ratio | "
           "byte-identical to hsurf run --order lockstep | "
           + " | ".join(f"{k} run / sim" for k in keys)
           + " | max rel. diff | ranges per agent run / sim | load |")
@@ -160,7 +164,8 @@ def main() -> None:
         cells = [f"{r['virtual'][k]:.3g} / {r['distributed'][k]:.3g}" for k in keys]
         worst = max((abs(v) for v in r["rel_diff"].values()), default=0.0)
         same = "yes" if r["identical_to_run_order_lockstep"] else "no"
-        print(f"| {r['agents']} | {r['clock']} | {r['wall_s']} | {r['startup_s']} | "
+        print(f"| {r['agents']} | {r['clock']} | {r['wall_s']} {r['walls']} | "
+              f"{r['startup_s']} / {r['ready_s']} | "
               f"{r['run_wall_s']} | {r['ratio']} | {same} | " + " | ".join(cells)
               + f" | {100 * worst:.0f}% | {r['ranges_per_agent_run']} / "
               f"{r['ranges_per_agent_sim']} | {r['load_avg_1min']} |")

@@ -80,6 +80,10 @@ REPEAT_REPORT_S = 2.0  # wall seconds a blocked node waits before it repeats its
 # death: when our own link is cut, Zenoh may drop the remote tokens a moment before it reports
 # the router gone (seen on a loaded machine: the agent ended where it should have waited).
 MASTER_GRACE_S = 3.0
+# Wall seconds the master waits, once its lost link is back, for a node's token to come back
+# before it takes that node for dead (a client reconnects within its retry period, 1-4 s by
+# Zenoh's default, on a loaded machine more).
+RESYNC_GRACE_S = 30.0
 
 _CC = zenoh.CongestionControl
 # One priority for everything a lockstep process publishes (see the module doc): FIFO across
@@ -185,7 +189,11 @@ class LockstepLoop(VirtualTimeLoop):
 # -- the bus ---------------------------------------------------------------------------------
 
 _INBOX = object()  # marks inbox samples in ZenohBus's hand-over buffer
-_INBOX_GRANTED = object()  # an inbox sample with a grant attached
+_INBOX_GRANTED = object()  # an inbox sample with an attachment (a grant, or a resend's index)
+# A resent barrier sample (after a lost link: router restart) carries RESENT + its 8-byte index
+# in its sender's count (+ the grant it carried the first time): the receiver keeps it only if
+# it has not had it. A grant is an encoded message (a msgpack map), so it never starts with it.
+RESENT = b"R"
 _BARRIER_SECTIONS = ("modem", "vehicle")
 
 
@@ -237,9 +245,25 @@ class LockstepBus(ZenohBus):
             pub.put(payload, attachment=grant)
         self.published += 1
         if route is not None:
-            c.on_sent(route[0], route[1])  # type: ignore[union-attr]
+            c.on_sent(route[0], route[1], key, payload, grant)  # type: ignore[union-attr]
         elif c is not None and c.count_truth and key.startswith(c.truth_prefix):
             c.truth[key[len(c.truth_prefix):]] += 1
+
+    def resend(self, key: str, payload: bytes, attachment: bytes | None) -> None:
+        """Put again what was put before (a lost link), uncounted: the coordinator's own log."""
+        if self._closed:
+            return
+        pub = self._publishers.get(key)
+        if pub is None:
+            cc, prio, express = lockstep_qos(key)
+            pub = self.session.declare_publisher(key, congestion_control=cc, priority=prio,
+                                                 express=express)
+            self._publishers[key] = pub
+        if attachment is None:
+            pub.put(payload)
+        else:
+            pub.put(payload, attachment=attachment)
+        self.published += 1
 
     def subscribe(self, key_expr: str | list[str], *, maxsize: int = 0) -> QueueSubscription:
         exprs = [key_expr] if isinstance(key_expr, str) else list(key_expr)
@@ -287,8 +311,7 @@ class LockstepBus(ZenohBus):
             elif sub is _INBOX_GRANTED:
                 if c is not None:
                     pair: tuple[Sample, bytes] = sample  # type: ignore[assignment]
-                    c.on_grant(pair[1])
-                    c.on_arrived(pair[0])
+                    c.on_attached(pair[0], pair[1])
             else:
                 sub.push(sample)
 
@@ -354,8 +377,35 @@ class Coordinator:
     def on_grant(self, payload: bytes) -> None:
         """A grant reached this process (on its own key or attached to a sample)."""
 
-    def on_sent(self, node: str, to_master: bool) -> None:
+    def on_attached(self, sample: Sample, attachment: bytes) -> None:
+        """An inbox sample with an attachment: a grant riding on it, or a resend's index."""
+        if attachment[:1] == RESENT:
+            index = int.from_bytes(attachment[1:9], "big")
+            if not self.take_resent(sample, index):
+                return
+            attachment = attachment[9:]
+        if attachment:
+            self.on_grant(attachment)
+        self.on_arrived(sample)
+
+    def take_resent(self, sample: Sample, index: int) -> bool:
+        """A resent barrier sample, ``index`` in its sender's count: True if it is the next one
+        expected (it was lost), False if it arrived the first time (it is dropped)."""
+        return False
+
+    def on_sent(self, node: str, to_master: bool, key: str, payload: bytes,
+                grant: bytes | None) -> None:
         """A barrier sample was put (``to_master``: a node's, else the master's to ``node``)."""
+
+    def _link_up(self) -> bool:
+        """Whether this session still has its router (zenoh's own view of the transport)."""
+        return bool(self._routers())
+
+    def _routers(self) -> list[str]:
+        try:
+            return [str(z) for z in self.bus.session.info.routers_zid()]
+        except Exception:  # zenoh.ZError on a closing session: count it as down
+            return []
 
     def on_arrived(self, sample: Sample) -> None:
         """An inbox sample reached this process (on the loop, in arrival order)."""
@@ -396,17 +446,31 @@ class NodeClock(Coordinator):
         self.discarded = 0
         self._granted_once = False
         self._reported_at = -math.inf
+        self._seq = 0  # the latest grant taken (a resent one is dropped)
+        # What this node sent the master that a later grant has not yet confirmed: (index, t,
+        # key, payload); resent after a lost link (the master keeps what it lacked).
+        self.log: collections.deque[tuple[int, float, str, bytes]] = collections.deque()
+        self._resync = False  # the master's token went and came back: messages may be lost
+        self.resent = 0
 
-    def on_sent(self, node: str, to_master: bool) -> None:
+    def on_sent(self, node: str, to_master: bool, key: str, payload: bytes,
+                grant: bytes | None) -> None:
         if to_master:
+            self.log.append((self.sent, self.loop.time(), key, payload))
             self.sent += 1
 
-    def _link_up(self) -> bool:
-        """Whether this session still has its router (zenoh's own view of the transport)."""
-        try:
-            return bool(list(self.bus.session.info.routers_zid()))
-        except Exception:  # zenoh.ZError on a closing session: count it as down
-            return False
+    def take_resent(self, sample: Sample, index: int) -> bool:
+        if index < self.arrived:
+            return False  # it arrived the first time
+        if index > self.arrived:
+            self.order_errors += 1
+            log.error("%s: resent sample %d, %d arrived", self.node, index, self.arrived)
+        return True
+
+    def _resend(self) -> None:
+        for index, _t, key, payload in self.log:
+            self.bus.resend(key, payload, RESENT + index.to_bytes(8, "big"))
+            self.resent += 1
 
     def on_arrived(self, sample: Sample) -> None:
         if sample.key == self._k_grant:
@@ -424,6 +488,13 @@ class NodeClock(Coordinator):
         except m.MessageError as e:
             log.warning("%s: bad clock grant: %s", self.node, e)
             return
+        if g.seq <= self._seq and self._granted_once:
+            return  # resent after a lost link, and it had come the first time
+        self._seq = g.seq
+        self._resync = False
+        log_ = self.log
+        while log_ and log_[0][1] < g.t:  # the master had them all before it granted g.t
+            log_.popleft()
         if not self._granted_once or g.reason == "join":
             # Before its first grant, a node drops what reached it: the master did not count it
             # (a restarted node hears the emulator before the master knows it is back); a join
@@ -449,8 +520,12 @@ class NodeClock(Coordinator):
             if s.key != self._k_master:
                 continue  # a wildcard token (hsurf/f/alive/*) is not the master's
             if s.payload == b"+":
-                if not self.master_seen:
-                    self._join_sent = -math.inf  # a master (re)appeared: ask it at once
+                if not self.master_seen or self._master_gone_wall is not None:
+                    # A master (re)appeared: ask it at once; after a lost link (ours or its
+                    # own), what was in flight may be lost: resend what it may lack.
+                    self._join_sent = -math.inf
+                    self._resync = self.joined.done()
+                    self._last = None
                 self.master_seen = True
                 self._master_gone_wall = None
             elif self.master_seen and self._master_gone_wall is None:
@@ -502,8 +577,12 @@ class NodeClock(Coordinator):
         state = (next_t, self.sent, self.received)
         wall = time.monotonic()
         # The same report again after a long wait: a master that dropped us (a cut link whose
-        # lease ran out) takes it as a rejoin once our token is back.
-        if state != self._last or wall - self._reported_at > REPEAT_REPORT_S:
+        # lease ran out) takes it as a rejoin once our token is back; one that lost what we
+        # sent (a router restart) gets it again first (it keeps only what it lacked).
+        repeat = state == self._last
+        if not repeat or wall - self._reported_at > REPEAT_REPORT_S:
+            if self._resync or repeat:
+                self._resend()
             self._last = state
             self._reported_at = wall
             self._report(now, next_t, False)
@@ -511,8 +590,8 @@ class NodeClock(Coordinator):
 
 
 class _Member:
-    __slots__ = ("granted", "incarnation", "next_t", "received", "recv_from", "reported",
-                 "sent", "sent_to", "t")
+    __slots__ = ("granted", "incarnation", "log", "next_t", "received", "recv_from",
+                 "reported", "resync", "sent", "sent_to", "t")
 
     def __init__(self, incarnation: int) -> None:
         self.incarnation = incarnation
@@ -524,6 +603,12 @@ class _Member:
         self.t = -math.inf
         self.granted = -math.inf  # the last time granted to it
         self.reported = False
+        # What the master put for it that its reports have not yet confirmed, in order:
+        # (index of a sample in sent_to, or None for a grant on its own key; t; key; payload;
+        # the grant riding on a sample). Resent after a lost link (the node keeps what it lacked).
+        self.log: collections.deque[tuple[int | None, float, str, bytes, bytes | None]] = \
+            collections.deque()
+        self.resync = False  # the master's link was lost: the next report may ask for resends
 
 
 class MasterClock(Coordinator):
@@ -563,6 +648,13 @@ class MasterClock(Coordinator):
         self.joined_late: list[tuple[str, float]] = []
         self.releases = 0
         self.discarded = 0
+        self.resent = 0  # samples and grants put again after a lost link
+        self.resent_in = 0  # resent samples of the nodes that it lacked
+        self.link_losses = 0  # times its own link to the router was lost (a router restart)
+        self._link_lost_wall: float | None = None  # since when (monotonic): the barrier waits
+        self._resync_wall: float | None = None  # when it came back: who stays gone is dropped
+        self._router_zids: list[str] = []
+        self._pending: dict[str, float] = {}  # node -> when its token went (monotonic)
         self.truth_prefix = keys.sim_truth_all()[:-1]
         self.progress_every_s = (progress_every_s if progress_every_s is not None
                                  else max(1.0, min(end_t / 200, 5.0)))
@@ -579,10 +671,33 @@ class MasterClock(Coordinator):
             return self._grant_payload(node, mem, self.t)
         return None
 
-    def on_sent(self, node: str, to_master: bool) -> None:
+    def on_sent(self, node: str, to_master: bool, key: str, payload: bytes,
+                grant: bytes | None) -> None:
         mem = self.members.get(node)
         if mem is not None and not to_master:
+            mem.log.append((mem.sent_to, self.t, key, payload, grant))
             mem.sent_to += 1
+
+    def take_resent(self, sample: Sample, index: int) -> bool:
+        route = lockstep_route(sample.key)
+        mem = self.members.get(route[0]) if route is not None else None
+        if mem is None or index < mem.recv_from:
+            return False  # it arrived the first time (or its node is not in the barrier)
+        if index > mem.recv_from:
+            self.order_errors += 1
+            log.error("lockstep: resent sample %d of %s, %d arrived", index, route, mem.recv_from)
+        self.resent_in += 1
+        return True
+
+    def _resend(self, mem: _Member) -> None:
+        """Put again what ``mem``'s node may lack (after a lost link): it keeps what it had not
+        had (samples by index, grants by ``seq``), in the order first put."""
+        for index, _t, key, payload, grant in mem.log:
+            if index is None:
+                self.bus.resend(key, payload, None)
+            else:
+                self.bus.resend(key, payload, RESENT + index.to_bytes(8, "big") + (grant or b""))
+            self.resent += 1
 
     def on_arrived(self, sample: Sample) -> None:
         key = sample.key
@@ -611,8 +726,10 @@ class MasterClock(Coordinator):
 
     def _grant(self, node: str, mem: _Member, t: float, *, end: bool = False,
                reason: str | None = None) -> None:
-        self.bus.put(self.keys.clock_grant(node),
-                     self._grant_payload(node, mem, t, end=end, reason=reason))
+        key = self.keys.clock_grant(node)
+        payload = self._grant_payload(node, mem, t, end=end, reason=reason)
+        mem.log.append((None, t, key, payload, None))
+        self.bus.put(key, payload)
 
     def _progress(self, t: float, *, end: bool = False, reason: str | None = None) -> None:
         events: list[Any] = sorted(
@@ -625,6 +742,7 @@ class MasterClock(Coordinator):
         self.bus.put(self._k_progress, g.encode())
 
     def _drop(self, node: str, now: float, why: str) -> None:
+        self._pending.pop(node, None)
         if self.members.pop(node, None) is None:
             return
         self.held.pop(node, None)
@@ -649,10 +767,14 @@ class MasterClock(Coordinator):
                 return  # a stale report of a dropped incarnation
             if mem is not None:
                 self._drop(r.node, now, "restarted")
+            self._pending.pop(r.node, None)  # its new token came: not a death to come
             mem = _Member(r.incarnation)
             mem.received = mem.sent_to = r.received
             mem.sent = mem.recv_from = r.sent
             self.members[r.node] = mem
+            # In the fixed order (not that of the joins): the grants of one instant, and so
+            # their seq numbers, are the same from run to run (HSURF_LOCKSTEP_TRACE diffs).
+            self.members = dict(sorted(self.members.items(), key=lambda kv: node_rank(kv[0])))
             if self.started:
                 self.joined_late.append((r.node, now))
                 log.warning("lockstep: %s joins at t = %.3f s", r.node, now)
@@ -662,13 +784,25 @@ class MasterClock(Coordinator):
             return
         if r.join:
             return  # a repeated join (it waited for the others): our answer is on its way
-        if r.sent != mem.recv_from:
+        repeat = (mem.reported and (r.sent, r.received, r.next_t, r.t)
+                  == (mem.sent, mem.received, mem.next_t, mem.t))
+        if r.sent != mem.recv_from and not (mem.resync or repeat):
             self.order_errors += 1
             log.error("lockstep: %s reports %d sent, %d arrived before the report", r.node,
                       r.sent, mem.recv_from)
         mem.sent, mem.received, mem.next_t, mem.t = r.sent, r.received, r.next_t, r.t
         mem.reported = True
         self.reports += 1
+        lg = mem.log
+        while lg and ((lg[0][0] is not None and lg[0][0] < r.received)
+                      or (lg[0][0] is None and lg[0][1] < r.t)):
+            lg.popleft()  # it has these (samples by count, grants by its time)
+        if r.received < mem.sent_to and (mem.resync or repeat):
+            # After a lost link, or the same report after a long wait: what we sent may be
+            # lost. Resend; it keeps only what it lacks.
+            self._resend(mem)
+        if r.sent == mem.recv_from:
+            mem.resync = False
 
     def _take_alive(self, now: float) -> None:
         while (s := self._alive.get_nowait()) is not None:
@@ -679,9 +813,56 @@ class MasterClock(Coordinator):
             assert node is not None
             if s.payload == b"+":
                 self.alive.add(node)
-            else:
-                self.alive.discard(node)
+                mem = self.members.get(node)
+                if self._pending.pop(node, None) is not None and mem is not None:
+                    # Its token went and came back: its link flapped, and what was in flight
+                    # may be lost. It reports again, each side resends what the other lacks.
+                    mem.resync = True
+                    mem.reported = False
+                continue
+            self.alive.discard(node)
+            if node in self.members:
+                self._pending.setdefault(node, time.monotonic())
+
+    def _check_pending(self, now: float) -> None:
+        """Tokens gone: our own link lost (every remote token goes with it, a moment before
+        Zenoh reports the router gone; or it came back to a new router), or the node's death,
+        once the link is still up MASTER_GRACE_S later."""
+        if not self._pending or self._link_lost_wall is not None:
+            return
+        routers = self._routers()
+        if not routers or (self._router_zids and routers != self._router_zids):
+            self._pending.clear()  # a router restart, not the nodes' deaths: the barrier waits
+            self._link_lost_wall = time.monotonic()
+            self.link_losses += 1
+            log.warning("lockstep: lost the router at t = %.3f s; waiting for it", now)
+            return
+        wall = time.monotonic()
+        for node, since in sorted(self._pending.items()):
+            if wall - since > MASTER_GRACE_S:
+                del self._pending[node]
                 self._drop(node, now, "its liveliness token is gone")
+
+    def _check_link(self, now: float) -> bool:
+        """After a lost link: False while it is down; once back, every node must report again
+        (each resends what we may lack, we resend what it may lack) and a node whose token
+        stays gone for RESYNC_GRACE_S after that is dropped (it died meanwhile)."""
+        if self._link_lost_wall is not None:
+            if not self._link_up():
+                return False
+            self._link_lost_wall = None
+            self._router_zids = self._routers()
+            self._resync_wall = time.monotonic()
+            log.warning("lockstep: the router is back at t = %.3f s: resynchronising", now)
+            for mem in self.members.values():
+                mem.resync = True
+                mem.reported = False
+        if self._resync_wall is not None and time.monotonic() - self._resync_wall > \
+                RESYNC_GRACE_S:
+            self._resync_wall = None
+            for node in sorted(set(self.members) - self.alive):
+                self._drop(node, now, "its liveliness token did not come back")
+        return True
 
     def _settled(self, mem: _Member, now: float) -> bool:
         return (mem.reported and mem.received == mem.sent_to and mem.sent == mem.recv_from
@@ -689,6 +870,9 @@ class MasterClock(Coordinator):
 
     def on_idle(self, now: float, next_t: float | None) -> int:
         self._take_alive(now)
+        self._check_pending(now)
+        if not self._check_link(now):
+            return IDLE
         if not self.started:
             waited = time.monotonic() - self._t_open
             if not self.expected <= set(self.members) and waited < self.start_timeout_s:
@@ -699,6 +883,7 @@ class MasterClock(Coordinator):
                             ", ".join(missing), waited)
             self.started = True
             self.t = now
+            self._router_zids = self._routers()
             for node, mem in sorted(self.members.items()):
                 self._grant(node, mem, now)
             self._progress(now)

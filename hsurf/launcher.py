@@ -566,7 +566,15 @@ async def _record(launcher: Launcher, epoch: float, progress: Any,
                 say(f"hsurf sim: t = 0: the mission starts ({cfg.duration_s:g} simulated s)")
             wait = 0.25 if lockstep else min(
                 0.25, max(0.01, (cfg.duration_s - t) / launcher.time_scale))
-            s = await alive.get_timeout(wait)
+            if follow is not None:  # lockstep: the end grant ends this wait at once
+                get = asyncio.ensure_future(alive.get_timeout(wait))
+                await asyncio.wait({get, follow}, return_when=asyncio.FIRST_COMPLETED)
+                if not get.done():
+                    get.cancel()  # (a sample stays queued until a get takes it)
+                    await asyncio.gather(get, return_exceptions=True)
+                s = get.result() if get.done() and not get.cancelled() else None
+            else:
+                s = await alive.get_timeout(wait)
             if now() >= cfg.duration_s:  # lockstep's end grant: the nodes end by themselves now
                 continue
             while s is not None:
@@ -694,7 +702,7 @@ async def _follow_lockstep(launcher: Launcher, bus: Any, progress: Any, rec: Any
                 got = {k: len(rec.rows.get(k, ())) for k in want}
                 raise LaunchError(f"ground truth incomplete after the end: {got} of {want}")
             return {"progress_samples": n, "end_t": t, "wall_s": round(wall, 3),
-                    "ready_at": ready_at,
+                    "ready_at": ready_at, "ended_at": time.time(),
                     "sim_s_per_wall_s": round(t / wall, 1) if wall > 0 else None,
                     "events": g.events or []}
 
@@ -826,6 +834,7 @@ def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None
         # A signal or a failure: within the stop timeout. The run's normal end: no hurry, every
         # process may exit by itself (a loaded machine is slow to, and exit codes tell).
         codes = launcher.stop_all(None if st.reason else max(stop_timeout_s, END_STOP_S))
+        t_gone = time.time()
         stop_s = time.monotonic() - t_stop  # from the signal (or the run's end) to no child left
         for s, h in previous.items():
             signal.signal(s, h)
@@ -839,6 +848,10 @@ def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None
     if "alive_at" in st.info:
         # Start-up: from spawning the router to every node's token (the processes start together).
         st.info["startup_s"] = round(st.info.pop("alive_at") - t_wall, 3)
+    ended_at = (st.info.get("lockstep") or {}).pop("ended_at", None)
+    if ended_at is not None:
+        # Lockstep: from the master's end grant to every child gone (the nodes end by themselves).
+        st.info["end_s"] = round(t_gone - ended_at, 3)
     ready_at = (st.info.get("lockstep") or {}).pop("ready_at", None)
     if ready_at is not None:
         # Lockstep: from spawning the router to the master's t = 0 grant (every node joined).

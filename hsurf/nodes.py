@@ -392,7 +392,8 @@ async def _serve_lockstep(opts: NodeOptions, cfg: ScenarioConfig, stopped: async
         if os.environ.get("HSURF_LOCKSTEP_STATS"):
             print(f"lockstep: {opts.node}: {reason} after {coord.grants} grants, "
                   f"{coord.blocks} waits, {coord.reports} reports, "
-                  f"{getattr(coord, 'releases', 0)} releases, {bus.published} puts, "
+                  f"{getattr(coord, 'releases', 0)} releases, {coord_resent(coord)} resent, "
+                  f"{bus.published} puts, "
                   f"{bus.wakeups} wake-ups, CPU "
                   f"{time.process_time():.2f} s (main thread {time.thread_time():.2f} s), "
                   f"order errors {coord.order_errors}",
@@ -406,6 +407,11 @@ async def _serve_lockstep(opts: NodeOptions, cfg: ScenarioConfig, stopped: async
         return 1 if failed else 0
     finally:
         await bus.close()
+
+
+def coord_resent(coord: Any) -> int:
+    """Samples and grants a coordinator put again after a lost link (diagnostics)."""
+    return int(getattr(coord, "resent", 0))
 
 
 def _mute_the_dead(master: Any, services: list[Any]) -> None:

@@ -210,6 +210,12 @@ def test_a_cut_link_is_dropped_then_rejoins_at_the_present(swarm: Swarm) -> None
     swarm.net.cut(CUT)
     down = swarm.until(lambda ln: ln == f"alive {CUT} -", 60)
     assert down == f"alive {CUT} -", swarm.all_logs()
+    # Cut until the master has dropped it (MASTER_GRACE_S after its token went, with the
+    # master's own link up); a token back sooner is a flap it rides out (resent, no gap).
+    deadline = time.monotonic() + 120
+    while f"{CUT} dropped from the barrier" not in swarm.logs["emulator"].read_text():
+        assert time.monotonic() < deadline, swarm.all_logs()
+        time.sleep(0.1)
     swarm.net.restore(CUT)
     up = swarm.until(lambda ln: ln == f"alive {CUT} +", 60)
     assert up == f"alive {CUT} +", swarm.all_logs()

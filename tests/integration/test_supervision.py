@@ -221,7 +221,8 @@ def test_signal_stops_every_process_thrust_zero_first(out: Path, sig: signal.Sig
     # A generous stop timeout: on a loaded machine the graceful stop may need more than the
     # default 2 s, after which the launcher SIGKILLs (see the test below); here every node must
     # stop by itself, agents first with thrust zero.
-    run = sim(out, port, 2000, "--record", str(out / "run.mcap"), "--stop-timeout", "60")
+    # Long enough never to end by itself before the signal, however fast lockstep runs.
+    run = sim(out, port, 100_000, "--record", str(out / "run.mcap"), "--stop-timeout", "60")
     run.wait_line("every node is up")
     last: dict[str, float] = {}  # agent -> surge of its last vehicle command
     seen = threading.Event()
@@ -232,13 +233,17 @@ def test_signal_stops_every_process_thrust_zero_first(out: Path, sig: signal.Sig
                                   config_json=conf)
         try:
             k = Keys("sim")
-            sub = bus.subscribe([k.vehicle_cmd("agent1"), k.vehicle_cmd("agent2")])
+            sub = bus.subscribe([k.vehicle_cmd("agent1"), k.vehicle_cmd("agent2"),
+                                 k.clock_progress()])
+            t = [0.0]  # simulated time: the launcher's own record of it is clock/progress too
             while not stop.is_set():
                 s = await sub.get_timeout(0.2)
-                if s is not None:
+                if s is not None and s.key == k.clock_progress():
+                    t[0] = max(t[0], m.decode(m.ClockGrant, s.payload).t)
+                elif s is not None:
                     last[s.key.split("/")[-2]] = m.decode(m.VehicleCommand, s.payload).surge_n
-                    if len(last) == 2 and all(v > 0 for v in last.values()):
-                        seen.set()
+                if len(last) == 2 and all(v > 0 for v in last.values()) and t[0] > 0:
+                    seen.set()
         finally:
             await bus.close()
 
@@ -259,7 +264,7 @@ def test_signal_stops_every_process_thrust_zero_first(out: Path, sig: signal.Sig
     assert d["complete"] is False and sig.name in d["incomplete_reason"]
     assert sig.name in metrics(out)["incomplete"]  # the results say so themselves
     assert set(d["exit_codes"].values()) == {0}, d["exit_codes"]  # all stopped, none killed
-    assert 0 < d["t_end_s"] < 2000
+    assert 0 < d["t_end_s"] < 100_000
     print(f"{sig.name}: every child stopped {d['stop_s']:.2f} s after the signal")
     from mcap.reader import make_reader
 
