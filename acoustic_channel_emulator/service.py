@@ -25,7 +25,7 @@ from acoustic_channel_emulator.channel import ChannelProfile, Medium
 from acoustic_channel_emulator.faults import FaultPlan
 from acoustic_channel_emulator.world import World
 from common import messages as m
-from common.bus import Bus, BusClosed
+from common.bus import Bus, BusClosed, Sample
 from common.clock import Clock
 from common.keys import FLOATER, KeyError_, KeyRejected, Keys, parse_modem_key, parse_node_key
 from common.service import ErrorLog, Stopper, next_sample
@@ -71,7 +71,7 @@ class EmulatorService:
                 key = self.keys.modem_status(o.node)
             else:
                 key = self.keys.modem_rx(o.node, o.kind)
-            self.bus.put(key, o.message.encode())
+            self.bus.publish(key, o.message)
 
     def _on_fault(self, payload: bytes) -> None:
         try:
@@ -82,9 +82,10 @@ class EmulatorService:
             return
         log.warning("emulator: fault injected at run time: %s", f)
 
-    def _handle(self, key: str, payload: bytes) -> None:
+    def _handle(self, sample: Sample) -> None:
+        key = sample.key
         if key == self._k_fault:
-            self._on_fault(payload)
+            self._on_fault(sample.payload)
             return
         try:
             node, direction, kind = parse_modem_key(key, self.keys.fleet)
@@ -96,7 +97,7 @@ class EmulatorService:
         try:
             if node not in self.medium_nodes:
                 raise KeyError_(f"node {node!r} is not in this simulation")
-            msg = m.decode(_REQUESTS[kind], payload, key)
+            msg = m.take(_REQUESTS[kind], sample, key)
         except (KeyError_, m.MessageError) as e:
             self.errors.record("bad_request", key, e)
             return
@@ -125,7 +126,7 @@ class EmulatorService:
                 except BusClosed:
                     return
                 if sample is not None:
-                    self._handle(sample.key, sample.payload)
+                    self._handle(sample)
                 nt = self.medium.next_time()
                 now = self.clock.now()
                 if nt is not None and now >= nt - _EPS:
@@ -180,7 +181,8 @@ class VehicleSimService:
         self._held: dict[str, tuple[float, float, float]] = {}  # the last sample not sent
         self.states_skipped = 0
 
-    def _apply(self, key: str, payload: bytes) -> None:
+    def _apply(self, sample: Sample) -> None:
+        key = sample.key
         try:
             node = parse_node_key(key, "vehicle", self.keys.fleet)
             if key != self.keys.vehicle_cmd(node):
@@ -191,7 +193,7 @@ class VehicleSimService:
         try:
             if node not in self.world.index:
                 raise KeyError_(f"no simulated vehicle {node!r}")
-            cmd = m.decode(m.VehicleCommand, payload, key)
+            cmd = m.take(m.VehicleCommand, sample, key)
         except (KeyError_, m.MessageError) as e:
             self.errors.record("bad_command", key, e)
             return
@@ -218,7 +220,7 @@ class VehicleSimService:
     def _put_state(self, key: str, sample: tuple[float, float, float]) -> None:
         t, heading, thrust = sample
         st = m.VehicleState(t=t, heading_rad=heading, depth_m=self.depth_m, thrust_n=thrust)
-        self.bus.put(key, st.encode())
+        self.bus.publish(key, st)
 
     def _publish_truth(self, t: float) -> None:
         if self.truth_sink is not None:  # in-process run: straight to its recorder
@@ -226,7 +228,7 @@ class VehicleSimService:
             return
         for n, key in self._truth_keys.items():
             x, y, psi, u, v = self.world.truth(n)
-            self.bus.put(key, m.Truth(t=t, x=x, y=y, psi=psi, u=u, v=v).encode())
+            self.bus.publish(key, m.Truth(t=t, x=x, y=y, psi=psi, u=u, v=v))
 
     async def run(self) -> None:
         sub = self.stopper.track(self.bus.subscribe(self.keys.vehicle_cmd_all()))
@@ -245,7 +247,7 @@ class VehicleSimService:
                 except BusClosed:
                     return
                 if sample is not None:
-                    self._apply(sample.key, sample.payload)
+                    self._apply(sample)
                     continue
                 now = max(self.clock.now(), deadline)
                 self.world.advance_to(now)

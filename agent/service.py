@@ -35,7 +35,7 @@ from agent.heading_history import HeadingHistory
 from agent.range_rate import RangeTrack, RateNoise
 from common import acoustic, auth
 from common import messages as m
-from common.bus import Bus, BusClosed
+from common.bus import Bus, BusClosed, Sample
 from common.clock import Clock
 from common.keys import Keys, agent_node
 from common.service import ErrorLog, Stopper, next_sample
@@ -205,7 +205,7 @@ class AgentService:
         depth = 0.0 if surface else self.depth_m
         cmd = m.VehicleCommand(t=self.clock.now(), surge_n=self._thrust(),
                                heading_rad=heading % (2 * math.pi), depth_m=depth)
-        self.bus.put(self._k_cmd, cmd.encode())
+        self.bus.publish(self._k_cmd, cmd)
 
     def _send_status(self) -> None:
         flags = (1 if self._last_theta is not None else 0) | (2 if self._last_out else 0)
@@ -213,13 +213,13 @@ class AgentService:
             behaviour=self.params.behaviour, state=self.state, cmd_seq=self.cmd_seq,
             heading_rad=(self.heading or 0.0) % (2 * math.pi), depth_m=self.depth_m, flags=flags,
         )
-        self.bus.put(self._k_reply, m.ReplyPayload(payload=acoustic.encode_status(st),
-                                                   t=self.clock.now()).encode())
+        self.bus.publish(self._k_reply, m.ReplyPayload(payload=acoustic.encode_status(st),
+                                                       t=self.clock.now()))
 
     # -- inputs -------------------------------------------------------------------------------
-    def _on_state(self, payload: bytes) -> None:
+    def _on_state(self, sample: Sample) -> None:
         try:
-            st = m.decode(m.VehicleState, payload, self._k_state)
+            st = m.take(m.VehicleState, sample, self._k_state)
         except m.MessageError as e:
             self.errors.record("bad_vehicle_state", self._k_state, e)
             return
@@ -261,9 +261,9 @@ class AgentService:
         self._send_vehicle()
         self._send_status()
 
-    def _on_broadcast(self, payload: bytes) -> None:
+    def _on_broadcast(self, sample: Sample) -> None:
         try:
-            ev = m.decode(m.BroadcastEvent, payload, self._k_bcast)
+            ev = m.take(m.BroadcastEvent, sample, self._k_bcast)
             sealed = auth.is_authenticated(ev.payload)
             pkt = self._open(ev.payload) if sealed else acoustic.decode(ev.payload)
         except (m.MessageError, acoustic.AcousticCodecError) as e:
@@ -414,7 +414,7 @@ class AgentService:
             outside=out.outside, cmd_seq=self.cmd_seq, errors=self.errors.total,
             failsafe=self.failsafe,
         )
-        self.bus.put(self._k_tel, tel.encode())
+        self.bus.publish(self._k_tel, tel)
         self._send_status()
 
     # -- failsafes ----------------------------------------------------------------------------
@@ -480,7 +480,7 @@ class AgentService:
             heading_cmd_rad=self.heading_cmd, heading_rad=self.heading, cmd_seq=self.cmd_seq,
             errors=self.errors.total, failsafe=self.failsafe,
         )
-        self.bus.put(self._k_tel, tel.encode())
+        self.bus.publish(self._k_tel, tel)
 
     def _on_tick(self) -> None:
         self._check_failsafe()
@@ -492,6 +492,10 @@ class AgentService:
 
     async def run(self) -> None:
         sub = self.stopper.track(self.bus.subscribe([self._k_bcast, self._k_state]))
+        # The vehicle state is only recorded (heading, heading history) and read when the agent
+        # acts, on a broadcast or its tick: queued without waking it, taken in order before
+        # whatever wakes it (common/bus.py, set_quiet).
+        sub.set_quiet([self._k_state])
         self._send_status()
         next_tick = self.clock.now()
         try:
@@ -504,9 +508,9 @@ class AgentService:
                     self._on_tick()
                     next_tick += self.tick_s
                 elif sample.key == self._k_state:
-                    self._on_state(sample.payload)
+                    self._on_state(sample)
                 elif sample.key == self._k_bcast:
-                    self._on_broadcast(sample.payload)
+                    self._on_broadcast(sample)
                 else:  # a wildcard or foreign key (Zenoh delivers those as written): never acted on
                     self._bad_key(sample.key)
         finally:

@@ -13,19 +13,49 @@ from __future__ import annotations
 
 import asyncio
 import collections
-from collections.abc import AsyncIterator
-from dataclasses import dataclass
-from typing import Protocol
+from collections.abc import AsyncIterator, Iterable
+from typing import Any, Protocol
 
 
 class KeyExprError(ValueError):
     """A key expression that Zenoh would refuse."""
 
 
-@dataclass(frozen=True, slots=True)
 class Sample:
-    key: str
-    payload: bytes
+    """One received sample: its key and its payload bytes.
+
+    On the in-process bus a sample may carry the published message object instead of bytes
+    (``message``, see :meth:`InProcessBus.publish`): ``payload`` is then encoded on first use,
+    and :func:`common.messages.take` hands the object itself to a subscriber that wants that
+    class, so a message that never leaves the process is never encoded nor decoded.
+    """
+
+    __slots__ = ("_payload", "key", "message")
+
+    def __init__(self, key: str, payload: bytes | None = None, message: Any = None) -> None:
+        if payload is None and message is None:
+            raise ValueError("a sample needs a payload or a message")
+        self.key = key
+        self._payload = payload
+        self.message = message
+
+    @property
+    def payload(self) -> bytes:
+        p = self._payload
+        if p is None:
+            p = self._payload = self.message.encode()
+        return p
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Sample):
+            return NotImplemented
+        return self.key == other.key and self.payload == other.payload
+
+    def __hash__(self) -> int:
+        return hash((self.key, self.payload))
+
+    def __repr__(self) -> str:
+        return f"Sample(key={self.key!r}, payload={self.payload!r})"
 
 
 def validate_keyexpr(ke: str) -> list[str]:
@@ -116,12 +146,19 @@ class Subscription(Protocol):
 
     def close(self) -> None: ...
 
+    def set_quiet(self, keys: Iterable[str]) -> None: ...
+
 
 class Bus(Protocol):
     """What every service needs from a bus."""
 
     def put(self, key: str, payload: bytes) -> None:
         """Publish ``payload`` on the concrete ``key``; never blocks the caller."""
+        ...
+
+    def publish(self, key: str, message: Any) -> None:
+        """Publish a :class:`common.messages.Message` on ``key``: ``put(key, message.encode())``
+        (the in-process bus may hand the object itself to its subscribers)."""
         ...
 
     def subscribe(self, key_expr: str | list[str], *, maxsize: int = 0) -> Subscription:
@@ -159,6 +196,17 @@ class QueueSubscription:
         self._closed = False
         self._on_close = on_close
         self.dropped = 0
+        # Keys whose samples are queued without waking the waiting reader (set_quiet).
+        self._quiet: frozenset[str] = frozenset()
+        self._timer: asyncio.TimerHandle | None = None  # get_timeout's, kept for reuse
+
+    def set_quiet(self, keys: Iterable[str]) -> None:
+        """Samples of these concrete keys are queued, in order with the others, but do not wake
+        a reader waiting in ``get`` / ``get_timeout``: it takes them the next time it wakes for
+        anything else (a sample of another key, its timeout, a close). For inputs a service only
+        records for later (an agent's vehicle state): the reader sees the same samples in the
+        same order, and is not woken, and does not wait again, for each."""
+        self._quiet = frozenset(keys)
 
     def matches(self, key_chunks: list[str]) -> bool:
         return any(_match(p, key_chunks) for p in self._patterns)
@@ -173,6 +221,8 @@ class QueueSubscription:
             self._q.popleft()
             self.dropped += 1
         self._q.append(sample)
+        if sample.key in self._quiet:
+            return
         w = self._waiter
         if w is not None and not w.done():
             w.set_result(None)
@@ -185,6 +235,7 @@ class QueueSubscription:
         while not self._q:
             if self._closed:
                 raise StopAsyncIteration
+            self._cancel_timer()
             loop = asyncio.get_running_loop()
             self._waiter = loop.create_future()
             try:
@@ -199,7 +250,10 @@ class QueueSubscription:
     async def get_timeout(self, timeout: float | None) -> Sample | None:
         """The next sample, or None after ``timeout`` loop seconds; raises BusClosed if closed.
 
-        Uses one future and one timer handle (no task), which keeps virtual-time runs fast.
+        Uses one future and one timer handle (no task), which keeps virtual-time runs fast. The
+        timer outlives a wait that a sample ended: the next wait for the same deadline (within
+        the virtual loop's 1 ns resolution) reuses it instead of cancelling and scheduling
+        another, the common case of a service that waits for its next tick.
         """
         if self._q:
             return self._q.popleft()
@@ -210,20 +264,35 @@ class QueueSubscription:
         loop = asyncio.get_running_loop()
         fut: asyncio.Future[None] = loop.create_future()
         self._waiter = fut
-        handle = None
-        if timeout is not None:
-            handle = loop.call_at(loop.time() + timeout, _wake, fut)  # = call_later
+        if timeout is None:
+            self._cancel_timer()
+        else:
+            when = loop.time() + timeout
+            h = self._timer
+            if h is None or not -_SAME_WHEN_S <= h.when() - when <= _SAME_WHEN_S:
+                if h is not None:
+                    h.cancel()
+                self._timer = loop.call_at(when, self._on_timer)  # = call_later
         try:
             await fut
         finally:
             self._waiter = None
-            if handle is not None:
-                handle.cancel()
         if self._q:
             return self._q.popleft()
         if self._closed:
             raise BusClosed(self.key_expr)
         return None
+
+    def _on_timer(self) -> None:
+        self._timer = None
+        w = self._waiter
+        if w is not None and not w.done():
+            w.set_result(None)
+
+    def _cancel_timer(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
 
     def __aiter__(self) -> AsyncIterator[Sample]:
         return self._iter()
@@ -239,6 +308,7 @@ class QueueSubscription:
         if self._closed:
             return
         self._closed = True
+        self._cancel_timer()
         w = self._waiter
         if w is not None and not w.done():
             w.set_result(None)
@@ -246,9 +316,8 @@ class QueueSubscription:
             self._on_close(self)
 
 
-def _wake(fut: asyncio.Future[None]) -> None:
-    if not fut.done():
-        fut.set_result(None)
+# Deadlines this close are the same timer (VirtualTimeLoop runs timers within 1 ns together).
+_SAME_WHEN_S = 1e-9
 
 
 class InProcessBus:
@@ -262,7 +331,7 @@ class InProcessBus:
         self._cache: dict[str, list[QueueSubscription]] = {}
         self.published = 0
 
-    def put(self, key: str, payload: bytes) -> None:
+    def _subscribers(self, key: str) -> list[QueueSubscription]:
         subs = self._cache.get(key)
         if subs is None:
             chunks = validate_keyexpr(key)
@@ -270,9 +339,32 @@ class InProcessBus:
                 raise KeyExprError(f"put on {key!r}: publish on concrete keys only")
             subs = [s for s in self._subs if s.matches_key(key, chunks)]
             self._cache[key] = subs
+        return subs
+
+    def put(self, key: str, payload: bytes) -> None:
+        subs = self._subscribers(key)
         self.published += 1
         sample = Sample(key, payload)
         for s in subs:
+            s.push(sample)
+
+    def publish(self, key: str, message: Any) -> None:
+        """``put(key, message.encode())`` without the encoding where it can be skipped: nobody
+        subscribes (nothing is encoded), or the message holds exactly what decoding its bytes
+        would give (``message.canonical()``: then every subscriber gets the object, immutable,
+        and :func:`common.messages.take` returns it; ``payload`` encodes it if asked)."""
+        subs = self._subscribers(key)
+        self.published += 1
+        if not subs:
+            return
+        sample = (Sample(key, None, message) if message.canonical()
+                  else Sample(key, message.encode()))
+        for s in subs:
+            s.push(sample)
+
+    def deliver(self, sample: Sample) -> None:
+        """Deliver a sample made earlier (``LockstepOrderBus`` holds samples, then delivers)."""
+        for s in self._subscribers(sample.key):
             s.push(sample)
 
     def subscribe(self, key_expr: str | list[str], *, maxsize: int = 0) -> QueueSubscription:

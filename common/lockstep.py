@@ -1009,16 +1009,36 @@ class LockstepOrderBus(InProcessBus):
 
     def __init__(self) -> None:
         super().__init__()
-        self._to_node: dict[str, list[tuple[str, bytes]]] = {}
-        self._to_master: dict[str, list[tuple[str, bytes]]] = {}
+        self._to_node: dict[str, list[Sample]] = {}
+        self._to_master: dict[str, list[Sample]] = {}
+        self._routes: dict[str, tuple[str, bool] | None] = {}
+
+    def _route(self, key: str) -> tuple[str, bool] | None:
+        try:
+            return self._routes[key]
+        except KeyError:
+            r = self._routes[key] = lockstep_route(key)
+            return r
+
+    def _hold(self, route: tuple[str, bool], sample: Sample) -> None:
+        self._subscribers(sample.key)  # a bad key raises at the put, as InProcessBus.put
+        held = self._to_master if route[1] else self._to_node
+        held.setdefault(route[0], []).append(sample)
 
     def put(self, key: str, payload: bytes) -> None:
-        route = lockstep_route(key)
+        route = self._route(key)
         if route is None:
             super().put(key, payload)
             return
-        held = self._to_master if route[1] else self._to_node
-        held.setdefault(route[0], []).append((key, payload))
+        self._hold(route, Sample(key, payload))
+
+    def publish(self, key: str, message: Any) -> None:
+        route = self._route(key)
+        if route is None:
+            super().publish(key, message)
+            return
+        self._hold(route, Sample(key, None, message) if message.canonical()
+                   else Sample(key, message.encode()))
 
     def release(self) -> bool:
         for attr in ("_to_node", "_to_master"):
@@ -1026,8 +1046,9 @@ class LockstepOrderBus(InProcessBus):
             if held:
                 setattr(self, attr, {})
                 for node in sorted(held, key=node_rank):
-                    for key, payload in held[node]:
-                        InProcessBus.put(self, key, payload)
+                    for sample in held[node]:
+                        self.published += 1  # counted when delivered, as before
+                        self.deliver(sample)
                 return True
         return False
 

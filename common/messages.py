@@ -39,6 +39,14 @@ class Message:
     def encode(self) -> bytes:
         return msgpack.packb(self.to_dict(), use_bin_type=True)
 
+    def canonical(self) -> bool:
+        """True when ``decode(type(self), self.encode())`` would give back exactly this object:
+        every field already of the type decoding makes (a finite ``float``, an ``int`` that
+        MessagePack holds, ``bool``, ``str``, ``bytes``; ``None`` only where that is the
+        default), and no mutable field (maps, lists). The in-process bus then hands the object
+        itself to subscribers (:func:`take`) instead of encoding and decoding it."""
+        return _canon_check(type(self))(self)
+
 
 _PLAN: dict[type, list[tuple[str, Any, bool]]] = {}
 
@@ -172,6 +180,56 @@ def from_dict(cls: type[M], d: Any, where: str = "?") -> M:
         return cls(**kwargs)
     except (TypeError, ValueError) as e:
         raise MessageError(f"{where}: {cls.kind}: {e}") from e
+
+
+_CANON: dict[type, Any] = {}
+
+
+def _canon_check(cls: type) -> Any:
+    """The :meth:`Message.canonical` test of ``cls``, one generated function per class (the
+    hot path of every in-process message): per field its scalar type, finite floats, ints in
+    MessagePack's range, ``None`` where that is the default; always False for a class with a
+    field of another type (maps, lists: never handed over as objects)."""
+    try:
+        return _CANON[cls]
+    except KeyError:
+        pass
+    defaults = {f.name: f.default for f in dataclasses.fields(cls)}
+    lines = ["def check(o):"]
+    for name, hint, _required in _plan(cls):
+        inner, optional = hint, False
+        if typing.get_origin(hint) in (typing.Union, types.UnionType):
+            args = [a for a in typing.get_args(hint) if a is not type(None)]
+            optional = len(args) < len(typing.get_args(hint))
+            inner = args[0] if len(args) == 1 else None
+        if inner not in (float, int, bool, str, bytes):
+            lines = ["def check(o):"]
+            break
+        ok = {float: "(type(v) is float and isfinite(v))",
+              int: "(type(v) is int and -9223372036854775808 <= v < 18446744073709551616)",
+              bool: "type(v) is bool", str: "type(v) is str",
+              bytes: "type(v) is bytes"}[inner]
+        if optional and defaults[name] is None:
+            ok = f"(v is None or {ok})"
+        lines += [f"    v = o.{name}", f"    if not {ok}:", "        return False"]
+    else:
+        lines.append("    return True")
+    if lines[-1] != "    return True":
+        lines.append("    return False")
+    env: dict[str, Any] = {"isfinite": math.isfinite}
+    exec("\n".join(lines), env)  # code generated from the class's own fields, as dataclasses do
+    fn = _CANON[cls] = env["check"]
+    return fn
+
+
+def take(cls: type[M], sample: Any, where: str = "?") -> M:
+    """The message of class ``cls`` in a bus sample: the object itself when the in-process bus
+    handed one over (:meth:`Message.canonical`, so exactly what decoding would give), else
+    :func:`decode` of its payload."""
+    msg = sample.message
+    if msg is not None and type(msg) is cls:
+        return msg  # type: ignore[no-any-return]
+    return decode(cls, sample.payload, where)
 
 
 def decode(cls: type[M], data: bytes, where: str = "?") -> M:

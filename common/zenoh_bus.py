@@ -322,6 +322,10 @@ class ZenohBus:
         pub.put(payload)
         self.published += 1
 
+    def publish(self, key: str, message: Any) -> None:
+        """Publish a :class:`common.messages.Message` (its MessagePack bytes) on ``key``."""
+        self.put(key, message.encode())
+
     # -- subscribing ---------------------------------------------------------------------------
     def subscribe(self, key_expr: str | list[str], *, maxsize: int = 0) -> QueueSubscription:
         """Samples of every key matching ``key_expr`` (or any of a list), into one queue.

@@ -15,7 +15,7 @@ import math
 
 from common import acoustic, auth
 from common import messages as m
-from common.bus import Bus, BusClosed
+from common.bus import Bus, BusClosed, Sample
 from common.clock import Clock
 from common.keys import FLOATER, KeyError_, Keys, agent_id_of, agent_node
 from common.service import ErrorLog, Stopper, next_sample
@@ -89,7 +89,7 @@ class FloaterService:
             target=target, cmd_seq=tracked.command.seq if tracked else None,
             agents=tracked.nodes() if tracked else {},
         )
-        self.bus.put(self._k_ack, ack.encode())
+        self.bus.publish(self._k_ack, ack)
 
     def _acks(self, changed: list[Tracked]) -> None:
         for t in changed:
@@ -120,14 +120,14 @@ class FloaterService:
                         k_deg_per_m=mi.k_deg_per_m, k_rate_deg_s=mi.k_rate_deg_s,
                         dpsi_deg=mi.dpsi_deg, state=mi.state,
                         agents={agent_node(a): v for a, v in sorted(mi.agents.items())})
-        self.bus.put(self._k_mission, msg.encode())
+        self.bus.publish(self._k_mission, msg)
 
     # -- the loop ----------------------------------------------------------------------------
     def _send(self, action: SendPing | SendBroadcast) -> None:
         now = self.clock.now()
         if isinstance(action, SendPing):
             req = m.PingRequest(dst=agent_node(action.agent_id), t=now, timeout_s=action.window_s)
-            self.bus.put(self._k_ping, req.encode())
+            self.bus.publish(self._k_ping, req)
         else:
             pkt = action.packet
             if self.auth_mode == "all" or (self.auth_mode == "commands"
@@ -137,7 +137,7 @@ class FloaterService:
                 payload = auth.seal(pkt, self.auth_key, self.keys.fleet, self.auth_counter)
             else:
                 payload = acoustic.encode_broadcast(pkt)
-            self.bus.put(self._k_bcast, m.BroadcastRequest(payload=payload, t=now).encode())
+            self.bus.publish(self._k_bcast, m.BroadcastRequest(payload=payload, t=now))
             self.broadcasts += 1
             if action.packet.command is not None:
                 self._acks(self.tracker.on_broadcast(action.packet.command.seq))
@@ -147,7 +147,7 @@ class FloaterService:
         now = self.clock.now()
         tel = m.ScheduleTelemetry(t=now, cycle_s=s.last_cycle_s or 0.0, agents=s.snapshot(now),
                                   errors=self.errors.total)
-        self.bus.put(self._k_sched, tel.encode())
+        self.bus.publish(self._k_sched, tel)
         if self.tracker.tracked:
             pending = {c.seq for c in s.pending_commands()}
             self._acks(self.tracker.on_dropped(pending, s.cycle, s.queue_command))
@@ -158,9 +158,9 @@ class FloaterService:
         inbox = (self._k_range, self._k_status, self._k_operator)
         self.errors.record("bad_key", key, self.keys.refusal(key, inbox))
 
-    def _range(self, payload: bytes) -> tuple[int, m.RangeEvent] | None:
+    def _range(self, sample: Sample) -> tuple[int, m.RangeEvent] | None:
         try:
-            ev = m.decode(m.RangeEvent, payload, self._k_range)
+            ev = m.take(m.RangeEvent, sample, self._k_range)
             aid = agent_id_of(ev.peer)
         except (m.MessageError, KeyError_) as e:
             self.errors.record("bad_range_event", self._k_range, e)
@@ -215,7 +215,7 @@ class FloaterService:
                     if sample.key == self._k_operator:
                         self._operator(sample.payload)
                     elif sample.key == self._k_range:
-                        got = self._range(sample.payload)
+                        got = self._range(sample)
                         if got is None:
                             continue
                         aid, ev = got
@@ -233,7 +233,7 @@ class FloaterService:
                                 nxt = None  # late answer while broadcasting: recorded only
                     elif sample.key == self._k_status and isinstance(action, SendBroadcast):
                         try:
-                            st = m.decode(m.ModemStatus, sample.payload, self._k_status)
+                            st = m.take(m.ModemStatus, sample, self._k_status)
                         except m.MessageError as e:
                             self.errors.record("bad_status", self._k_status, e)
                             continue

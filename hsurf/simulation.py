@@ -28,7 +28,7 @@ from agent.range_rate import RateNoise
 from agent.service import AgentService, BehaviourParams, ModemTiming
 from common import auth
 from common import messages as m
-from common.bus import Bus, BusClosed, InProcessBus
+from common.bus import Bus, BusClosed, InProcessBus, Sample
 from common.clock import Clock, VirtualClock, VirtualTimeLoop, run_on
 from common.config import ScenarioConfig
 from common.keys import FLOATER, KeyRejected, Keys, agent_node
@@ -55,14 +55,15 @@ class TruthRecorder:
     async def run(self) -> None:
         try:
             async for s in self.sub:
-                self._take(s.key, s.payload)
+                self._take(s)
         except BusClosed:
             pass
 
-    def _take(self, key: str, payload: bytes) -> None:
+    def _take(self, s: Sample) -> None:
+        key = s.key
         try:
             node = self.keys.expect(key, "sim").node
-            tr = m.decode(m.Truth, payload, key)
+            tr = m.take(m.Truth, s, key)
         except (KeyRejected, m.MessageError):  # a wildcard or foreign key, a bad payload
             self.errors += 1
             return
@@ -78,7 +79,7 @@ class TruthRecorder:
 
     def drain(self) -> None:
         while (s := self.sub.get_nowait()) is not None:
-            self._take(s.key, s.payload)
+            self._take(s)
 
     def arrays(self, node: str) -> dict[str, np.ndarray]:
         a = np.array(self.rows.get(node, []), dtype=float).reshape(-1, 6)

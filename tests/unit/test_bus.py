@@ -101,3 +101,77 @@ def test_get_timeout_and_close() -> None:
 
     r, waited, closed = run_virtual(main())
     assert r is None and waited == pytest.approx(2.5) and closed
+
+
+def test_quiet_keys_are_queued_in_order_without_waking_the_reader() -> None:
+    async def main() -> tuple[list[tuple[float, str]], int]:
+        bus = InProcessBus()
+        sub = bus.subscribe(["a/state", "a/event"])
+        sub.set_quiet(["a/state"])
+        loop = asyncio.get_running_loop()
+        got: list[tuple[float, str]] = []
+        wakes = 0
+
+        async def reader() -> None:
+            nonlocal wakes
+            deadline = 10.0
+            while True:
+                try:
+                    s = await sub.get_timeout(deadline - loop.time())
+                except BusClosed:
+                    return
+                wakes += 1
+                got.append((loop.time(), "timeout" if s is None else s.payload.decode()))
+                if s is None:
+                    deadline += 10.0
+
+        task = asyncio.create_task(reader())
+        for i in range(3):
+            await asyncio.sleep(1.0)
+            bus.put("a/state", f"s{i}".encode())  # queued, nobody woken
+        await asyncio.sleep(1.0)
+        bus.put("a/event", b"e")  # wakes: the states first, in order
+        await asyncio.sleep(1.0)
+        bus.put("a/state", b"s3")  # taken at the timeout (t = 10), before it
+        await asyncio.sleep(10.0)
+        sub.close()
+        await task
+        return got, wakes
+
+    got, wakes = run_virtual(main())
+    assert got == [(4.0, "s0"), (4.0, "s1"), (4.0, "s2"), (4.0, "e"), (10.0, "s3"),
+                   (10.0, "timeout")]
+    assert wakes == 6
+
+
+def test_get_timeout_reuses_its_timer_for_the_same_deadline() -> None:
+    async def main() -> tuple[int, list[float | None]]:
+        bus = InProcessBus()
+        sub = bus.subscribe("a/b")
+        loop = asyncio.get_running_loop()
+        made = 0
+        call_at = loop.call_at
+
+        def counting(when, callback, *a, **k):  # type: ignore[no-untyped-def]
+            nonlocal made
+            made += callback == sub._on_timer  # the sleeps below schedule timers too
+            return call_at(when, callback, *a, **k)
+
+        loop.call_at = counting  # type: ignore[method-assign]
+        seen: list[float | None] = []
+
+        async def reader() -> None:
+            for _ in range(4):
+                s = await sub.get_timeout(5.0 - loop.time())
+                seen.append(None if s is None else loop.time())
+
+        task = asyncio.create_task(reader())
+        for _ in range(3):
+            await asyncio.sleep(1.0)
+            bus.put("a/b", b"x")
+        await task
+        return made, seen
+
+    made, seen = run_virtual(main())
+    assert seen == [1.0, 2.0, 3.0, None]  # three samples, then the deadline at t = 5
+    assert made == 1  # one timer for the four waits on the same deadline

@@ -70,3 +70,39 @@ def test_bad_payloads_name_message_field_and_where(payload: bytes, words: str) -
 def test_status_state_validated() -> None:
     with pytest.raises(m.MessageError, match="state"):
         m.decode(m.ModemStatus, msgpack.packb({"state": "sleepy", "t": 0.0}))
+
+
+def test_canonical_messages_are_what_decoding_gives() -> None:
+    """The in-process bus hands a canonical message over as the object (common.messages.take):
+    it must be exactly what decoding its bytes gives; anything else goes as bytes."""
+    from common.bus import InProcessBus
+
+    ok = [m.VehicleState(t=1.0, heading_rad=0.5, depth_m=1.0, thrust_n=0.5),
+          m.VehicleCommand(t=2.0, surge_n=0.5, heading_rad=1.0, depth_m=1.0),
+          m.PingRequest(dst="agent1", t=3.0),
+          m.BroadcastEvent(src="floater", payload=b"\x01\x02", t=4.0)]
+    bad = [m.VehicleState(t=1, heading_rad=0.5, depth_m=1.0),  # an int where decoding gives float
+           m.VehicleState(t=1.0, heading_rad=float("nan"), depth_m=1.0),
+           m.VehicleState(t=1.0, heading_rad=0.5, depth_m=1.0, faults=True),  # bool for int
+           m.ScheduleTelemetry(t=1.0, cycle_s=2.0)]  # a map field: always bytes
+    for msg in ok:
+        assert msg.canonical(), msg
+        back = m.decode(type(msg), msg.encode())
+        assert back == msg and [type(getattr(back, f)) for f in back.__dataclass_fields__] == \
+            [type(getattr(msg, f)) for f in msg.__dataclass_fields__]
+    for msg in bad:
+        assert not msg.canonical(), msg
+    bus = InProcessBus()
+    sub = bus.subscribe("k/**")
+    for msg in ok + bad[:1]:
+        bus.publish("k/x", msg)
+        s = sub.get_nowait()
+        assert s is not None and s.payload == msg.encode()
+        got = m.take(type(msg), s)
+        assert got == m.decode(type(msg), msg.encode())
+        assert (got is msg) == msg.canonical()
+    bus.publish("k/x", bad[1])
+    s = sub.get_nowait()
+    assert s is not None
+    with pytest.raises(m.MessageError, match="not finite"):
+        m.take(m.VehicleState, s, "k/x")
