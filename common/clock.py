@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import asyncio.base_events
+import contextvars
 import heapq
 import selectors
 import time
@@ -93,6 +94,44 @@ class _VirtualSelector(selectors.DefaultSelector):
         return ready
 
 
+class _Handle(asyncio.Handle):
+    """``asyncio.Handle`` without the debug-mode bookkeeping (used only when not in debug)."""
+
+    __slots__ = ()
+
+    def __init__(self, callback: Any, args: tuple[Any, ...], loop: asyncio.AbstractEventLoop,
+                 context: contextvars.Context | None) -> None:
+        self._context = contextvars.copy_context() if context is None else context
+        self._loop = loop
+        self._callback = callback
+        self._args = args
+        self._cancelled = False
+        self._repr = None
+        self._source_traceback = None
+
+
+class _TimerHandle(asyncio.TimerHandle):
+    """``asyncio.TimerHandle`` likewise; ordered by ``when`` alone, as asyncio's (``heapq``
+    compares with ``<`` only, so the heap, and the order of timers due together, is asyncio's)."""
+
+    __slots__ = ()
+
+    def __init__(self, when: float, callback: Any, args: tuple[Any, ...],
+                 loop: asyncio.AbstractEventLoop, context: contextvars.Context | None) -> None:
+        self._context = contextvars.copy_context() if context is None else context
+        self._loop = loop
+        self._callback = callback
+        self._args = args
+        self._cancelled = False
+        self._repr = None
+        self._source_traceback = None
+        self._when = when
+        self._scheduled = False
+
+    def __lt__(self, other: Any) -> bool:
+        return self._when < other._when  # type: ignore[no-any-return]
+
+
 class VirtualTimeLoop(asyncio.SelectorEventLoop):
     """An event loop on virtual time, starting at ``start``."""
 
@@ -107,6 +146,25 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
 
     def time(self) -> float:
         return self._vt
+
+    # call_soon and call_at as asyncio's (same handles, same heap), minus the checks that only
+    # matter in debug mode or on a closed loop, which take asyncio's own path.
+    def call_soon(self, callback: Any, *args: Any,  # type: ignore[override]
+                  context: contextvars.Context | None = None) -> asyncio.Handle:
+        if self._debug or self._closed:  # type: ignore[attr-defined]
+            return super().call_soon(callback, *args, context=context)
+        h = _Handle(callback, args, self, context)
+        self._ready.append(h)  # type: ignore[attr-defined]
+        return h
+
+    def call_at(self, when: float, callback: Any, *args: Any,  # type: ignore[override]
+                context: contextvars.Context | None = None) -> asyncio.TimerHandle:
+        if self._debug or self._closed or when is None:  # type: ignore[attr-defined]
+            return super().call_at(when, callback, *args, context=context)
+        h = _TimerHandle(when, callback, args, self, context)
+        heapq.heappush(self._scheduled, h)  # type: ignore[attr-defined]
+        h._scheduled = True  # type: ignore[attr-defined]
+        return h
 
     def _run_once(self) -> None:
         """asyncio's iteration without the selector when only timers can wake us (the common
@@ -161,10 +219,10 @@ class VirtualClock:
         self._loop = loop
 
     def now(self) -> float:
-        return self._loop.time()
+        return self._loop._vt  # = self._loop.time(), one call less (the hottest call of a run)
 
     def loop_seconds(self, dt: float) -> float:
-        return max(0.0, dt)
+        return dt if dt > 0.0 else 0.0
 
     async def sleep(self, dt: float) -> None:
         await asyncio.sleep(max(0.0, dt))
