@@ -57,6 +57,7 @@ class EmulatorService:
         self.medium = Medium(profile, world.nodes, rng, world.position, world.velocity,
                              faults=self.faults)
         self._k_fault = keys.sim_fault()
+        self._k_out: dict[tuple[str, str], str] = {}  # (node, kind) -> the output's key
         self.errors = ErrorLog("emulator")
         self.stopper = Stopper()
         self.requests = 0
@@ -67,10 +68,11 @@ class EmulatorService:
             if jump and getattr(o.message, "t", None) is not None:
                 o = dataclasses.replace(o, message=dataclasses.replace(
                     o.message, t=o.message.t + jump))
-            if o.kind == "status":
-                key = self.keys.modem_status(o.node)
-            else:
-                key = self.keys.modem_rx(o.node, o.kind)
+            key = self._k_out.get((o.node, o.kind))
+            if key is None:
+                key = self._k_out[(o.node, o.kind)] = (
+                    self.keys.modem_status(o.node) if o.kind == "status"
+                    else self.keys.modem_rx(o.node, o.kind))
             self.bus.publish(key, o.message)
 
     def _on_fault(self, payload: bytes) -> None:
@@ -202,9 +204,10 @@ class VehicleSimService:
 
     def _publish_state(self, t: float) -> None:
         plant, index, hb = self.world.plant, self.world.index, self.state_heartbeat_s
+        psis, thrusts = plant.psi.tolist(), plant.surge_n.tolist()  # Python floats, as float()
         for n, key in self._state_keys.items():
             i = index[n]
-            sample = (t, float(plant.psi[i]), float(plant.surge_n[i]))
+            sample = (t, psis[i], thrusts[i])
             if hb is not None:
                 sent = self._sent.get(n)
                 if sent is not None and sample[1:] == sent[1:] and t - sent[0] < hb - _EPS:

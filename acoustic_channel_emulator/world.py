@@ -106,7 +106,8 @@ class World:
         if node == FLOATER:
             return self.floater_position()
         i = self.index[node]
-        return float(self.plant.x[i]), float(self.plant.y[i])
+        p = self.plant
+        return float(p.x[i]), float(p.y[i])
 
     def velocity(self, node: str) -> tuple[float, float]:
         if node == FLOATER:
@@ -130,7 +131,9 @@ class World:
 
     def cut_stale_thrust(self, timeout_s: float) -> list[str]:
         """The low-level controller stops the thrusters when commands stop (ESP32 failsafe)."""
-        cut = []
+        cut: list[str] = []
+        if not self.agents or self.t - float(self.last_cmd_t.min()) <= timeout_s:
+            return cut  # no command is that old (the common case, checked at every event)
         p = self._plant  # commands only: no integration unless a thrust is cut
         for i, n in enumerate(self.agents):
             if self.t - self.last_cmd_t[i] > timeout_s and p.surge_n[i] != 0.0:

@@ -59,32 +59,44 @@ class CycleWatch:
         self._ids: set[int] = {agent_id}
         self._t_own: float | None = None
         self._t_bcast: float | None = None
+        self._cycle: float | None = None  # cycle_s(), until the next range or broadcast
+        self._cycle_stale = False
 
     def on_own_range(self, t: float) -> None:
         """A new own range reached the agent at ``t`` (its clock)."""
         if self._t_own is not None and t > self._t_own:
             self._own.append(t - self._t_own)
+            self._cycle_stale = True
         self._t_own = t
 
     def on_broadcast(self, t: float, agent_ids: tuple[int, ...] | list[int]) -> None:
         """A broadcast heard at ``t``, carrying entries of ``agent_ids``."""
         if self._t_bcast is not None and t > self._t_bcast:
             self._slots.append(t - self._t_bcast)
+            self._cycle_stale = True
         self._t_bcast = t
+        n = len(self._ids)
         self._ids.update(agent_ids)
+        if len(self._ids) != n:
+            self._cycle_stale = True
 
     @property
     def agents_known(self) -> int:
         return len(self._ids)
 
     def cycle_s(self) -> float | None:
-        """The cycle estimate (None before anything was heard)."""
+        """The cycle estimate (None before anything was heard). Computed again only after
+        what it depends on changed (it is read on every controller tick)."""
+        if not self._cycle_stale:
+            return self._cycle
+        self._cycle_stale = False
         est = []
         if self._own:
             est.append(statistics.median(self._own))
         if self._slots:
             est.append(statistics.median(self._slots) * len(self._ids))
-        return max(est) if est else None
+        self._cycle = max(est) if est else None
+        return self._cycle
 
     def heard_within(self, t: float, window_s: float) -> bool:
         """A broadcast was heard in the last ``window_s`` before ``t``: the Floater is there."""

@@ -9,6 +9,7 @@ Nodes are ``floater`` or ``agent<N>`` (``agent1``, ``agent2`` ...).
 
 from __future__ import annotations
 
+import functools
 import re
 from collections.abc import Collection
 from dataclasses import dataclass
@@ -287,9 +288,12 @@ def _expect(keys: Keys, key: object, section: str | None = None,
 _NODE_SECTIONS = frozenset(("modem", "vehicle", "telemetry", "alive", "sim"))
 
 
+@functools.lru_cache(maxsize=4096)
 def parse_modem_key(key: str, fleet: str) -> tuple[str, str, str]:
     """``hsurf/<fleet>/modem/<node>/<tx|rx>/<kind>`` -> (node, direction, kind), through
-    :meth:`Keys.expect` (concrete, this fleet); raises :class:`KeyRejected`."""
+    :meth:`Keys.expect` (concrete, this fleet); raises :class:`KeyRejected`. A pure function of
+    its arguments, cached: a service parses the same few keys on every sample (a refused key
+    raises every time, nothing is cached for it)."""
     p = Keys(fleet).expect(key, "modem")
     if len(p.rest) != 2 or p.rest[0] not in ("tx", "rx"):
         raise KeyRejected(key, "unexpected", "not a modem tx/rx key")
@@ -301,9 +305,10 @@ def parse_modem_key(key: str, fleet: str) -> tuple[str, str, str]:
     return p.node, direction, kind
 
 
+@functools.lru_cache(maxsize=4096)
 def parse_node_key(key: str, section: str, fleet: str) -> str:
     """Node of ``hsurf/<fleet>/<section>/<node>/...`` (e.g. section ``vehicle``), through
-    :meth:`Keys.expect`; raises :class:`KeyRejected`."""
+    :meth:`Keys.expect`; raises :class:`KeyRejected`. Cached, as :func:`parse_modem_key`."""
     p = Keys(fleet).expect(key, section)
     if p.node is None:
         raise KeyRejected(key, "malformed", f"no node in a {section}/ key")
