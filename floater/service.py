@@ -10,6 +10,8 @@ next broadcasts; every change of its state at an agent (queued, sent, applied) i
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import logging
 import math
 
@@ -31,6 +33,9 @@ from floater.commands import (
 from floater.scheduler import SendBroadcast, SendPing, TdmaScheduler
 
 log = logging.getLogger("hsurf.floater")
+# Simulated seconds the next ping waits after the modem refused one as busy (still in an
+# earlier exchange, which it ends by its own timeout).
+BUSY_RETRY_S = 1.0
 
 
 class FloaterService:
@@ -55,6 +60,7 @@ class FloaterService:
         self._cmd_seq = 0
         self.broadcasts = 0
         self.ranges = 0
+        self.busy_retries = 0  # pings held back after a busy refusal
         self._k_range = keys.modem_rx(FLOATER, "range")
         self._k_status = keys.modem_status(FLOATER)
         self._k_operator = keys.operator_command()
@@ -201,6 +207,7 @@ class FloaterService:
                 self._send(action)
                 deadline = action.deadline
                 busy_seen = False  # an idle counts only after this broadcast's busy
+                refused_busy = False  # the modem refused this ping: still busy with an old one
                 nxt: SendPing | SendBroadcast | None = None
                 while nxt is None:
                     sample = await next_sample(sub, self.clock, deadline)
@@ -222,6 +229,8 @@ class FloaterService:
                         if ev.timeout:
                             if isinstance(action, SendPing):
                                 nxt = sched.on_ping_timeout(now, aid)
+                                if refused_busy and isinstance(nxt, SendPing):
+                                    nxt = self._after_busy(nxt, now)
                         else:
                             assert ev.range_m is not None
                             self.ranges += 1
@@ -231,6 +240,14 @@ class FloaterService:
                                 self._acks(self.tracker.on_status(aid, status.cmd_seq))
                             if not isinstance(action, SendPing):
                                 nxt = None  # late answer while broadcasting: recorded only
+                    elif sample.key == self._k_status and isinstance(action, SendPing):
+                        # A refused ping: the modem is still in an earlier exchange (its answer
+                        # came after our deadline: a slow serial line, a loaded host). Its
+                        # timeout follows; the next ping waits instead of being refused too,
+                        # or every slot of the cycle would be spent in a burst of refusals.
+                        with contextlib.suppress(m.MessageError):
+                            st = m.decode(m.ModemStatus, sample.payload, self._k_status)
+                            refused_busy = st.state == "error" and st.reason.startswith("busy")
                     elif sample.key == self._k_status and isinstance(action, SendBroadcast):
                         try:
                             st = m.take(m.ModemStatus, sample, self._k_status)
@@ -252,6 +269,12 @@ class FloaterService:
             return
         finally:
             sub.close()
+
+    def _after_busy(self, nxt: SendPing, now: float) -> SendPing:
+        """``nxt`` held back by :data:`BUSY_RETRY_S` after a ping the modem refused as busy."""
+        self.busy_retries += 1
+        shift = max(0.0, now + BUSY_RETRY_S - nxt.at)
+        return dataclasses.replace(nxt, at=nxt.at + shift, deadline=nxt.deadline + shift)
 
     def stop(self) -> None:
         self.stopper.stop()

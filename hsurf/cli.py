@@ -207,6 +207,9 @@ def _node_args(p: argparse.ArgumentParser, kind: str) -> None:
                        help="the router, e.g. tcp/127.0.0.1:7447 (repeatable)")
         p.add_argument("--epoch", type=_finite, help="Unix time of simulated t = 0 "
                        "(simulation); absent: the wall clock (hardware)")
+        p.add_argument("--epoch-file", metavar="FILE",
+                       help="wait for FILE to hold the Unix time of simulated t = 0 (hsurf sim "
+                            "writes it once every node is up; instead of --epoch)")
         p.add_argument("--time-scale", type=_finite, default=1.0, metavar="X")
         p.add_argument("--clock", choices=("lockstep", "scaled"),
                        default=os.environ.get("HSURF_CLOCK") or None,
@@ -275,6 +278,7 @@ def cmd_node(a: argparse.Namespace) -> int:
         fleet=cfg.fleet,
         agent_id=getattr(a, "id", None),
         epoch=getattr(a, "epoch", None),
+        epoch_file=getattr(a, "epoch_file", None),
         time_scale=getattr(a, "time_scale", 1.0),
         clock=getattr(a, "clock", None) or "scaled",
         wait_s=getattr(a, "wait", 0.0) or 0.0,

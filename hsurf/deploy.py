@@ -495,7 +495,9 @@ def cmd_configured(a: Any) -> int:
         fleet=cfg.fleet,
         agent_id=ncfg.node.id,
         epoch=a.epoch,
+        epoch_file=getattr(a, "epoch_file", None),
         time_scale=a.time_scale,
+        wait_s=getattr(a, "wait", 0.0) or 0.0,  # hsurf sim --hil starts them with the router
         user=a.user or ncfg.router.user,
         password=a.password or password(ncfg),
         zenoh_config=zcfg,

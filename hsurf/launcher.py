@@ -1,11 +1,12 @@
 """``hsurf sim``: the distributed simulation, every service its own OS process over Zenoh.
 
 The launcher starts ``hsurf router`` (a Zenoh router embedded in Python), then the emulator, the
-floater and one process per agent, all with the same resolved scenario, the same ``--epoch`` (the
-Unix time of simulated t = 0, a few seconds ahead so that every process is up by then) and the
-same ``--time-scale``. It waits for every node's liveliness token, records the ground truth
-(``sim/truth/*``) for the whole run, stops the processes (agents first, router last) and writes
-the same ``metrics.json``, ``trajectory.csv`` and ``figure.png`` as ``hsurf run``.
+floater and one process per agent, all with the same resolved scenario and, on the scaled clock,
+the same ``--time-scale`` and ``--epoch-file OUT/epoch``: the launcher waits for every node's
+liveliness token, then writes the epoch (the Unix time of simulated t = 0, a moment ahead) there,
+so a slow start (a loaded machine) delays t = 0 instead of failing the launch. It records the
+ground truth (``sim/truth/*``) for the whole run, stops the processes (agents first, router
+last) and writes the same ``metrics.json``, ``trajectory.csv`` and ``figure.png`` as ``hsurf run``.
 
 Supervision (docs/distributed.md): the children share one process group and die with the
 launcher (``PR_SET_PDEATHSIG``, :func:`hsurf.nodes.watch_supervisor`); a Floater or agent that
@@ -211,6 +212,9 @@ class Launcher:
     stop_timeout_s: float = 2.0  # every child stopped within this (SIGKILL for the slow ones)
     clock: str = "scaled"  # or "lockstep": virtual time granted by the emulator
     router_wait_s: float = 60.0  # how long a node retries to reach the router at start
+    # Scaled clock: the nodes wait for this file to hold the epoch, written once all are up
+    # (start_delay_s is then how long they may take to come up); None: --epoch at launch.
+    epoch_file: Path | None = None
     scenario_json: Path | None = None
 
     def _zargs(self, user: str) -> list[str]:
@@ -290,7 +294,9 @@ class Launcher:
     def start_services(self, scenario_json: Path, epoch: float) -> None:
         self.scenario_json = scenario_json
         clock = (["--clock", "lockstep"] if self.clock == "lockstep" else
-                 ["--clock", "scaled", "--epoch", f"{epoch:.6f}",
+                 ["--clock", "scaled",
+                  *(["--epoch-file", str(self.epoch_file)] if self.epoch_file is not None
+                    else ["--epoch", f"{epoch:.6f}"]),
                   "--time-scale", f"{self.time_scale:g}"])
         # --wait: the nodes start while the router does (each retries until it listens).
         common = ["--connect", connect_endpoint(self.listen), "--fleet", self.cfg.fleet,
@@ -530,6 +536,8 @@ async def _record(launcher: Launcher, epoch: float, progress: Any,
                 granted))
         want = launcher.node_names()
         t_alive = time.time()
+        if launcher.epoch_file is not None:  # t = 0 is set once all are up: time to come up
+            epoch = t_alive + launcher.start_delay_s
         # 1. Every node up before t = 0; one that never comes up fails the launch.
         while not all(sup.state[n] == "up" for n in want):
             if stop.is_set():
@@ -538,7 +546,9 @@ async def _record(launcher: Launcher, epoch: float, progress: Any,
             missing = [n for n in want if sup.state[n] != "up"]
             dead = [p for p in launcher.procs if p.popen.poll() is not None]
             if dead or left <= 0:
-                st.reason = ("not up by t = 0: " + ", ".join(missing) if not dead else
+                st.reason = ((f"not up within {launcher.start_delay_s:g} s: "
+                              if launcher.epoch_file is not None else "not up by t = 0: ")
+                             + ", ".join(missing) if not dead else
                              "exited before it was up: " + ", ".join(
                                  f"{p.name} ({_code(p.popen.returncode)}, see {p.log_path})"
                                  for p in dead))
@@ -548,6 +558,16 @@ async def _record(launcher: Launcher, epoch: float, progress: Any,
                 on_token(s)
         st.info.update(alive_after_s=round(time.time() - t_alive, 3), alive_at=time.time(),
                        nodes=sorted(n for n in want if sup.state[n] == "up"))
+        if launcher.epoch_file is not None and not stop.is_set():
+            from common.files import write_atomic
+
+            # A moment ahead: every node polls the file (50 ms) and must reach t = 0 together.
+            epoch = time.time() + 1.0 + 0.1 * len(want)
+            write_atomic(launcher.epoch_file, f"{epoch:.6f}\n")
+            clock.epoch = epoch
+            if mcap is not None:
+                mcap.epoch = epoch
+            st.info["epoch_unix_s"] = round(epoch, 6)
         if not stop.is_set():
             ready_nodes.update(want)
             say(f"hsurf sim: every node is up ({', '.join(sorted(want))}); a node that dies is "
@@ -766,14 +786,13 @@ def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None
     out = Path(out).resolve()  # the nodes' command lines name absolute paths (logs/<node>.cmd)
     out.mkdir(parents=True, exist_ok=True)
     listen = listen or f"tcp/127.0.0.1:{free_tcp_port()}"
-    adaptive = start_delay_s is None
-    if start_delay_s is None:
-        # Every process imports numpy and opens a Zenoh session: on two cores that is about half
-        # a second each, so the allowance grows with the swarm.
-        start_delay_s = 6.0 + 0.6 * (cfg.agents + 2)
+    # How long the nodes may take to come up (the scaled clock's t = 0 waits for them all):
+    # each imports numpy and opens a Zenoh session, about half a second on two idle cores and
+    # ten times that on a loaded machine; only a node that never comes up fails the launch.
+    start_delay_s = max(start_delay_s or 0.0, 60.0 + 2.0 * (cfg.agents + 2))
     launcher = Launcher(cfg, out, listen, time_scale, start_delay_s,
                         extra_args=list(extra_args or []), stop_timeout_s=stop_timeout_s,
-                        clock=clock)
+                        clock=clock, epoch_file=out / "epoch" if clock == "scaled" else None)
     if secure:
         launcher.zenoh_files = write_credentials(out / "zenoh", cfg.fleet,
                                                  launcher.node_names(), drivers=hil is not None)
@@ -803,19 +822,17 @@ def run_distributed(cfg: ScenarioConfig, out: Path, *, listen: str | None = None
         signal.signal(s, raise_stop)
     try:
         try:
-            t_router = time.monotonic()
             launcher.spawn_router()
             if clock == "lockstep":  # no epoch to meet: the nodes come up while the router does
                 epoch = time.time()
                 launcher.start_services(scenario_json, epoch)
                 launcher.wait_router()
-            else:  # the epoch's allowance is for the nodes, from a router that listens
+            else:  # t = 0 once every node is up: they wait for OUT/epoch (_record writes it)
+                assert launcher.epoch_file is not None
+                launcher.epoch_file.unlink(missing_ok=True)
+                launcher.start_services(scenario_json, math.inf)
                 launcher.wait_router()
-                if adaptive:  # a loaded machine starts processes slowly: the router says how
-                    start_delay_s = max(start_delay_s, 2.0 * (time.monotonic() - t_router)
-                                        * (cfg.agents + 2))
-                epoch = time.time() + start_delay_s
-                launcher.start_services(scenario_json, epoch)
+                epoch = time.time() + start_delay_s  # until then: the deadline to come up
             asyncio.run(_record(launcher, epoch, progress, ready, record, st=st, say=say))
         except _Stopped as e:
             st.signum = e.signum

@@ -20,6 +20,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from common.clock import ScaledClock
@@ -54,6 +55,9 @@ class NodeOptions:
     fleet: str | None = None
     agent_id: int | None = None
     epoch: float | None = None  # Unix time of simulated t = 0; None: the wall clock
+    # Or a file that will hold it: ``hsurf sim`` writes it once every node is up, so a loaded
+    # machine's slow start delays t = 0 rather than failing the launch.
+    epoch_file: str | None = None
     time_scale: float = 1.0
     clock: str = "scaled"  # "lockstep": virtual time across processes (common/lockstep.py)
     wait_s: float = 0.0  # retry reaching the router this long at start (0: fail at once)
@@ -76,6 +80,8 @@ def plan(opts: NodeOptions, cfg: ScenarioConfig) -> str:
     fleet = opts.fleet or cfg.fleet
     clock = ("wall clock" if opts.epoch is None
              else f"scaled clock, epoch {opts.epoch:.3f}, scale {opts.time_scale:g}")
+    if opts.epoch_file is not None:
+        clock = f"scaled clock, epoch from {opts.epoch_file}, scale {opts.time_scale:g}"
     if opts.clock == "lockstep":
         clock = ("lockstep virtual time, time master" if opts.kind == "emulator"
                  else "lockstep virtual time, granted by the emulator")
@@ -148,6 +154,10 @@ def check(opts: NodeOptions, cfg: ScenarioConfig) -> None:
         for ep in eps:
             check_endpoint(name, ep)
     check_time(opts.epoch, opts.time_scale)
+    if opts.epoch_file is not None and opts.epoch is not None:
+        raise ConfigError("--epoch-file", opts.epoch_file, "give --epoch or --epoch-file, not both")
+    if opts.epoch_file is not None and opts.clock == "lockstep":
+        raise ConfigError("--epoch-file", opts.epoch_file, "the scaled clock's; lockstep has none")
     if not (opts.wait_s >= 0 and math.isfinite(opts.wait_s)):
         raise ConfigError("--wait", opts.wait_s, "seconds >= 0")
     if opts.clock not in CLOCKS:
@@ -275,6 +285,7 @@ async def serve(opts: NodeOptions, cfg: ScenarioConfig, *, ready: Callable[[], N
         finally:
             await bus.close()
     clock = (ScaledClock(epoch=opts.epoch, scale=opts.time_scale) if opts.epoch is not None
+             else ScaledClock(epoch=math.inf, scale=opts.time_scale) if opts.epoch_file
              else ScaledClock(epoch=0.0, scale=1.0))
     connect, zconf = _connect(opts)
     bus = await ZenohBus.open(mode="client", connect=connect, user=opts.user,
@@ -291,7 +302,12 @@ async def serve(opts: NodeOptions, cfg: ScenarioConfig, *, ready: Callable[[], N
             services = [*driver_services(opts.hardware, bus, clock, keys), *services]
         if ready:
             ready()
-        if opts.epoch is not None:
+        if opts.epoch_file is not None:
+            epoch = await wait_epoch_file(Path(opts.epoch_file), stopped)
+            if epoch is None:
+                return 0
+            clock.epoch = epoch
+        if opts.epoch is not None or opts.epoch_file is not None:
             # Everyone starts at simulated t = 0, whenever its process came up.
             waiter = asyncio.create_task(clock.sleep_until(0.0))
             stopper = asyncio.create_task(stopped.wait())
@@ -313,6 +329,32 @@ async def serve(opts: NodeOptions, cfg: ScenarioConfig, *, ready: Callable[[], N
         return 1 if failed else 0
     finally:
         await bus.close()
+
+
+async def wait_epoch_file(path: Path, stopped: asyncio.Event, poll_s: float = 0.05
+                          ) -> float | None:
+    """The epoch that ``hsurf sim`` writes to ``path`` (atomically) once every node is up;
+    None if stopped first. A file that does not hold a valid epoch is a ConfigError."""
+    while not stopped.is_set():
+        try:
+            text = path.read_text()
+        except FileNotFoundError:
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(stopped.wait(), poll_s)
+            continue
+        except (OSError, UnicodeDecodeError) as e:
+            raise ConfigError("--epoch-file", str(path), f"unreadable ({e})") from e
+        try:
+            epoch = float(text.strip())
+        except ValueError:
+            raise ConfigError("--epoch-file", str(path),
+                              f"holds {text[:40]!r}, not a Unix time") from None
+        try:
+            check_time(epoch, 1.0)
+        except ConfigError as e:
+            raise ConfigError("--epoch-file", str(path), e.allowed) from None
+        return epoch
+    return None
 
 
 async def _serve_lockstep(opts: NodeOptions, cfg: ScenarioConfig, stopped: asyncio.Event,
@@ -450,6 +492,9 @@ def main_node(opts: NodeOptions, cfg: ScenarioConfig) -> int:
             code = asyncio.run(serve(opts, cfg))
     except KeyboardInterrupt:
         code = 0
+    except ConfigError as e:  # found only at run time (e.g. a bad --epoch-file)
+        print(f"hsurf {opts.kind}: {e}", file=sys.stderr)
+        code = 2
     except Exception as e:  # a router that cannot be reached, a port in use...
         print(f"hsurf {opts.kind}: error: {e}", file=sys.stderr)
         code = 1

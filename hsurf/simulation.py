@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import csv
+import dataclasses
 import functools
 import io
 import json
@@ -29,7 +30,7 @@ from agent.service import AgentService, BehaviourParams, ModemTiming
 from common import auth
 from common import messages as m
 from common.bus import Bus, BusClosed, InProcessBus, Sample
-from common.clock import Clock, VirtualClock, VirtualTimeLoop, run_on
+from common.clock import Clock, ScaledClock, VirtualClock, VirtualTimeLoop, run_on
 from common.config import ScenarioConfig
 from common.keys import FLOATER, KeyRejected, Keys, agent_node
 from common.metrics import fencing_metrics, milling_metrics
@@ -218,7 +219,13 @@ def emulator_services(cfg: ScenarioConfig, bus: Bus, clock: Clock, keys: Keys, w
 
 def floater_service(cfg: ScenarioConfig, bus: Bus, clock: Clock, keys: Keys,
                     profile: ChannelProfile) -> FloaterService:
-    sched = TdmaScheduler(scheduler_config(cfg, profile), capacity=auth_capacity(cfg))
+    sc = scheduler_config(cfg, profile)
+    if isinstance(clock, ScaledClock) and clock.scale > 1.0:
+        # The host-side slack after a listen window is wall time (serial lines, process
+        # wake-ups): on a clock running X times faster it is X times as many simulated seconds
+        # (at time scale 2 a loaded machine's 0.1 s of wall slack lost half of the HIL pings).
+        sc = dataclasses.replace(sc, answer_margin_s=sc.answer_margin_s * clock.scale)
+    sched = TdmaScheduler(sc, capacity=auth_capacity(cfg))
     return FloaterService(bus, clock, keys, sched, mission=mission_of(cfg), **auth_options(cfg))
 
 

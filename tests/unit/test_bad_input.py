@@ -579,8 +579,7 @@ WORDS = ["nan", "inf", "-inf", "1e308", "-1", "0", "1", "2", "3", "127", "128", 
 
 
 @st.composite
-def command_lines(draw: st.DrawFn, paths: dict[str, str]) -> list[str]:
-    name = draw(st.sampled_from(sorted(SUBCOMMANDS)))
+def command_lines(draw: st.DrawFn, paths: dict[str, str], name: str) -> list[str]:
     sub = SUBCOMMANDS[name]
     acts = [a for a in sub._actions if not isinstance(a, argparse._HelpAction)]
     value = st.sampled_from(WORDS) | st.sampled_from(sorted(paths.values()))
@@ -627,18 +626,22 @@ def no_runs(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> Path:
 def test_generated_command_lines_exit_0_or_2_with_one_line(no_runs: Path,
                                                            files: dict[str, str]) -> None:
     seen: dict[str, set[int]] = {}
+    # Every subcommand its share of examples (one draw over all of them missed some whenever an
+    # option was added: derandomized draws shift with the strategy).
+    share = settings(GENERATED, max_examples=max(5, GENERATED.max_examples // len(SUBCOMMANDS)))
 
-    @GENERATED
-    @given(argv=command_lines(files))
-    def one(argv: list[str]) -> None:
-        code, _, err = cli(argv)
-        assert "Traceback" not in err, (argv, err)
-        assert code in (0, 2), (argv, code, err)
-        if code == 2:
-            assert len(err.strip().splitlines()) == 1, (argv, err)
-        seen.setdefault(argv[0], set()).add(code)
+    for name in sorted(SUBCOMMANDS):
+        @share
+        @given(argv=command_lines(files, name))
+        def one(argv: list[str]) -> None:
+            code, _, err = cli(argv)
+            assert "Traceback" not in err, (argv, err)
+            assert code in (0, 2), (argv, code, err)
+            if code == 2:
+                assert len(err.strip().splitlines()) == 1, (argv, err)
+            seen.setdefault(argv[0], set()).add(code)
 
-    one()
+        one()
     assert set(seen) == set(SUBCOMMANDS)  # every subcommand was tried
     assert {0, 2} <= set().union(*seen.values())  # and some command lines were accepted
 

@@ -1,0 +1,61 @@
+"""A modem that refuses pings as busy (still in an earlier exchange whose answer came after the
+Floater's deadline: a slow serial line, a loaded host) must not make the Floater spend its
+cycle in a burst of refused pings. Seen under ``hsurf sim --hil s2c`` on a loaded machine: 451
+ping attempts to one agent in 40 simulated s, 3 % answered."""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+
+from acoustic_channel_emulator.channel import get_profile
+from common import messages as m
+from common.bus import InProcessBus
+from common.clock import VirtualClock, VirtualTimeLoop, run_on
+from common.config import load
+from common.keys import Keys
+from floater.service import BUSY_RETRY_S
+from hsurf.simulation import floater_service
+
+K = Keys("fb")
+
+
+async def _run(refuse_until: float, until: float) -> tuple[list[float], int]:
+    cfg = load(None, {"agents": 2, "fleet": "fb"})
+    bus = InProcessBus()
+    clock = VirtualClock(asyncio.get_running_loop())
+    floater = floater_service(cfg, bus, clock, K, get_profile(cfg.profile, **cfg.channel))
+    pings = bus.subscribe(K.modem_tx("floater", "ping"))
+    sent: list[float] = []
+
+    async def modem() -> None:
+        """Refuses every ping as busy until ``refuse_until``, then answers none (timeouts)."""
+        while True:
+            s = await pings.get()
+            now = clock.now()
+            sent.append(now)
+            req = m.decode(m.PingRequest, s.payload)
+            if now < refuse_until:
+                bus.put(K.modem_status("floater"), m.ModemStatus(
+                    state="error", t=now, reason="busy: ping pending").encode())
+                bus.put(K.modem_rx("floater", "range"),
+                        m.RangeEvent(peer=req.dst, t=now, timeout=True).encode())
+
+    tasks = [asyncio.create_task(floater.run()), asyncio.create_task(modem())]
+    while clock.now() < until and len(sent) < 10_000:
+        await asyncio.sleep(0.5)
+    floater.stop()
+    for t in tasks:
+        t.cancel()
+    await asyncio.gather(*tasks, return_exceptions=True)
+    return sent, floater.busy_retries
+
+
+def test_busy_refusals_hold_the_next_ping_back() -> None:
+    sent, retries = run_on(VirtualTimeLoop(0.0), _run(refuse_until=10.0, until=20.0))
+    refused = [t for t in sent if t < 10.0]
+    # One ping per BUSY_RETRY_S while the modem is busy, not a burst at one instant.
+    assert len(refused) <= 10.0 / BUSY_RETRY_S + 1, refused[:20]
+    assert all(b - a >= BUSY_RETRY_S - 1e-9 for a, b in itertools.pairwise(refused))
+    assert retries == len(refused)
+    assert any(t >= 10.0 for t in sent)  # and it goes on pinging once the modem is free
