@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 BEHAVIOURS = ("rvb-fencing", "heb-fencing", "rvb-milling", "heb-milling")
-CIRCLES = ("circle:10", "circle:30", "circle:60")
+CIRCLES = ("circle:10", "circle:20", "circle:30", "circle:60")
 OTHERS = ("square:60", "star:30,10", "ellipse:40,20")
 LOSSES = (0.0, 0.1, 0.3)
 
@@ -224,7 +224,8 @@ def main() -> None:
                 done.add((*_key(r), r["seed"], r["duration"]))
         jobs = [j for j in jobs if (j["behaviour"], j["shape"], j["agents"], j["loss"],
                                     j["seed"], j["duration"]) not in done]
-        jobs.sort(key=lambda j: -j["agents"])
+        # Seed by seed, so that a grid stopped early has every cell with fewer seeds.
+        jobs.sort(key=lambda j: (j["seed"], -j["agents"]))
         t0 = time.perf_counter()
         with ProcessPoolExecutor(max_workers=a.jobs) as ex, log.open("a") as f:
             futs = [ex.submit(run_one, j) for j in jobs]
