@@ -758,11 +758,17 @@ class HebMilling(_HebBase, _Base):
         track: bool = False,
         range_var_m2: float = 0.0,
         speed_mps: float | None = None,
+        start: str = "fit",
     ) -> None:
         _Base.__init__(self)
         if speed_mps is not None:
             _check_positive("speed_mps", speed_mps)
+        if start not in self.STARTS:
+            raise ValueError(f"start = {start!r} invalid: must be one of {', '.join(self.STARTS)}")
         self.speed_mps = speed_mps
+        self.start = start
+        self.start_fix = DeadReckoning()
+        self._ready_since: float | None = None  # when the tracker last got its bearing
         self.predict = bool(predict)
         self.track = bool(track)
         self.range_var_m2 = _check_nonneg("range_var_m2", range_var_m2)
@@ -785,6 +791,39 @@ class HebMilling(_HebBase, _Base):
         _Base.reset(self)
         self.estimator.clear()
         self.tracker.clear()
+        self.start_fix.clear()
+        self._ready_since = None
+
+    # How the tracker starts (``track``): "fit", the first well-conditioned FIFO fit (Eq. 9),
+    # Alg. 4 on the FIFO estimate until then; "loiter", beyond the paper: until the tracker has a
+    # bearing the agent circles where it is (no drift across a small path before it knows where
+    # the path is) and the bearing also comes from the dead reckoning of its ranges
+    # (:class:`agent.estimator.DeadReckoning`: the mirror of two ranges, resolved by the turn).
+    STARTS: ClassVar[tuple[str, ...]] = ("fit", "loiter")
+    LOITER_MIN_M: ClassVar[float] = 1.2  # the tightest loiter circle (u / 1.2 m: 16 deg/s)
+    LOITER_MAX_M: ClassVar[float] = 6.0
+    DR_THETA_VAR: ClassVar[float] = math.radians(5.0) ** 2
+
+    def _loitering(self) -> bool:
+        return self.track and self.start == "loiter" and self.speed_mps is not None and (
+            not self.tracker.ready)
+
+    def _loiter_cmd(self, t: float, current_heading: float, dt: float) -> float:
+        """Circle on a radius that cannot reach the path: a third of the way left to it by the
+        last range and the worst-case distance run since, within [1.5, 6] m."""
+        assert self.speed_mps is not None
+        worst = self.start_fix.worst_range(t)
+        rho = self.LOITER_MIN_M
+        if worst is not None:
+            r_min = min(self.shape.r_d(k * _TAU / 72) for k in range(72))
+            rho = min(self.LOITER_MAX_M, max(self.LOITER_MIN_M, (r_min - worst) / 3.0))
+            if worst > r_min - 0.5:
+                # It may be at the path already: close in (the fencing guard's rule).
+                inbound = self.start_fix.inbound_heading(t)
+                if inbound is not None:
+                    return inbound
+        base = self._cmd if self._cmd is not None else current_heading
+        return base + self.direction * self.speed_mps / rho * dt
 
     # Bearing variance of one FIFO fit by how it was obtained (agent/estimator.py): a
     # well-conditioned least-squares fit, the speed-prior fallback, the min-norm fallback.
@@ -813,10 +852,26 @@ class HebMilling(_HebBase, _Base):
         # ranges say it lost track; once it runs, each pair is its own measurement of the
         # bearing at its own time (the fit assumes theta constant over its window, false on a
         # small path or with a long cycle).
+        if self.start == "loiter" and not self.tracker.ready and self.start_fix.resolved:
+            # The dead-reckoned bearing first: the fit assumes theta constant over its window,
+            # false for an agent circling on a small path.
+            x, y, _ = self.start_fix.predict(ev.t)[0]
+            self.tracker.on_bearing(ev.t, math.atan2(y, x) % _TAU, self.DR_THETA_VAR)
         if est.method == "lsq":
             self.tracker.on_bearing(ev.t - half, est.theta, self.THETA_VAR["lsq"])
         if not self.tracker.ready:
+            self._ready_since = None
+            if self._loitering():
+                return self._emit(None, None, None)  # on_tick loiters
             return self._on_range_untracked(ev, est)
+        if self._ready_since is None:
+            self._ready_since = ev.t
+        if self.start == "loiter" and ev.rate_interval_s is not None and (
+                ev.t - ev.rate_interval_s < self._ready_since):
+            # A differenced rate over the loiter: the heading turned through most of a circle,
+            # so its mean is no heading of Eq. 5. The range alone corrects the track.
+            cmd, outside = self._command(self.tracker.theta, self.tracker.r)  # type: ignore[arg-type]
+            return self._emit(cmd, outside, self.tracker.theta)
         if ev.pairs is not None:
             for u_r, psi, w in ev.pairs:
                 self.tracker.on_rate(ev.t, u_r, psi, 1.0 / w)
@@ -831,6 +886,11 @@ class HebMilling(_HebBase, _Base):
         if not self._accept(ev):
             return self._ignored()
         est = self._update_estimate(ev)
+        if self.track and self.start == "loiter" and self.speed_mps is not None:
+            now = ev.t_now if ev.t_now is not None else ev.t
+            self.start_fix.propagate(now, ev.current_heading_rad, self.speed_mps)
+            self.start_fix.on_range(ev.t, ev.range_m, est.theta if est is not None and
+                                    est.method == "lsq" else None)
         if est is None:
             return self._emit(None, None, None)
         if self.track:
@@ -854,7 +914,15 @@ class HebMilling(_HebBase, _Base):
         return self._emit(cmd, r > r_d, theta)
 
     def on_tick(self, t: float, current_heading: float) -> float | None:
-        """``track``: carry the tracker to ``t`` and act on it (Eq. 11 every tick)."""
+        """``track``: carry the tracker to ``t`` and act on it (Eq. 11 every tick); before it
+        has a bearing, ``start = "loiter"`` circles."""
+        if self._loitering():
+            assert self.speed_mps is not None
+            last = self.start_fix._path[-1][0] if self.start_fix._path else None
+            self.start_fix.propagate(t, current_heading, self.speed_mps)
+            dt = t - last if last is not None and t > last else 1.0
+            self._cmd = wrap_2pi(self._loiter_cmd(t, current_heading, dt))
+            return self._cmd
         if not self.track or not self.tracker.ready:
             return None
         self.tracker.propagate(t, current_heading)

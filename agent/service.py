@@ -66,6 +66,7 @@ class BehaviourParams:
     estimator_fallback: str = "speed-prior"
     predict: bool = False
     track: bool = False  # HEB Milling: propagate (r, theta) between updates, act every tick
+    milling_start: str = "fit"  # HEB Milling tracker start: fit | loiter (agent/controllers.py)
     speed_mps: float | None = None  # the agent's speed model (HEB Milling, fence guard)
     range_rate: str = "differenced"  # differenced | doppler | fused (agent/range_rate.py)
     carry_range: bool = True  # doppler/fused: carry the own range forward by the Doppler
@@ -114,7 +115,8 @@ def build_controller(p: BehaviourParams, rng: np.random.Generator) -> Controller
                           estimator_fallback=p.estimator_fallback, predict=p.predict,
                           max_theta_std_deg=p.max_theta_std_deg, track=p.track,
                           range_var_m2=p.rate_noise.range_var(),
-                          speed_mps=p.speed_mps if p.track else None)
+                          speed_mps=p.speed_mps if p.track else None,
+                          start=p.milling_start)
     if not isinstance(shape, Circle):
         raise ShapeError(f"{p.behaviour} needs a circle (RVB is range-only), got {p.shape!r}")
     if p.behaviour == "rvb-fencing" and p.rvb_fencing == "paper":

@@ -364,3 +364,21 @@ def test_dead_reckoning_inbound_heading_closes_under_both_mirrors() -> None:
     assert h is not None
     for hx, hy, _ in dr.predict(t):
         assert -(hx * math.cos(h) + hy * math.sin(h)) / math.hypot(hx, hy) > 0.3
+
+
+def test_heb_milling_start_is_validated_and_loiters_before_a_bearing() -> None:
+    from agent.controllers import HebMilling
+    from common.config import ConfigError
+    from common.shapes import parse_shape
+
+    with pytest.raises(ValueError, match="start"):
+        HebMilling(parse_shape("circle:10"), track=True, speed_mps=0.34, start="spiral")
+    with pytest.raises(ConfigError, match=r"controller\.milling_start"):
+        load(None, {"controller.milling_start": "spiral"})
+    c = HebMilling(parse_shape("circle:10"), track=True, speed_mps=0.34, start="loiter")
+    cmds = [c.on_tick(float(t), 0.0) for t in range(5)]
+    assert all(x is not None for x in cmds)
+    import itertools
+
+    steps = [math.remainder(b - a, 2 * math.pi) for a, b in itertools.pairwise(cmds)]
+    assert all(s == pytest.approx(0.34 / HebMilling.LOITER_MIN_M) for s in steps)  # circling
