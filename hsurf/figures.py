@@ -6,11 +6,9 @@ import math
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
 from common.files import save_with
 from common.keys import FLOATER
@@ -22,8 +20,12 @@ _META = {"Software": "hsurf"}
 
 def run_figure(cfg: Any, rec: Any, metrics: dict[str, Any], path: Path) -> None:
     shape = parse_shape(cfg.shape)
-    fig, (ax_map, ax_r) = plt.subplots(1, 2, figsize=(12, 5.2),
-                                       gridspec_kw={"width_ratios": [1, 1.4]})
+    # A Figure on the Agg canvas, not pyplot: no GUI machinery to import (about 0.4 s of a
+    # 3-agent run), and fixed margins instead of tight_layout (a second draw of everything).
+    fig = Figure(figsize=(12, 5.2))
+    FigureCanvasAgg(fig)
+    fig.subplots_adjust(left=0.055, right=0.985, bottom=0.1, top=0.87, wspace=0.16)
+    ax_map, ax_r = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1, 1.4]})
     fl = rec.arrays(FLOATER)
     fx0 = float(fl["x"][0]) if len(fl["x"]) else 0.0
     fy0 = float(fl["y"][0]) if len(fl["y"]) else 0.0
@@ -65,8 +67,5 @@ def run_figure(cfg: Any, rec: Any, metrics: dict[str, Any], path: Path) -> None:
                         if isinstance(v, float | int) and not isinstance(v, bool))
     fig.suptitle(f"{cfg.behaviour}, {cfg.agents} agent(s), {cfg.shape}, profile {cfg.profile}, "
                  f"seed {cfg.seed}\n{summary}", fontsize=10)
-    fig.tight_layout()
-    try:  # whole or not at all (common/files.py)
-        save_with(path, lambda tmp: fig.savefig(tmp, dpi=110, metadata=_META, format="png"))
-    finally:
-        plt.close(fig)
+    # whole or not at all (common/files.py)
+    save_with(path, lambda tmp: fig.savefig(tmp, dpi=110, metadata=_META, format="png"))
