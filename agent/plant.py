@@ -193,8 +193,8 @@ class Plant:
         h = self.params.dt_s
         n_steps = max(1, math.ceil(dt_total / h - 1e-9))
         steps = [h] * (n_steps - 1) + [dt_total - (n_steps - 1) * h]
-        if self.n <= _SCALAR_MAX_N:
-            self._advance_scalar(steps)
+        if self.n <= _SCALAR_MAX_N and self.params.wave_velocity_mps == 0.0:
+            self._advance_scalar(steps)  # (it has no wave term: waves take step())
             return
         for dt in steps:
             self.step(dt)
@@ -207,27 +207,39 @@ class Plant:
                                          p.mass_kg)
         cx, cy = p.current_x_mps, p.current_y_mps
         pi, tau = math.pi, _TWO_PI
+        psis, us, vs = self.psi.tolist(), self.u.tolist(), self.v.tolist()
+        xs, ys = self.x.tolist(), self.y.tolist()
+        cmds, fxs = self.heading_cmd.tolist(), self.surge_n.tolist()
+        cos, sin = math.cos, math.sin
         for i in range(self.n):
-            psi, u, v = float(self.psi[i]), float(self.u[i]), float(self.v[i])
-            x, y = float(self.x[i]), float(self.y[i])
-            cmd, f_x = float(self.heading_cmd[i]), float(self.surge_n[i])
+            psi, u, v, x, y, cmd, f_x = psis[i], us[i], vs[i], xs[i], ys[i], cmds[i], fxs[i]
+            psi_cs, c, s = None, 0.0, 0.0
             for dt in steps:
                 if dt <= 0.0:
                     continue
-                max_turn = rate * dt
-                err = pi - (pi - (cmd - psi)) % tau  # Eq. 12, (-pi, pi]
-                if abs(err) <= max_turn:
-                    psi = cmd
+                # The same arithmetic as step(); what cannot change is skipped: the slew once
+                # on the command (err = 0), the sway once zero (no force acts on it: it stays
+                # 0.0), cos and sin while the heading holds.
+                if psi != cmd:
+                    max_turn = rate * dt
+                    err = pi - (pi - (cmd - psi)) % tau  # Eq. 12, (-pi, pi]
+                    if abs(err) <= max_turn:
+                        psi = cmd
+                    else:
+                        psi = (psi + (max_turn if err > 0 else -max_turn)) % tau
+                u += (f_x - x_uu * u * abs(u) - x_u * u) / m * dt  # Eqs. 13-14
+                if psi != psi_cs:
+                    c, s, psi_cs = cos(psi), sin(psi), psi
+                if v != 0.0:
+                    v += (-y_vv * v * abs(v) - y_v * v) / m * dt
+                    x += (u * c + v * s + cx) * dt  # Eq. 15
+                    y += (u * s - v * c + cy) * dt
                 else:
-                    psi = (psi + (max_turn if err > 0 else -max_turn)) % tau
-                f_u = f_x - x_uu * u * abs(u) - x_u * u  # Eq. 13
-                f_v = -y_vv * v * abs(v) - y_v * v
-                u += f_u / m * dt  # Eq. 14
-                v += f_v / m * dt
-                c, s = math.cos(psi), math.sin(psi)
-                x += (u * c + v * s + cx) * dt  # Eq. 15
-                y += (u * s - v * c + cy) * dt
-            self.psi[i], self.u[i], self.v[i], self.x[i], self.y[i] = psi, u, v, x, y
+                    x += (u * c + cx) * dt
+                    y += (u * s + cy) * dt
+            psis[i], us[i], vs[i], xs[i], ys[i] = psi, u, v, x, y
+        self.psi, self.u, self.v = np.array(psis), np.array(us), np.array(vs)
+        self.x, self.y = np.array(xs), np.array(ys)
         self.t += sum(d for d in steps if d > 0.0)
 
     def ground_velocity(self) -> tuple[FloatArray, FloatArray]:

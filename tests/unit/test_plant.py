@@ -139,3 +139,29 @@ def test_bad_inputs() -> None:
     p = Plant(PlantParams(), [0.0], [0.0], [0.0])
     with pytest.raises(ValueError, match="finite"):
         p.set_command(0, math.nan, 0.0)
+
+
+def test_advance_is_step_bit_for_bit_and_keeps_the_waves() -> None:
+    """advance() integrates a few vehicles in plain floats (skipping what cannot change): the
+    same numbers as step(), to the last bit, with and without sway; with waves it takes step()
+    (the float path has no wave term)."""
+    rng = np.random.default_rng(3)
+    for trial in range(40):
+        n = int(rng.integers(1, 6))
+        pp = PlantParams(current_x_mps=0.05 * (trial % 2), current_y_mps=-0.03 * (trial % 3 == 0),
+                         wave_velocity_mps=0.1 if trial % 5 == 0 else 0.0)
+        init = (rng.uniform(-30, 30, n), rng.uniform(-30, 30, n), rng.uniform(0, 6.28, n))
+        v0 = rng.uniform(-0.1, 0.1, n) if trial % 2 else None
+        a, b = Plant(pp, *init, v=v0), Plant(pp, *init, v=v0)
+        for i in range(n):
+            cmd, f = float(rng.uniform(0, 6.28)), float(rng.choice([0.0, 0.5, 1.0]))
+            a.set_command(i, f, cmd)
+            b.set_command(i, f, cmd)
+        for dt in rng.choice([0.1, 0.05, 0.37, 1e-4, 0.2], size=15):
+            a.advance(float(dt))
+            h = pp.dt_s
+            k = max(1, math.ceil(dt / h - 1e-9))
+            for d in [h] * (k - 1) + [float(dt) - (k - 1) * h]:
+                b.step(d)
+            for f in ("x", "y", "psi", "u", "v"):
+                assert np.array_equal(getattr(a, f), getattr(b, f)), (trial, f)
