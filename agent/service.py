@@ -409,14 +409,14 @@ class AgentService:
         if out.heading_cmd_rad is not None:
             self.heading_cmd = out.heading_cmd_rad % (2 * math.pi)
             self._send_vehicle()
-        tel = m.AgentTelemetry(
+        # Telemetry: built only if someone listens (publish_lazy calls this at once).
+        self.bus.publish_lazy(self._k_tel, lambda: m.AgentTelemetry(
             t=now, behaviour=self.params.behaviour, state=self.state, range_m=upd.range_m,
             range_rate_mps=upd.range_rate_mps, range_age_s=now - t_range,
             theta_rad=out.theta_rad, heading_cmd_rad=self.heading_cmd, heading_rad=self.heading,
             outside=out.outside, cmd_seq=self.cmd_seq, errors=self.errors.total,
             failsafe=self.failsafe,
-        )
-        self.bus.publish(self._k_tel, tel)
+        ))
         self._send_status()
 
     # -- failsafes ----------------------------------------------------------------------------

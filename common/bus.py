@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
-from collections.abc import AsyncIterator, Iterable
+from collections.abc import AsyncIterator, Callable, Iterable
 from typing import Any, Protocol
 
 
@@ -159,6 +159,11 @@ class Bus(Protocol):
     def publish(self, key: str, message: Any) -> None:
         """Publish a :class:`common.messages.Message` on ``key``: ``put(key, message.encode())``
         (the in-process bus may hand the object itself to its subscribers)."""
+        ...
+
+    def publish_lazy(self, key: str, make: Callable[[], Any]) -> None:
+        """``publish(key, make())``, where ``make`` builds the message; a bus that knows nobody
+        subscribes to ``key`` (the in-process bus) counts the message and does not build it."""
         ...
 
     def subscribe(self, key_expr: str | list[str], *, maxsize: int = 0) -> Subscription:
@@ -361,6 +366,15 @@ class InProcessBus:
                   else Sample(key, message.encode()))
         for s in subs:
             s.push(sample)
+
+    def publish_lazy(self, key: str, make: Callable[[], Any]) -> None:
+        """``publish(key, make())``; with no subscriber on ``key`` the message is counted but
+        not even built (telemetry that nothing in this process reads: a run's outputs do not
+        depend on it)."""
+        if not self._subscribers(key):
+            self.published += 1
+            return
+        self.publish(key, make())
 
     def deliver(self, sample: Sample) -> None:
         """Deliver a sample made earlier (``LockstepOrderBus`` holds samples, then delivers)."""

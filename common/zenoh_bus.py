@@ -326,6 +326,10 @@ class ZenohBus:
         """Publish a :class:`common.messages.Message` (its MessagePack bytes) on ``key``."""
         self.put(key, message.encode())
 
+    def publish_lazy(self, key: str, make: Callable[[], Any]) -> None:
+        """``publish(key, make())``: a Zenoh publisher cannot know nobody listens."""
+        self.publish(key, make())
+
     # -- subscribing ---------------------------------------------------------------------------
     def subscribe(self, key_expr: str | list[str], *, maxsize: int = 0) -> QueueSubscription:
         """Samples of every key matching ``key_expr`` (or any of a list), into one queue.

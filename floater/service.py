@@ -122,11 +122,10 @@ class FloaterService:
             return
         self._mission_t = now
         mi = self.mission
-        msg = m.Mission(t=now, behaviour=mi.behaviour, shape=mi.shape, direction=mi.direction,
-                        k_deg_per_m=mi.k_deg_per_m, k_rate_deg_s=mi.k_rate_deg_s,
-                        dpsi_deg=mi.dpsi_deg, state=mi.state,
-                        agents={agent_node(a): v for a, v in sorted(mi.agents.items())})
-        self.bus.publish(self._k_mission, msg)
+        self.bus.publish_lazy(self._k_mission, lambda: m.Mission(
+            t=now, behaviour=mi.behaviour, shape=mi.shape, direction=mi.direction,
+            k_deg_per_m=mi.k_deg_per_m, k_rate_deg_s=mi.k_rate_deg_s, dpsi_deg=mi.dpsi_deg,
+            state=mi.state, agents={agent_node(a): v for a, v in sorted(mi.agents.items())}))
 
     # -- the loop ----------------------------------------------------------------------------
     def _send(self, action: SendPing | SendBroadcast) -> None:
@@ -151,9 +150,10 @@ class FloaterService:
     def _telemetry(self) -> None:
         s = self.scheduler
         now = self.clock.now()
-        tel = m.ScheduleTelemetry(t=now, cycle_s=s.last_cycle_s or 0.0, agents=s.snapshot(now),
-                                  errors=self.errors.total)
-        self.bus.publish(self._k_sched, tel)
+        # Built only if someone listens (publish_lazy calls this at once).
+        self.bus.publish_lazy(self._k_sched, lambda: m.ScheduleTelemetry(
+            t=now, cycle_s=s.last_cycle_s or 0.0, agents=s.snapshot(now),
+            errors=self.errors.total))
         if self.tracker.tracked:
             pending = {c.seq for c in s.pending_commands()}
             self._acks(self.tracker.on_dropped(pending, s.cycle, s.queue_command))

@@ -175,3 +175,26 @@ def test_get_timeout_reuses_its_timer_for_the_same_deadline() -> None:
     made, seen = run_virtual(main())
     assert seen == [1.0, 2.0, 3.0, None]  # three samples, then the deadline at t = 5
     assert made == 1  # one timer for the four waits on the same deadline
+
+
+def test_publish_lazy_builds_only_for_a_subscriber_and_always_counts() -> None:
+    bus = InProcessBus()
+    built: list[int] = []
+
+    class Msg:
+        def canonical(self) -> bool:
+            return False
+
+        def encode(self) -> bytes:
+            return b"m"
+
+    def make() -> Msg:
+        built.append(1)
+        return Msg()
+
+    bus.publish_lazy("a/b", make)
+    assert built == [] and bus.published == 1
+    sub = bus.subscribe("a/*")
+    bus.publish_lazy("a/b", make)
+    s = sub.get_nowait()
+    assert built == [1] and bus.published == 2 and s is not None and s.payload == b"m"
