@@ -36,10 +36,12 @@ CASES: dict[str, tuple[list[str], float | None, str]] = {
                    "hsurf run, 3 agents x 1000 s, no figure"),
     "run10": (["run", "--agents", "10", "--set", "output.figure=false"], None,
               "hsurf run, 10 agents x 1000 s, no figure"),
+    "run30": (["run", "--agents", "30", "--set", "output.figure=false"], None,
+              "hsurf run, 30 agents x 1000 s, no figure"),
     "run100": (["run", "--agents", "100", "--set", "output.figure=false"], 15.0,
                "hsurf run, 100 agents x 1000 s, no figure"),
     "reproduce": (["reproduce", "paper", "--seeds", "9", "--jobs", "2"], 60.0,
-                  "hsurf reproduce paper, 15 rows x 9 seeds, 2 workers"),
+                  "hsurf reproduce paper, its rows x 9 seeds, 2 workers"),
 }
 
 
