@@ -24,6 +24,12 @@ port (NMEA 0183, 19200 baud by default), used as WHOI's acomms and Goby's MMDriv
   ``doppler_mps`` from ``$CACST`` (its Doppler speed is positive when closing; ours when
   separating). A ``$CACST`` with bad frames drops the packet (counted). A mini-packet
   ``$CAMUA`` that is not a status reply -> its 13 bits as a 2-byte payload.
+* Uplinks: another modem's ``$CCCYC`` naming us as the source makes our modem ask us for a frame
+  (``$CACYC`` and ``$CADRQ`` with SRC ours, no cycle of ours pending): an agent answers with its
+  whole status reply (heading, depth and flags too, which a mini-packet cannot hold).
+  :meth:`MicroModemDriver.poll` sends such a request; the frame comes back as ``rx/unicast``.
+* ``$CACST``'s Doppler has 0.1 m/s resolution on the classic modem
+  (:data:`~common.protocols.micromodem.DOPPLER_RESOLUTION_MPS`).
 * ``$CAREV ... INIT`` (the modem rebooted) -> ``status error`` ``modem rebooted``, whatever was in
   flight fails, the set-up is sent again, ``status idle`` ``reconfigured``. Once the modem has
   sent a periodic ``$CAREV``, three periods without a word from it -> ``status error``
@@ -124,6 +130,7 @@ class MicroModemDriver(SerialModemDriver):
         self._on_air: deque[Any] = deque(maxlen=8)
         self._ping_busy = False
         self._rx: _Rx | None = None
+        self._poll_echo: tuple[int, int] | None = None  # (SRC, DEST) of our uplink's $CACYC
         self._held: tuple[_Ping, float, float, float, asyncio.TimerHandle] | None = None
         self._t_line = 0.0
         self._line_len = 0
@@ -278,7 +285,9 @@ class MicroModemDriver(SerialModemDriver):
                 # "mini": our status reply went out; look for the transmission it ended
                 break
         elif isinstance(ev, mm.CycleInit):
-            if ev.src != self.address:
+            if self._poll_echo == (ev.src, ev.dest):
+                self._poll_echo = None  # the echo of our uplink request, not a reception
+            elif ev.src != self.address:
                 self._rx_start(ev)
         elif isinstance(ev, mm.ReceivedData):
             self._rx_frame(ev)
@@ -406,11 +415,12 @@ class MicroModemDriver(SerialModemDriver):
         its whole status reply (:meth:`_uplink`). False if the request could not be written.
         (The Floater's TDMA scheduler does not poll: it has no slot for it, docs/drivers.md.)"""
         try:
-            cmd = self.codec.send(mm.CycleInit(self.book.address(dst), self.address, self.rate,
-                                               False, 1))
+            peer = self.book.address(dst)
+            cmd = self.codec.send(mm.CycleInit(peer, self.address, self.rate, False, 1))
         except (AddressError, mm.LocalProtocolError) as e:
             self.status("error", f"bad request: {e}")
             return False
+        self._poll_echo = (peer, self.address)
         return bool(self.write(cmd))
 
     def _uplink(self, ev: mm.DataRequest) -> None:
