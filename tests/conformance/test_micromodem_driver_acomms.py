@@ -64,7 +64,7 @@ def agent_rig(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathF
         yield r
 
 
-@pytest.fixture(scope="module", params=["pty"])
+@pytest.fixture(scope="module", params=["pty", "tcp"])
 def floater_rig(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
                 ) -> Iterator[AcommsRig]:
     tmp: Path = tmp_path_factory.mktemp(f"ours-floater-{request.param}")
