@@ -29,6 +29,8 @@ Physics
   before the first resolved is rejected (``busy: ping pending``); data may be sent meanwhile.
   With ``status_airtime_s`` (a modem that sends the status after its answer, as a Micro-Modem's
   mini-packet) an answer that carries a reply payload lasts that much longer.
+  With ``rx_latency_s`` / ``rx_latency_per_byte_s`` a received data packet reaches the host that
+  much after its end (the modem's decoding and serial lines), still dated at its end.
   During its turnaround a modem is committed to its answer and rejects transmit requests
   (``busy: answering ping``); a ping received while it is committed is not answered.
 * Broadcasts are delivered to every node that receives them; unicasts only to ``dst`` (the others'
@@ -146,6 +148,8 @@ _FLOAT_RULES: dict[str, tuple[Callable[[float], bool], str]] = {
     "floater_wave_mps": (_non_negative, "a finite number >= 0"),
     "floater_wave_period_s": (_positive, "a finite number > 0"),
     "status_airtime_s": (_non_negative, "a finite number >= 0"),
+    "rx_latency_s": (_non_negative, "a finite number >= 0"),
+    "rx_latency_per_byte_s": (_non_negative, "a finite number >= 0"),
 }
 _BOOL_FIELDS = ("doppler",)
 
@@ -188,6 +192,11 @@ class ChannelProfile:
     # With a reply payload set, the answer lasts this much longer; the range is still dated at
     # the answer's start, and reported when the status has arrived.
     status_airtime_s: float = 0.0
+    # From a data packet's end in the water to its delivery to the host: the modem's decoding
+    # and the lines it prints on its serial port (a Micro-Modem's CACYC, CARXD and CACST), fixed
+    # plus per payload byte. The event is still dated at the packet's end. 0: at once.
+    rx_latency_s: float = 0.0
+    rx_latency_per_byte_s: float = 0.0
 
     def __post_init__(self) -> None:
         for name in _FLOAT_RULES:  # accept ints for float fields, as TOML and CLIs give them
@@ -488,6 +497,8 @@ class Medium:
                 self._on_answer(obj, out)
             elif kind == "timeout":
                 self._on_timeout(obj, out)
+            elif kind == "deliver":
+                out.append(obj)
         self._now = t
         return out
 
@@ -725,7 +736,11 @@ class Medium:
                 )
             else:
                 ev = BroadcastEvent(src=tx.src, payload=tx.payload, t=now, doppler_mps=doppler)
-            out.append(Output(node, tx.kind, ev))
+            lag = p.rx_latency_s + p.rx_latency_per_byte_s * len(tx.payload)
+            if lag > 0:  # the host has it once the modem has decoded and printed it
+                self._schedule(now + lag, "deliver", Output(node, tx.kind, ev))
+            else:
+                out.append(Output(node, tx.kind, ev))
 
     def _doppler(self, rx: _Rx) -> float | None:
         p = self.profile

@@ -31,6 +31,7 @@ from __future__ import annotations
 import abc
 import asyncio
 import contextlib
+import dataclasses
 import json
 import logging
 import math
@@ -240,8 +241,10 @@ class DeviceHub:
     def __init__(self, clock: Clock, world: World, profile: ChannelProfile,
                  rng: np.random.Generator) -> None:
         self.clock, self.world, self.profile = clock, world, profile
-        # Micro-Modem packets hold up to 8 frames of 256 bytes.
-        self.medium = Medium(profile, world.nodes, rng, world.position, world.velocity,
+        # Micro-Modem packets hold up to 8 frames of 256 bytes. The emulated modems decode and
+        # print what they receive themselves: no reception latency of the channel model's.
+        water = dataclasses.replace(profile, rx_latency_s=0.0, rx_latency_per_byte_s=0.0)
+        self.medium = Medium(water, world.nodes, rng, world.position, world.velocity,
                              max_payload_bytes=mm.MAX_FRAME_BYTES * 8)
         self._handlers: dict[str, Callable[[Output], None]] = {}
         self.modems: dict[str, _ModemDevice] = {}
@@ -585,6 +588,23 @@ class MicroModemModemDevice(_ModemDevice):
         "ASD": "0", "PCM": "0", "AGC": "1", "BR1": "3", "CTO": "10", "MOD": "0", "NRV": "0",
         "DOP": "1", "POW": "-100",
     }
+
+    @classmethod
+    def rx_latency(cls, baudrate: int = 19200) -> tuple[float, float]:
+        """From a one-frame packet's end in the water to its last line at the host, as this
+        emulated modem gives it: ``(fixed s, s per payload byte)``: the decode time, then
+        ``$CACYC``, ``$CARXD`` (two hex digits a byte) and ``$CACST`` at ``baudrate``, 10 bits a
+        byte (the channel model's ``rx_latency_s`` / ``rx_latency_per_byte_s`` for
+        ``hsurf run`` of a Micro-Modem swarm, ``hsurf.hil.modem_scenario``)."""
+        dev = mm.MicroModemDevice()
+        stats = mm.CycleStats(mode=mm.RX_GOOD, toa="20260101120000.000000", rate=1, src=1,
+                              dest=0, packet_type=mm.PACKET_PSK, nframes=1, bad_frames=0,
+                              snr_in_db=20.0, snr_out_db=18.0, mse_db=-15.0, dqf=180,
+                              doppler_mps=-0.1, snr_rss=160)
+        lines = (dev.send(mm.CycleInit(1, 0, 1, False, 1))
+                 + dev.send(mm.ReceivedData(1, 0, False, 1, b"\x00")) + dev.send(stats))
+        byte_s = 10.0 / baudrate
+        return cls.DECODE_S + (len(lines) - 2) * byte_s, 2 * byte_s
 
     def __init__(self, *a: Any, baudrate: int | None = 19200, **kw: Any) -> None:
         super().__init__(*a, **kw)

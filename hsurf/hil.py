@@ -17,9 +17,10 @@ Everything else (the clock, the router, the credentials, the recorded truth and 
 One scenario change, :func:`modem_scenario`: with Micro-Modems the channel's Doppler resolution
 is at least the one the modem prints in ``$CACST`` (0.1 m/s), so that the emulated modems, the
 driver and the agents' noise model (``agent/range_rate.py``, ``RateNoise``) all hold what the
-real modem gives, and the status reply's mini-packet has its airtime (``status_airtime_s``);
-``hsurf run --set channel.doppler_resolution_mps=0.1 --set channel.status_airtime_s=0.15`` (the
-pool profile) is the same scenario in one process.
+real modem gives, the status reply's mini-packet has its airtime (``status_airtime_s``) and a
+reception reaches the host after the modem's decoding and serial lines (``rx_latency_s``,
+``rx_latency_per_byte_s``); ``hsurf run`` of the returned scenario (its ``[channel]`` overrides
+as ``--set``) is the same scenario in one process.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from acoustic_channel_emulator.channel import get_profile
+from acoustic_channel_emulator.devices import MicroModemModemDevice
 from common.config import ScenarioConfig
 from common.keys import FLOATER, agent_node
 from common.protocols import micromodem as mm
@@ -37,6 +39,7 @@ from hsurf.deploy import MODEM_BROADCAST, to_toml
 
 HIL_MODEMS = tuple(MODEM_BROADCAST)
 GPS_DATUM = (43.7, 10.4)
+HIL_BAUDRATE = 19200  # the emulated modems' and the drivers' serial line
 
 
 def modem_scenario(cfg: ScenarioConfig, modem: str) -> ScenarioConfig:
@@ -47,7 +50,11 @@ def modem_scenario(cfg: ScenarioConfig, modem: str) -> ScenarioConfig:
       (:data:`common.protocols.micromodem.DOPPLER_RESOLUTION_MPS`; the Doppler off: unchanged);
     * ``status_airtime_s`` is its mini-packet's airtime (the profile's ping airtime): the agent's
       status follows the ping answer as a 13-bit mini-packet (``common/drivers/micromodem.py``),
-      which the in-process channel then charges as well.
+      which the in-process channel then charges as well;
+    * ``rx_latency_s`` / ``rx_latency_per_byte_s``: a received packet reaches the host after the
+      modem's decoding and its ``$CACYC``, ``$CARXD`` and ``$CACST`` lines at 19200 baud
+      (:meth:`~acoustic_channel_emulator.devices.MicroModemModemDevice.rx_latency`), as it does
+      over the serial drivers.
 
     Other modems, and fields already set coarser or longer, are left as they are."""
     if modem != "micromodem":
@@ -58,6 +65,10 @@ def modem_scenario(cfg: ScenarioConfig, modem: str) -> ScenarioConfig:
         channel["doppler_resolution_mps"] = mm.DOPPLER_RESOLUTION_MPS
     if p.status_airtime_s < p.ping_airtime_s:
         channel["status_airtime_s"] = p.ping_airtime_s
+    fixed, per_byte = MicroModemModemDevice.rx_latency(HIL_BAUDRATE)
+    if p.rx_latency_s < fixed:
+        channel["rx_latency_s"] = round(fixed, 6)
+        channel["rx_latency_per_byte_s"] = round(per_byte, 6)
     return cfg if channel == cfg.channel else dataclasses.replace(cfg, channel=channel)
 
 
@@ -94,7 +105,7 @@ def prepare(cfg: ScenarioConfig, out: Path, listen: str, modem: str) -> dict[str
                      "agents": cfg.agents, **({"id": int(n[5:])} if agent else {})},
             "router": {"connect": [connect_endpoint(listen)]},
             "modem": {"driver": modem, "port": str(dev / f"{n}-modem"),
-                      "baudrate": 19200, "sound_speed_mps": profile.sound_speed_mps,
+                      "baudrate": HIL_BAUDRATE, "sound_speed_mps": profile.sound_speed_mps,
                       "ping_timeout_s": profile.ping_timeout_s,
                       "airtime_s": profile.data_airtime_s,
                       "airtime_per_byte_s": profile.data_airtime_per_byte_s,

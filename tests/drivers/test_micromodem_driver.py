@@ -244,3 +244,29 @@ def test_an_uplink_poll_brings_the_agents_whole_status() -> None:
         await b.close()
 
     run_bench(main)
+
+
+@pytest.mark.parametrize("nbytes", [17, 64])
+def test_a_reception_reaches_the_host_as_late_as_the_channel_model_says(nbytes: int) -> None:
+    # hsurf run of a Micro-Modem swarm delays each reception by rx_latency_s + rx_latency_per_
+    # byte_s * n (hsurf.hil.modem_scenario): the same lag as the serial driver's, within 10 ms.
+    from acoustic_channel_emulator.devices import MicroModemModemDevice
+
+    fixed, per_byte = MicroModemModemDevice.rx_latency()
+
+    async def main(loop: VirtualTimeLoop) -> None:
+        b = Bench(loop)
+        b.modem("floater")
+        b.modem("agent1")
+        sub = b.bus.subscribe(b.keys.modem_rx("agent1", "broadcast"))
+        await asyncio.sleep(1.0)
+        lags = []
+        for i in range(3):
+            b.put("floater", "broadcast", m.BroadcastRequest(payload=bytes([i]) * nbytes))
+            ev = m.decode(m.BroadcastEvent, (await next_sample(sub)).payload)
+            lags.append(b.clock.now() - ev.t)  # published at, less the packet's end
+            await asyncio.sleep(2.0)
+        assert max(abs(lag - (fixed + per_byte * nbytes)) for lag in lags) < 0.010, lags
+        await b.close()
+
+    run_bench(main)

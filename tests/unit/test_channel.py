@@ -172,6 +172,17 @@ def test_a_status_sent_after_the_answer_costs_its_airtime_not_the_ranges_date(
         pytest.approx(t_answer + 0.15 + (0.15 if reply else 0.0), abs=US), "idle")
 
 
+def test_a_reception_reaches_the_host_after_the_modems_latency_dated_at_its_end() -> None:
+    prof = ideal(rx_latency_s=0.28, rx_latency_per_byte_s=0.001)
+    sim = Sim(prof, {"floater": ((0.0, 0.0), STILL), "agent1": ((300.0, 400.0), STILL)})
+    sim.request(2.0, "floater", "broadcast", payload=bytes(20))
+    sim.run()
+    end = 2.0 + 1.0 + 500.0 / C
+    ((t, o),) = sim.got("agent1", "broadcast")
+    assert t == pytest.approx(end + 0.28 + 0.02, abs=US)
+    assert o.message.t == pytest.approx(end, abs=US)
+
+
 def test_broadcast_timing_to_the_microsecond_and_per_byte_airtime() -> None:
     prof = ideal(data_airtime_s=0.5, data_airtime_per_byte_s=0.01)
     sim = Sim(

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import pytest
+
 from acoustic_channel_emulator.channel import get_profile
+from acoustic_channel_emulator.devices import MicroModemModemDevice
 from common.config import load
 from common.protocols import micromodem as mm
 from hsurf.hil import modem_scenario
@@ -19,18 +22,22 @@ def test_micromodems_report_doppler_to_a_tenth_and_the_agents_know_it() -> None:
     assert rate_noise(hil).doppler_resolution_mps == mm.DOPPLER_RESOLUTION_MPS
     # The status mini-packet's airtime is charged in one process too.
     assert get_profile(hil.profile, **hil.channel).status_airtime_s == 0.15
-    # The same scenario as `hsurf run --set channel.doppler_resolution_mps=0.1 --set
-    # channel.status_airtime_s=0.15`.
+    # A reception reaches the host after the modem's decoding and serial lines.
+    fixed, per_byte = MicroModemModemDevice.rx_latency(19200)
+    assert hil.channel["rx_latency_s"] == round(fixed, 6)
+    assert hil.channel["rx_latency_per_byte_s"] == round(per_byte, 6)
+    assert 0.25 < fixed < 0.35 and per_byte == pytest.approx(2 * 10 / 19200)
+    # The same scenario as `hsurf run` with those fields as --set.
     assert hil == load(None, {"profile": "pool", "range_rate": "doppler",
-                              "channel.doppler_resolution_mps": 0.1,
-                              "channel.status_airtime_s": 0.15})
+                              **{f"channel.{k}": v for k, v in hil.channel.items()}})
 
 
 def test_other_modems_and_coarser_or_no_doppler_are_left_as_they_are() -> None:
     pool = load(None, {"profile": "pool"})
     assert modem_scenario(pool, "s2c") is pool
     coarse = load(None, {"profile": "pool", "channel.doppler_resolution_mps": 0.2,
-                         "channel.status_airtime_s": 0.3})
+                         "channel.status_airtime_s": 0.3, "channel.rx_latency_s": 0.5})
     assert modem_scenario(coarse, "micromodem") is coarse
-    paper = load(None, {})  # Doppler off, pings of no airtime
-    assert modem_scenario(paper, "micromodem") is paper
+    paper = load(None, {})  # Doppler off, pings of no airtime: only the reception latency
+    assert set(modem_scenario(paper, "micromodem").channel) == {"rx_latency_s",
+                                                                "rx_latency_per_byte_s"}
