@@ -73,6 +73,18 @@ class AcommsRig:
             return math.hypot(x1 - x0, y1 - y0)
         return float(self.call(measure))
 
+    def closing_mps(self, node: str) -> float:
+        """How fast the Floater and ``node`` come closer now (the Micro-Modem's Doppler speed,
+        positive when closing), from the World's truth: the Floater drifts and passes agent1
+        after about 100 simulated s, which a loaded machine's slow tests reach."""
+        def measure() -> float:
+            w = self.server.world
+            w.advance_to(max(w.t, self.server.clock.now()))
+            (x0, y0), (x1, y1) = w.position("floater"), w.position(node)
+            d = math.hypot(x1 - x0, y1 - y0)
+            return (FLOATER_VELOCITY[0] * (x1 - x0) + FLOATER_VELOCITY[1] * (y1 - y0)) / d
+        return float(self.call(measure))
+
     def device(self, node: str) -> Any:
         return self.server.devices[(node, "micromodem")]
 

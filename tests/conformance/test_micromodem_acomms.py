@@ -80,8 +80,9 @@ def test_data_packets(rig: AcommsRig, rate: int, nbytes: int, frames: int) -> No
     csts: Queue[Any] = Queue()
     a1.attach_incoming_cst_queue(csts)
     data = bytearray((i * 7 + rate) % 256 for i in range(nbytes))
+    closing = rig.closing_mps("agent1")
     fl.send_packet_data(2, data, rate_num=rate)
-    got = a1.wait_for_data_packet(timeout=15)
+    got = a1.wait_for_data_packet(timeout=30)
     assert got == data
     drqs = [next_of(sent, nmea("CADRQ")) for _ in range(frames)]
     assert [int(d["params"][5]) for d in drqs] == list(range(1, frames + 1))
@@ -89,7 +90,8 @@ def test_data_packets(rig: AcommsRig, rate: int, nbytes: int, frames: int) -> No
     cst = next_of(csts, lambda c: c["src"] == 1)
     assert (cst["rate_num"], cst["num_frames"], cst["bad_frames_num"]) == (rate, frames, 0)
     assert cst["dest"] == 2 and cst["snr_in"] > 0 and 0 < cst["dqf"] <= 255
-    assert cst["dop"] == pytest.approx(0.5, abs=0.011)  # closing at 0.5 m/s
+    # closing at 0.5 m/s (leaving, once the Floater has passed agent1), to 0.1 m/s
+    assert cst["dop"] == pytest.approx(closing, abs=0.06)
     a1.detach_incoming_cst_queue(csts)
 
 
@@ -163,7 +165,10 @@ def test_doppler_sign_follows_the_geometry(rig: AcommsRig) -> None:
         q: Queue[Any] = Queue()
         rig.modems[n].attach_incoming_cst_queue(q)
         dops[n] = q
+    c1, c2 = rig.closing_mps("agent1"), rig.closing_mps("agent2")
+    assert c2 == pytest.approx(-0.5, abs=1e-6)  # always south of the Floater
     fl.send_packet_data(0, bytearray(b"doppler"), rate_num=1)
     d1 = next_of(dops["agent1"], lambda c: c["src"] == 1)["dop"]
     d2 = next_of(dops["agent2"], lambda c: c["src"] == 1)["dop"]
-    assert d1 == pytest.approx(0.5, abs=0.011) and d2 == pytest.approx(-0.5, abs=0.011)
+    # +0.5 while the Floater comes up to agent1, -0.5 once it has passed it (slow tests)
+    assert d1 == pytest.approx(c1, abs=0.06) and d2 == pytest.approx(c2, abs=0.06)
