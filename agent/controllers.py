@@ -769,6 +769,7 @@ class HebMilling(_HebBase, _Base):
         self.start = start
         self.start_fix = DeadReckoning()
         self._ready_since: float | None = None  # when the tracker last got its bearing
+        self._start_ranges = 0  # ranges seen by the start's dead reckoning
         self.predict = bool(predict)
         self.track = bool(track)
         self.range_var_m2 = _check_nonneg("range_var_m2", range_var_m2)
@@ -793,6 +794,7 @@ class HebMilling(_HebBase, _Base):
         self.tracker.clear()
         self.start_fix.clear()
         self._ready_since = None
+        self._start_ranges = 0
 
     # How the tracker starts (``track``): "fit", the first well-conditioned FIFO fit (Eq. 9),
     # Alg. 4 on the FIFO estimate until then; "loiter", beyond the paper: until the tracker has a
@@ -803,6 +805,8 @@ class HebMilling(_HebBase, _Base):
     LOITER_MIN_M: ClassVar[float] = 1.2  # the tightest loiter circle (u / 1.2 m: 16 deg/s)
     LOITER_MAX_M: ClassVar[float] = 6.0
     DR_THETA_VAR: ClassVar[float] = math.radians(5.0) ** 2
+    DR_RESOLVED: ClassVar[float] = 0.97  # weight of the mirror hypothesis the start takes
+    FIT_AFTER: ClassVar[int] = 8  # ranges of loiter after which a fit may start it all the same
 
     def _loitering(self) -> bool:
         return self.track and self.start == "loiter" and self.speed_mps is not None and (
@@ -810,7 +814,7 @@ class HebMilling(_HebBase, _Base):
 
     def _loiter_cmd(self, t: float, current_heading: float, dt: float) -> float:
         """Circle on a radius that cannot reach the path: a third of the way left to it by the
-        last range and the worst-case distance run since, within [1.5, 6] m."""
+        last range and the worst-case distance run since, within [1.2, 6] m."""
         assert self.speed_mps is not None
         worst = self.start_fix.worst_range(t)
         rho = self.LOITER_MIN_M
@@ -852,12 +856,14 @@ class HebMilling(_HebBase, _Base):
         # ranges say it lost track; once it runs, each pair is its own measurement of the
         # bearing at its own time (the fit assumes theta constant over its window, false on a
         # small path or with a long cycle).
-        if self.start == "loiter" and not self.tracker.ready and self.start_fix.resolved:
-            # The dead-reckoned bearing first: the fit assumes theta constant over its window,
-            # false for an agent circling on a small path.
-            x, y, _ = self.start_fix.predict(ev.t)[0]
+        loiter = self.start == "loiter" and not self.tracker.ready
+        hyps = self.start_fix.predict(ev.t) if loiter else []
+        if hyps and hyps[0][2] >= self.DR_RESOLVED:
+            # The dead-reckoned bearing: the fit's pairs are taken over the loiter, whose
+            # heading turns through most of a circle within one rate interval.
+            x, y, _ = hyps[0]
             self.tracker.on_bearing(ev.t, math.atan2(y, x) % _TAU, self.DR_THETA_VAR)
-        if est.method == "lsq":
+        if est.method == "lsq" and (not loiter or self._start_ranges >= self.FIT_AFTER):
             self.tracker.on_bearing(ev.t - half, est.theta, self.THETA_VAR["lsq"])
         if not self.tracker.ready:
             self._ready_since = None
@@ -889,8 +895,8 @@ class HebMilling(_HebBase, _Base):
         if self.track and self.start == "loiter" and self.speed_mps is not None:
             now = ev.t_now if ev.t_now is not None else ev.t
             self.start_fix.propagate(now, ev.current_heading_rad, self.speed_mps)
-            self.start_fix.on_range(ev.t, ev.range_m, est.theta if est is not None and
-                                    est.method == "lsq" else None)
+            self.start_fix.on_range(ev.t, ev.range_m)  # no fit prior: its pairs are loiter
+            self._start_ranges += 1
         if est is None:
             return self._emit(None, None, None)
         if self.track:
