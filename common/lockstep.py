@@ -821,7 +821,7 @@ class MasterClock(Coordinator):
                     mem.reported = False
                 continue
             self.alive.discard(node)
-            if node in self.members:
+            if node in self.members and self._link_lost_wall is None:
                 self._pending.setdefault(node, time.monotonic())
 
     def _check_pending(self, now: float) -> None:
@@ -853,6 +853,7 @@ class MasterClock(Coordinator):
             self._link_lost_wall = None
             self._router_zids = self._routers()
             self._resync_wall = time.monotonic()
+            self._pending.clear()  # who stays gone is dropped after RESYNC_GRACE_S, below
             log.warning("lockstep: the router is back at t = %.3f s: resynchronising", now)
             for mem in self.members.values():
                 mem.resync = True
