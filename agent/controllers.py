@@ -348,9 +348,15 @@ class _FencingBase(_Base):
         if not self._guard_on:
             return None
         assert self.speed_mps is not None
+        last = self.tracker._path[-1][0] if self.tracker._path else None
         self.tracker.propagate(t, current_heading, self.speed_mps)  # from the launch on
         if self.tracker.fix is None:
-            return None
+            # No range yet: nothing says where the fence is; stay where launched (a tight
+            # circle, u / 1.2 m) rather than wander off (one range per 32 s with 30 agents).
+            dt = t - last if last is not None and t > last else 1.0
+            base = self._cmd if self._cmd is not None else current_heading
+            self._guarding = True
+            return base + self.speed_mps / self.LOITER_M * dt
         if self._beyond(t):
             if not self._guarding:
                 self.guard_turns += 1
@@ -366,6 +372,7 @@ class _FencingBase(_Base):
         return cmd
 
     REAIM_RAD: ClassVar[float] = math.radians(10.0)
+    LOITER_M: ClassVar[float] = 1.2
 
     def _inside_cmd(self, t: float, current_heading: float) -> float | None:
         return self.inside.command(t, self._cmd, current_heading)
@@ -373,8 +380,13 @@ class _FencingBase(_Base):
     def on_tick(self, t: float, current_heading: float) -> float | None:
         """Inside the fence, give a timed in-boundary behaviour its chance (unless the guard
         turns the agent back); outside, the guard re-aims a resolved inbound heading."""
-        cmd = self._guard_tick(t, current_heading) if not self._outside or (
-            self.tracker.resolved) else None
+        if self._outside:
+            # Outside: re-aim on the dead-reckoned present, if it gives a heading that closes.
+            cmd = self._guard_tick(t, current_heading) if self._guard_on else None
+            if cmd is None or not (self.tracker.resolved or self._closes_all(t, cmd)):
+                return None
+        else:
+            cmd = self._guard_tick(t, current_heading)
         if cmd is None and self._outside is not False:
             return None
         if cmd is None:
@@ -723,6 +735,11 @@ class HebFencing(_HebBase, _FencingBase):
             if math.hypot(x, y) > self.shape.r_d(theta) or ev.range_m > self.shape.r_d(theta):
                 return self._emit(theta + math.pi, True, theta)
         elif ev.range_m > self.shape.r_d(theta):
+            inbound = self.tracker.inbound_heading(now) if self._guard_on else None
+            if inbound is not None and self.tracker.ready and self._closes_all(now, inbound):
+                # The mirror is not resolved yet, but a heading closes under both hypotheses:
+                # better than the FIFO fit of one or two pairs (Eq. 9 needs a spread).
+                return self._emit(inbound, True, theta)
             return self._emit(theta + math.pi, True, theta)
         self._outside = False
         guard = self._guard_tick(now, ev.current_heading_rad)

@@ -575,18 +575,15 @@ class DeadReckoning:
     def inbound_heading(self, t: float, min_weight: float = 0.05) -> float | None:
         """A heading that closes on the Floater under every hypothesis weighing ``min_weight``:
         straight in for one; for two, the bisector of their inward directions (it closes on
-        both unless they are nearly opposite). With none (one range so far), back along the
-        displacement since that range, or, less than 1 m from it, back towards where the agent
-        started (launched inside the fence). None if nothing is known."""
+        both unless they are nearly opposite). With none (one range so far), back towards
+        where the agent started (launched inside the fence: the one place it knows is
+        inside). None if nothing is known."""
         if self.fix is None:
             return None
         hs = [h for h in self.predict(t) if h[2] >= min_weight]
         if not hs:
-            dx, dy = self.displacement_at(t)
-            ox, oy = dx - self.fix[2], dy - self.fix[3]
-            if math.hypot(ox, oy) < 1.0 and self._path:  # just measured: back to the launch
-                ox, oy = dx - self._path[0][1], dy - self._path[0][2]
-            return math.atan2(-oy, -ox) if math.hypot(ox, oy) > 1e-6 else None
+            dx, dy = self.displacement_at(t)  # the launch is at D = 0 (inside the fence)
+            return math.atan2(-dy, -dx) if math.hypot(dx, dy) > 1e-6 else None
         vx = vy = 0.0
         for x, y, _ in hs:
             n = math.hypot(x, y)

@@ -250,3 +250,19 @@ def test_heb_milling_starts_without_crossing_the_path(shape: str, agents: int,
     mre, mu, sigma = targets
     assert run["agents_reached"] == agents
     assert run["mre_m"] <= mre and abs(run["mu_m"]) <= mu and run["sigma_m"] <= sigma, run
+
+
+@pytest.mark.parametrize("shape, loss, seed", [
+    ("circle:10", 0.0, 2),  # before: 225 s outside, 12.6 m: drifted out before its first range
+    ("circle:30", 0.1, 3),  # before: 230 s, 38.6 m: one agent got its first range at 172 s
+])
+def test_fencing_before_the_first_range(shape: str, loss: float, seed: int) -> None:
+    # Issue 12, 30 agents: the first own range comes up to 32 s after the launch, much later if
+    # the Floater dropped the agent after three lost pings (it then probes every 5 cycles).
+    # Until then the guard keeps the agent circling where it was launched (inside), and with a
+    # single range it heads back to the launch point.
+    cfg = load(None, {"behaviour": "heb-fencing", "shape": shape, "agents": 30, "seed": seed,
+                      "duration_s": 300.0, "channel.loss_base": loss, "output.figure": False})
+    run = run_scenario(cfg).metrics["run"]
+    assert run["longest_outside_s"] < 60.0, run
+    assert run["worst_excursion_m"] < 8.0, run
