@@ -442,6 +442,7 @@ class Medium:
         faults: Any = None,
         *,
         max_payload_bytes: int = MAX_PAYLOAD_BYTES,
+        positions: Callable[[], dict[str, tuple[float, float]]] | None = None,
     ) -> None:
         profile.validate()
         if not nodes:
@@ -453,6 +454,9 @@ class Medium:
         self._rng = rng
         self._position = position
         self._velocity = velocity
+        # Optional: every node's position at once, the same values as ``position`` (a
+        # transmission needs all of them: one call instead of one per node).
+        self._positions = positions
         self._modems = {n: _Modem() for n in self.nodes}
         self._events: list[tuple[float, int, str, Any]] = []
         self._seq = 0
@@ -637,13 +641,14 @@ class Medium:
         self._prune(m)
         self._max_airtime = max(self._max_airtime, airtime)
         self.counters["transmissions"] += 1
-        src_pos = self._pos(src)
+        allpos = self._positions() if self._positions is not None else None
+        src_pos = self._pos(src) if allpos is None else allpos[src]
         tx = _Tx(src, kind, dst, payload, t, end, src_pos, exchange)
         self._schedule(end, "tx_end", src)
         for j in self.nodes:
             if j == src:
                 continue
-            pj = self._pos(j)
+            pj = self._pos(j) if allpos is None else allpos[j]
             d = math.hypot(pj[0] - src_pos[0], pj[1] - src_pos[1])
             addressed = dst is None or j == dst
             if d > p.max_range_m:

@@ -55,7 +55,7 @@ class EmulatorService:
         self.bus, self.clock, self.keys, self.world = bus, clock, keys, world
         self.faults = faults if faults is not None else FaultPlan()
         self.medium = Medium(profile, world.nodes, rng, world.position, world.velocity,
-                             faults=self.faults)
+                             faults=self.faults, positions=world.positions)
         self._k_fault = keys.sim_fault()
         self._k_out: dict[tuple[str, str], str] = {}  # (node, kind) -> the output's key
         self.errors = ErrorLog("emulator")

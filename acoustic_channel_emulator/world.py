@@ -109,6 +109,14 @@ class World:
         p = self.plant
         return float(p.x[i]), float(p.y[i])
 
+    def positions(self) -> dict[str, tuple[float, float]]:
+        """Every node's :meth:`position` at once (the same floats)."""
+        p = self.plant
+        fx, fy = self.floater_position()
+        out = {FLOATER: (float(fx), float(fy))}
+        out.update(zip(self.agents, zip(p.x.tolist(), p.y.tolist(), strict=True), strict=True))
+        return out
+
     def velocity(self, node: str) -> tuple[float, float]:
         if node == FLOATER:
             return self.floater_ground_velocity()
