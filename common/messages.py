@@ -532,3 +532,38 @@ class ClockReport(Message):
     incarnation: int
     next_t: float | None = None
     join: bool = False
+
+
+def _fast_init(cls: type) -> None:
+    """Replace the frozen dataclass ``__init__`` of ``cls`` by one with the same signature,
+    defaults and ``__post_init__`` that stores each field through its slot directly: the
+    dataclass one goes through ``object.__setattr__`` per field (frozen), which makes building
+    a message cost about twice as much (tens of thousands of messages per simulated run)."""
+    fields = dataclasses.fields(cls)
+    env: dict[str, Any] = {"_MISSING": dataclasses.MISSING}
+    params, body = ["self"], []
+    for f in fields:
+        env[f"_s_{f.name}"] = cls.__dict__[f.name].__set__
+        if f.default is not dataclasses.MISSING:
+            env[f"_d_{f.name}"] = f.default
+            params.append(f"{f.name}=_d_{f.name}")
+        elif f.default_factory is not dataclasses.MISSING:
+            env[f"_f_{f.name}"] = f.default_factory
+            params.append(f"{f.name}=_MISSING")
+            body.append(f"    if {f.name} is _MISSING:\n        {f.name} = _f_{f.name}()")
+        else:
+            params.append(f.name)
+        body.append(f"    _s_{f.name}(self, {f.name})")
+    if hasattr(cls, "__post_init__"):
+        body.append("    self.__post_init__()")
+    src = f"def __init__({', '.join(params)}):\n" + "\n".join(body or ["    pass"])
+    exec(src, env)  # code generated from the class's own fields, as dataclasses do
+    init = env["__init__"]
+    init.__qualname__ = f"{cls.__qualname__}.__init__"
+    init.__doc__ = cls.__init__.__doc__
+    cls.__init__ = init  # type: ignore[misc]
+
+
+for _cls in [c for c in list(globals().values())
+             if isinstance(c, type) and issubclass(c, Message) and c is not Message]:
+    _fast_init(_cls)
