@@ -47,7 +47,8 @@ PALETTE = ("#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#42d4f4", "#f
 
 
 def _deg(rad: float | None) -> float | None:
-    return None if rad is None else round(math.degrees(rad) % 360.0, 1)
+    """A compass angle in [0, 360) to 0.1 degree (359.96 rounds to 0.0, not 360.0)."""
+    return None if rad is None else round(math.degrees(rad) % 360.0, 1) % 360.0
 
 
 def _r(v: float | None, nd: int = 2) -> float | None:

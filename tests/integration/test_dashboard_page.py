@@ -97,6 +97,10 @@ async def test_legend_compass_labels_scale_bar_and_time_marks(
         for node in ("agent1", "agent2"):
             ts = [tk["t"] for tk in layout["ticks"] if tk["node"] == node]
             assert len(ts) >= 3 and ts == sorted(ts), layout["ticks"]
+        # Compass angles read 0..359: a heading of 359.6 degrees is "0", never "360" (the
+        # operator's table showed 360 for an agent heading just west of north).
+        got = await page.evaluate("[359.6, 359.4, 0.4, -0.4, 720.2, null].map(fmtDeg)")
+        assert got == ["0", "359", "0", "0", "0", "—"], got
         assert page.js_errors == []
     finally:
         await page.close()

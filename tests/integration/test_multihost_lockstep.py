@@ -205,7 +205,10 @@ def test_lockstep_across_namespaces_is_identical_to_loopback(swarm: Swarm,
 
 @pytest.mark.parametrize("swarm", [ZENOH_CONFIG], indirect=True)  # 2 s lease
 def test_a_cut_link_is_dropped_then_rejoins_at_the_present(swarm: Swarm) -> None:
-    swarm.start(["--duration", "200"])
+    # Long enough that the run is still going when agent3's session reconnects after the
+    # restore (Zenoh retries with a growing period): at 200 s the faster lockstep swarm ended
+    # first, and the rejoin was never seen ("eof").
+    swarm.start(["--duration", "1000"])
     swarm.until(lambda ln: ln.startswith("t ") and float(ln.split()[1]) >= 30, 600)
     swarm.net.cut(CUT)
     down = swarm.until(lambda ln: ln == f"alive {CUT} -", 60)

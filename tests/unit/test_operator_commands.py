@@ -199,3 +199,14 @@ def test_viewer_dashboard_refuses_commands_itself_and_unanswered_ones_say_why() 
     assert c.status == "pending"
     op.expire(6.0)
     assert c.status == "unanswered" and "not permitted" in c.reason
+
+
+def test_compass_angles_stay_below_360() -> None:
+    import math
+
+    from hsurf.monitor.view import _deg
+
+    assert _deg(math.radians(359.96)) == 0.0  # rounds to 360.0, which is north: 0.0
+    assert _deg(math.radians(-0.04)) == 0.0
+    assert _deg(math.radians(359.94)) == 359.9
+    assert _deg(None) is None

@@ -12,6 +12,10 @@ function fmt(v, nd) {
   if (v === null || v === undefined || Number.isNaN(v)) return "—";
   return Number(v).toFixed(nd);
 }
+function fmtDeg(v) {  // a compass angle in whole degrees, 0..359 (359.6 reads 0, not 360)
+  if (v === null || v === undefined || Number.isNaN(v)) return "—";
+  return String(((Math.round(Number(v)) % 360) + 360) % 360);
+}
 function signed(v, nd, pos, neg, unit) {  // 3.0 S, never -3.0 N
   return `${fmt(Math.abs(v), nd)}${unit || ""} ${v < 0 ? neg : pos}`;
 }
@@ -144,7 +148,7 @@ function renderAgents(s) {
       [fmt(a.range_m, 2)], [fmt(a.range_rate_mps, 3)], [fmt(a.age_s, 1)],
       [pct(a.success_rate)], [fmt(a.update_rate_hz, 3)],
       [a.behaviour || "—", "txt"], [a.state ? (a.failsafe ? `${a.state} (${a.failsafe})` : a.state) : "—", "txt"],
-      [fmt(a.heading_deg, 0)], [fmt(a.heading_cmd_deg, 0)], [fmt(a.depth_m, 1)],
+      [fmtDeg(a.heading_deg)], [fmtDeg(a.heading_cmd_deg)], [fmt(a.depth_m, 1)],
       [a.cmd_seq === null ? "—" : String(a.cmd_seq)],
     ];
     while (tr.children.length < cells.length) tr.appendChild(el("td"));
