@@ -15,9 +15,12 @@ Cells are ``behaviour x shape x agents x loss``; each cell runs ``--seeds`` seed
 range-only and runs on circles only. Results go to ``OUT/runs.jsonl`` as they come (a partial
 study survives), then ``OUT/robustness.json`` and the markdown table of docs/robustness.md.
 
-Usage: ``python benchmarks/robustness.py --out docs/figures/robustness [--seeds 5]
-[--duration 300] [--jobs 2] [--sizes 1,3,10] [--big 30]``. ``--big N`` adds N agents on
-circle 30 m at 0 and 10 % loss (2 seeds) for every behaviour.
+Usage: ``python benchmarks/robustness.py --out docs/figures/robustness [--seeds 10]
+[--duration 300] [--jobs 2] [--sizes 1,3,10,30] [--behaviours heb-fencing,...]``; runs go seed
+by seed (a grid stopped early has every cell with fewer seeds; started again it runs only what
+is missing). ``--big N`` adds N agents on circle 30 m at 0 and 10 % loss (2 seeds).
+``--explain BEHAVIOUR SHAPE AGENTS LOSS SEED [--set KEY=VALUE]``: one run, each agent's figures
+and the worst agent's timeline (how the defects of docs/robustness.md were found).
 """
 
 from __future__ import annotations
