@@ -246,7 +246,7 @@ class FloaterService:
                         # timeout follows; the next ping waits instead of being refused too,
                         # or every slot of the cycle would be spent in a burst of refusals.
                         with contextlib.suppress(m.MessageError):
-                            st = m.decode(m.ModemStatus, sample.payload, self._k_status)
+                            st = m.take(m.ModemStatus, sample, self._k_status)
                             refused_busy = st.state == "error" and st.reason.startswith("busy")
                     elif sample.key == self._k_status and isinstance(action, SendBroadcast):
                         try:
