@@ -70,14 +70,19 @@ def run(attack: bool) -> tuple[Swarm, dict[str, int]]:
     async def attacker() -> None:
         for i in range(ATTACKS):
             await clock.sleep_until(ATTACK_FROM_S + i * ATTACK_EVERY_S)
-            for key, payload in forged():
-                reached[key] = reached.get(key, 0) + inject(bus, key, payload)
+            if attack:
+                for key, payload in forged():
+                    reached[key] = reached.get(key, 0) + inject(bus, key, payload)
 
     async def main() -> None:
-        task = asyncio.create_task(attacker()) if attack else None
+        # The calm run has the attacker's task and timers too, idle: a task more in the event
+        # loop reorders the services' timers that fall at one instant (asyncio's heap breaks
+        # ties by its own history), and the fencing guard's loiter before the first range
+        # depends on whether a vehicle state or a tick of the same instant comes first. The
+        # test compares what the forged samples do, not what a task more does.
+        task = asyncio.create_task(attacker())
         await swarm.run(DURATION_S)
-        if task is not None:
-            await task
+        await task
 
     run_on(loop, main())
     return swarm, reached
