@@ -159,6 +159,11 @@ class PtyEndpoint:
                     os.close(fd)  # type: ignore[arg-type]
         self._master = self._slave = None
         self._pending.clear()
+        # The device node goes with the device (as /dev/ttyUSB0 does): a link left pointing at
+        # the closed /dev/pts/N opened whatever pty another process got that number for
+        # (a driver test on a busy machine "reconnected" to a stranger's pty).
+        with contextlib.suppress(FileNotFoundError):
+            self.path.unlink()
 
     def replug(self) -> None:
         self.unplug()
@@ -166,8 +171,6 @@ class PtyEndpoint:
 
     def close(self) -> None:
         self.unplug()
-        with contextlib.suppress(FileNotFoundError):
-            self.path.unlink()
 
 
 class TcpEndpoint:
