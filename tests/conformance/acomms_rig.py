@@ -64,6 +64,10 @@ class AcommsRig:
             return fn()
         return asyncio.run_coroutine_threadsafe(run(), self.loop).result(10)
 
+    def now(self) -> float:
+        """The emulator's simulated time now."""
+        return float(self.call(self.server.clock.now))
+
     def true_range(self, node: str) -> float:
         """The true distance from the Floater to ``node`` now (the World's ground truth)."""
         def measure() -> float:

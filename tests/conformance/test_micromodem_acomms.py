@@ -9,11 +9,12 @@ the emulator, not in acomms.
 
 from __future__ import annotations
 
+import math
 from queue import Queue
 from typing import Any
 
 import pytest
-from acomms_rig import ADDRESSES, AcommsRig, next_of, nmea
+from acomms_rig import ADDRESSES, FLOATER_VELOCITY, AcommsRig, next_of, nmea
 
 # acomms' reader thread dies with a TypeError when disconnect() closes its port under it.
 pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
@@ -52,13 +53,17 @@ def test_ping_near(rig: AcommsRig) -> None:
     fl = rig.modems["floater"]
     pinged = rig.messages("agent1")
     mine = rig.messages("floater")
-    before = rig.true_range("agent1")
+    t0, before = rig.now(), rig.true_range("agent1")
     fl.send_ping(2)
     owtt, cst = fl.wait_for_ping_reply(2, timeout=10, include_cst=True)
-    after = rig.true_range("agent1")
+    after, t1 = rig.true_range("agent1"), rig.now()
     assert owtt is not None
-    # The Floater drifts at 0.5 m/s: the truth lies between the ranges before and after.
-    assert after - QUANTUM_M <= owtt * C <= before + QUANTUM_M
+    # The Floater drifts at 0.5 m/s, so the range changes by at most 0.5 m/s: between the two
+    # reads it stays within this bracket (not simply between them: a slow, loaded run reaches
+    # the Floater's pass by agent1 after ~100 simulated s, where the range turns round).
+    slack = math.hypot(*FLOATER_VELOCITY) * (t1 - t0)
+    lo, hi = (before + after - slack) / 2, (before + after + slack) / 2
+    assert lo - QUANTUM_M <= owtt * C <= hi + QUANTUM_M, (before, after, t1 - t0)
     assert (cst["src"], cst["dest"]) == (2, 1)  # CACST after CAMPR, as WHOI's docs have it
     # The ping itself went out as a transmission, with its byte count, before the reply.
     assert next_of(mine, nmea("CATXF"))["params"] == ["2"]
