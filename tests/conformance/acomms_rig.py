@@ -38,6 +38,8 @@ from common.drivers.modem import AddressBook, ModemSettings
 from common.keys import Keys
 
 SCALE = 4.0
+# acomms waits 2 s for a configuration answer by default: a loaded machine took longer.
+WAIT_S = 30.0
 ADDRESSES = {"floater": 1, "agent1": 2, "agent2": 3, "agent3": 4}
 # agent1 50 m north of the Floater, agent2 40 m south, agent3 400 m east: beyond the pool
 # profile's 300 m, out of range. The Floater drifts north at 0.5 m/s: it closes on agent1 and

@@ -14,7 +14,7 @@ from queue import Queue
 from typing import Any
 
 import pytest
-from acomms_rig import ADDRESSES, FLOATER_VELOCITY, AcommsRig, next_of, nmea
+from acomms_rig import ADDRESSES, FLOATER_VELOCITY, WAIT_S, AcommsRig, next_of, nmea
 
 # acomms' reader thread dies with a TypeError when disconnect() closes its port under it.
 pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
@@ -28,10 +28,12 @@ def test_connect_learns_the_address_and_settings(rig: AcommsRig) -> None:
         assert mod.id == ADDRESSES[node]  # connect_serial's $CCCFQ,SRC -> $CACFG,SRC,<id>
     fl = rig.modems["floater"]
     assert fl.query_nmea_api_level() == 11  # $CCALQ -> $CAALQ
-    assert fl.get_config("CST") == {"CST": "1"}
-    assert fl.set_config("DTO", 4) == {"DTO", "4"}
-    assert fl.get_config("DTO") == {"DTO": "4"}
-    everything = fl.get_config("ALL")
+    assert fl.get_config("CST", response_timeout=WAIT_S) == {"CST": "1"}
+    assert fl.set_config("DTO", 4, response_timeout=WAIT_S) == {"DTO", "4"}
+    assert fl.get_config("DTO", response_timeout=WAIT_S) == {"DTO": "4"}
+    # acomms reads a group until a line names the group itself, which the emulator does not
+    # send (not in what we could read of the protocol): the answer ends when the line goes quiet.
+    everything = fl.get_config("ALL", response_timeout=3)
     assert everything is not None and everything["SRC"] == "1"
 
 
@@ -152,13 +154,13 @@ def test_periodic_revision(rig: AcommsRig) -> None:
     revs: list[Any] = []
     a3.carev_listeners.append(revs.append)
     try:
-        assert a3.set_config("REV", 1) == {"REV", "1"}
+        assert a3.set_config("REV", 1, response_timeout=WAIT_S) == {"REV", "1"}
         msg = next_of(rig.messages("agent3"), nmea("CAREV"), 15)
         assert msg["params"][1] == "AUV"
         assert a3.fw_version == msg["params"][2]  # acomms reads the firmware version from it
         assert revs
     finally:
-        a3.set_config("REV", 0)
+        a3.set_config("REV", 0, response_timeout=WAIT_S)
 
 
 def test_doppler_sign_follows_the_geometry(rig: AcommsRig) -> None:
