@@ -101,6 +101,20 @@ class AcommsRig:
         return q
 
 
+def set_config(mod: Micromodem, name: str, value: int) -> dict[str, str] | None:
+    """``mod.set_config(name, value)`` without acomms' race: acomms writes ``$CCCFG`` and only
+    then attaches the queue it waits on, so an answer read in between is lost (seen on a
+    loaded machine: a rig's set-up got None). For set-up; the tests judge acomms' own calls."""
+    q: Queue[Any] = Queue()
+    mod.attach_incoming_msg_queue(q)
+    try:
+        mod.write_nmea({"type": "CCCFG", "params": [name, str(value)]})
+        msg = next_of(q, lambda m: m["type"] == "CACFG" and m["params"][0] == name, WAIT_S)
+        return {msg["params"][0], msg["params"][1]}  # the set acomms' set_config returns
+    finally:
+        mod.detach_incoming_msg_queue(q)
+
+
 def next_of(q: Queue[Any], pred: Callable[[Any], bool], timeout_s: float = 10.0) -> Any:
     """The first item of ``q`` for which ``pred`` holds, within ``timeout_s``."""
     deadline = time.monotonic() + timeout_s

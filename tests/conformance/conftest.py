@@ -6,7 +6,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from acomms_rig import WAIT_S, AcommsRig, acomms_rig
+from acomms_rig import AcommsRig, acomms_rig, set_config
 
 
 @pytest.fixture(scope="module", params=["pty", "tcp"])
@@ -17,5 +17,5 @@ def rig(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
         # The periodic $CAREV resets acomms' state machine (commstate.got_carev): a host that
         # runs data cycles switches it off, as test_periodic_revision switches it on.
         for mod in r.modems.values():
-            assert mod.set_config("REV", 0, response_timeout=WAIT_S) == {"REV", "0"}
+            assert set_config(mod, "REV", 0) == {"REV", "0"}
         yield r

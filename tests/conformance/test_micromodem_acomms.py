@@ -56,8 +56,16 @@ def test_ping_near(rig: AcommsRig) -> None:
     pinged = rig.messages("agent1")
     mine = rig.messages("floater")
     t0, before = rig.now(), rig.true_range("agent1")
-    fl.send_ping(2)
-    owtt, cst = fl.wait_for_ping_reply(2, timeout=10, include_cst=True)
+    # acomms' own include_cst=True attaches its CACST queue only once the CAMPR is in, and
+    # waits 1 s: the CACST that follows at once was lost on a loaded machine. Listen first.
+    csts: Queue[Any] = Queue()
+    fl.attach_incoming_cst_queue(csts)
+    try:
+        fl.send_ping(2)
+        owtt = fl.wait_for_ping_reply(2, timeout=10)
+        cst = csts.get(timeout=WAIT_S)
+    finally:
+        fl.detach_incoming_cst_queue(csts)
     after, t1 = rig.true_range("agent1"), rig.now()
     assert owtt is not None
     # The Floater drifts at 0.5 m/s, so the range changes by at most 0.5 m/s: between the two

@@ -17,7 +17,7 @@ from queue import Queue
 from typing import Any
 
 import pytest
-from acomms_rig import ADDRESSES, WAIT_S, AcommsRig, acomms_rig
+from acomms_rig import ADDRESSES, AcommsRig, acomms_rig, set_config
 
 from common import acoustic
 from common import messages as m
@@ -59,7 +59,7 @@ def agent_rig(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathF
     tmp: Path = tmp_path_factory.mktemp(f"ours-agent-{request.param}")
     with acomms_rig(tmp, request.param, ours=("agent1",)) as r:
         for mod in r.modems.values():
-            assert mod.set_config("REV", 0, response_timeout=WAIT_S) == {"REV", "0"}
+            assert set_config(mod, "REV", 0) == {"REV", "0"}
         _confirmed(r, "agent1")
         yield r
 
@@ -70,7 +70,7 @@ def floater_rig(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPat
     tmp: Path = tmp_path_factory.mktemp(f"ours-floater-{request.param}")
     with acomms_rig(tmp, request.param, ours=("floater",)) as r:
         for mod in r.modems.values():
-            assert mod.set_config("REV", 0, response_timeout=WAIT_S) == {"REV", "0"}
+            assert set_config(mod, "REV", 0) == {"REV", "0"}
         _confirmed(r, "floater")
         yield r
 
