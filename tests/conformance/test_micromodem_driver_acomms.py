@@ -53,26 +53,27 @@ def _subscribe(rig: AcommsRig, node: str, kind: str) -> Any:
     return rig.call(lambda: bus.subscribe(rig.server.keys.modem_rx(node, kind)))
 
 
+def _ours(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory, node: str
+          ) -> Iterator[AcommsRig]:
+    """acomms hosts on every modem but ``node``'s, which our driver runs; periodic CAREV off."""
+    tmp: Path = tmp_path_factory.mktemp(f"ours-{node}-{request.param}")
+    with acomms_rig(tmp, request.param, ours=(node,)) as r:
+        for mod in r.modems.values():
+            assert set_config(mod, "REV", 0) == {"REV", "0"}
+        _confirmed(r, node)
+        yield r
+
+
 @pytest.fixture(scope="module", params=["pty", "tcp"])
 def agent_rig(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
               ) -> Iterator[AcommsRig]:
-    tmp: Path = tmp_path_factory.mktemp(f"ours-agent-{request.param}")
-    with acomms_rig(tmp, request.param, ours=("agent1",)) as r:
-        for mod in r.modems.values():
-            assert set_config(mod, "REV", 0) == {"REV", "0"}
-        _confirmed(r, "agent1")
-        yield r
+    yield from _ours(request, tmp_path_factory, "agent1")
 
 
 @pytest.fixture(scope="module", params=["pty", "tcp"])
 def floater_rig(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
                 ) -> Iterator[AcommsRig]:
-    tmp: Path = tmp_path_factory.mktemp(f"ours-floater-{request.param}")
-    with acomms_rig(tmp, request.param, ours=("floater",)) as r:
-        for mod in r.modems.values():
-            assert set_config(mod, "REV", 0) == {"REV", "0"}
-        _confirmed(r, "floater")
-        yield r
+    yield from _ours(request, tmp_path_factory, "floater")
 
 
 def test_an_acomms_host_polls_our_agent_for_its_whole_status(agent_rig: AcommsRig) -> None:
