@@ -132,6 +132,25 @@ class _TimerHandle(asyncio.TimerHandle):
         return self._when < other._when  # type: ignore[no-any-return]
 
 
+class FifoTimerHandle(_TimerHandle):
+    """A timer ordered by ``(when, seq)``: timers due at one instant run in the order they were
+    scheduled, whatever else is in the heap. asyncio's heap breaks such ties by its own history,
+    so an idle task's timers, or a timer more anywhere, reorder the others' (an observer would
+    change the run). ``seq`` is the loop's count of timers scheduled."""
+
+    __slots__ = ("_seq",)
+
+    def __init__(self, when: float, callback: Any, args: tuple[Any, ...],
+                 loop: asyncio.AbstractEventLoop, context: contextvars.Context | None,
+                 seq: int) -> None:
+        super().__init__(when, callback, args, loop, context)
+        self._seq = seq
+
+    def __lt__(self, other: Any) -> bool:
+        w, o = self._when, other._when
+        return w < o or (w == o and self._seq < other._seq)  # type: ignore[no-any-return]
+
+
 class VirtualTimeLoop(asyncio.SelectorEventLoop):
     """An event loop on virtual time, starting at ``start``."""
 

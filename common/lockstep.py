@@ -46,6 +46,8 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import contextvars
+import heapq
 import logging
 import math
 import os
@@ -58,7 +60,7 @@ import zenoh
 
 from common import messages as m
 from common.bus import InProcessBus, QueueSubscription, Sample, _match, validate_keyexpr
-from common.clock import VirtualTimeLoop
+from common.clock import FifoTimerHandle, VirtualTimeLoop
 from common.keys import (
     FLOATER,
     KeyError_,
@@ -74,7 +76,6 @@ log = logging.getLogger("hsurf.lockstep")
 
 EMULATOR = "emulator"  # the time master's node name (its liveliness token alive/emulator)
 EXIT_MASTER_GONE = 3
-RESOLUTION_S = 1e-9  # VirtualTimeLoop's clock resolution: timers closer than this run together
 REPEAT_REPORT_S = 2.0  # wall seconds a blocked node waits before it repeats its report
 # Wall seconds a node waits after the master's token went before it takes that as the master's
 # death: when our own link is cut, Zenoh may drop the remote tokens a moment before it reports
@@ -162,8 +163,38 @@ class LockstepLoop(VirtualTimeLoop):
         sel.loop = self
         self._vt = float(start)
         self.allow_real_wait = True
-        self._clock_resolution = RESOLUTION_S
         self.coordinator: Coordinator | None = None
+        self._timer_seq = 0
+
+    # Exact time: a timer runs at its own time, and with another only when their times are
+    # equal (asyncio runs the timers due before ``time() + _clock_resolution``; VirtualTimeLoop's
+    # 1 ns would let a timer a few ulps earlier, such as an observer's ``t += 0.1``, pull a
+    # service's timer to its instant, so an observer would change the run).
+    @property
+    def _clock_resolution(self) -> float:
+        return math.ulp(self._vt)
+
+    @_clock_resolution.setter
+    def _clock_resolution(self, _value: float) -> None:
+        pass  # asyncio's __init__ sets it; it is the ulp of the present, always
+
+    def call_at(self, when: float, callback: Any, *args: Any,  # type: ignore[override]
+                context: contextvars.Context | None = None) -> asyncio.TimerHandle:
+        """asyncio's ``call_at`` with :class:`~common.clock.FifoTimerHandle`: timers of one
+        instant run in the order they were scheduled. So a node's order of events is its own,
+        the same in its process (``hsurf sim``) and among the others' timers in one process
+        (``hsurf run``), and no observer (an idle task, a timer more) changes it."""
+        if when is None:
+            raise TypeError("when cannot be None")
+        self._check_closed()  # type: ignore[attr-defined]
+        if self._debug:  # type: ignore[attr-defined]
+            self._check_thread()  # type: ignore[attr-defined]
+            self._check_callback(callback, "call_at")  # type: ignore[attr-defined]
+        self._timer_seq += 1
+        h = FifoTimerHandle(when, callback, args, self, context, self._timer_seq)
+        heapq.heappush(self._scheduled, h)  # type: ignore[attr-defined]
+        h._scheduled = True  # type: ignore[attr-defined]
+        return h
 
     def _run_once(self) -> None:
         # asyncio's own iteration: it always selects, and our selector is where time moves
@@ -867,7 +898,7 @@ class MasterClock(Coordinator):
 
     def _settled(self, mem: _Member, now: float) -> bool:
         return (mem.reported and mem.received == mem.sent_to and mem.sent == mem.recv_from
-                and (mem.next_t is None or mem.next_t >= now + RESOLUTION_S))
+                and (mem.next_t is None or mem.next_t > now))
 
     def on_idle(self, now: float, next_t: float | None) -> int:
         self._take_alive(now)
@@ -917,8 +948,8 @@ class MasterClock(Coordinator):
         self.grants += 1
         self.loop.set_time(t)
         for node, mem in self.members.items():
-            # Timers within the loop's resolution of t run at t, as in one event loop.
-            if mem.next_t is not None and mem.next_t < t + RESOLUTION_S:
+            # Exact time, as in LockstepLoop: a node is due at t only if its timer is at t.
+            if mem.next_t is not None and mem.next_t <= t:
                 self._grant(node, mem, t)
         if t >= self._next_progress:
             self._next_progress = t + self.progress_every_s
@@ -985,8 +1016,8 @@ class LockstepOrderLoop(LockstepLoop):
         sel.loop = self
         self._vt = float(start)
         self.allow_real_wait = False
-        self._clock_resolution = RESOLUTION_S
         self.coordinator = None
+        self._timer_seq = 0
         self.bus: LockstepOrderBus | None = None
         self.idle_waiters: list[asyncio.Future[None]] = []
 

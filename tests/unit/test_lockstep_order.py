@@ -3,6 +3,8 @@ the inbox's inclusion rule, and the delivery order of the one-process lockstep b
 
 from __future__ import annotations
 
+import asyncio
+
 import zenoh
 
 from common.bus import validate_keyexpr
@@ -87,3 +89,29 @@ def test_one_process_lockstep_order_nodes_first_then_the_emulator_in_node_order(
     # all at t = 0; then time jumps exactly to the next timer.
     assert got == [(0.0, K.vehicle_state("agent1")), (0.0, K.modem_tx("floater", "ping")),
                    (0.0, K.vehicle_cmd("agent2")), (1.5, "woke")]
+
+
+def test_timers_run_at_their_exact_time_and_ties_in_the_order_scheduled() -> None:
+    # asyncio breaks ties of its timer heap by the heap's history, and VirtualTimeLoop runs
+    # together timers within 1 ns: either way a timer more (an observer's) could reorder or
+    # move the services' ones. The lockstep loops order timers by (time, order scheduled) and
+    # run each at its own time exactly.
+    import random
+
+    loop = LockstepOrderLoop(0.0)
+    loop.bus = LockstepOrderBus()
+    rng = random.Random(1)
+    whens = [rng.choice([0.5, 1.0, 1.5, 0.1 + 0.2, 0.3]) for _ in range(200)]
+    ran: list[tuple[int, float]] = []
+
+    async def main() -> None:
+        for i, w in enumerate(whens):
+            loop.call_at(w, lambda i=i: ran.append((i, loop.time())))
+            if i % 7 == 0:  # cancelled timers in between reshape the heap
+                loop.call_at(w, lambda: None).cancel()
+        await asyncio.sleep(2.0)
+
+    run_on(loop, main())
+    expected = sorted(range(len(whens)), key=lambda i: (whens[i], i))
+    assert [i for i, _ in ran] == expected
+    assert all(t == whens[i] for i, t in ran)  # 0.3 and 0.1 + 0.2 each at its own time
