@@ -4,8 +4,8 @@ For each swarm size and clock (``lockstep``, or a time scale), runs the distribu
 (every service its own process over Zenoh) and the one-process virtual-time run of the same
 scenario side by side, ``--repeats`` times each, and reports median wall times (the lockstep run
 including start-up, and the start-up alone: every process up and joined), their ratio, whether
-the distributed trajectory is byte-identical to ``hsurf run --order lockstep``, the metrics of
-``hsurf run`` (asyncio's order) and ``hsurf sim`` side by side, the number of range updates each
+the distributed trajectory is byte-identical to ``hsurf run`` (its default, lockstep order), the
+metrics of ``hsurf run`` and ``hsurf sim`` side by side, the number of range updates each
 agent got (a time scale the machine cannot hold shows up first as fewer updates: the TDMA slots
 stretch), and the CPU share and peak resident memory of every process (read from /proc while it
 runs).
@@ -111,9 +111,9 @@ def main() -> None:
             events: list[Any] = []  # nodes dropped from / rejoining the barrier (lockstep)
             for _ in range(a.repeats):
                 t0 = time.monotonic()
-                virt = run_scenario(cfg).metrics  # side by side: same load on the machine
+                same_order = run_scenario(cfg)  # side by side: same load on the machine
                 virt_walls.append(time.monotonic() - t0)
-                same_order = run_scenario(cfg, order="lockstep")  # hsurf run --order lockstep
+                virt = same_order.metrics
                 watch = ProcWatch()
                 with tempfile.TemporaryDirectory() as d:
                     t0 = time.monotonic()
@@ -136,7 +136,7 @@ def main() -> None:
                 "startup_s": round(statistics.median(startups), 2),
                 "ready_s": (round(statistics.median(readies), 2) if None not in readies
                             else None),
-                "identical_to_run_order_lockstep": all(identical),
+                "identical_to_run": all(identical),
                 "identical_runs": f"{sum(identical)} of {len(identical)}",
                 "lockstep_events": events,
                 "walls": [round(w, 1) for w in walls],
@@ -156,14 +156,14 @@ def main() -> None:
             print(json.dumps(row), flush=True)
     print("\n| agents | clock | hsurf sim wall (s) | start-up: tokens / first grant (s) | "
           "hsurf run wall (s) | ratio | "
-          "byte-identical to hsurf run --order lockstep | "
+          "byte-identical to hsurf run | "
           + " | ".join(f"{k} run / sim" for k in keys)
           + " | max rel. diff | ranges per agent run / sim | load |")
     print("|---|---|---|---|---|---|---|" + "---|" * len(keys) + "---|---|---|")
     for r in rows:
         cells = [f"{r['virtual'][k]:.3g} / {r['distributed'][k]:.3g}" for k in keys]
         worst = max((abs(v) for v in r["rel_diff"].values()), default=0.0)
-        same = "yes" if r["identical_to_run_order_lockstep"] else "no"
+        same = "yes" if r["identical_to_run"] else "no"
         print(f"| {r['agents']} | {r['clock']} | {r['wall_s']} {r['walls']} | "
               f"{r['startup_s']} / {r['ready_s']} | "
               f"{r['run_wall_s']} | {r['ratio']} | {same} | " + " | ".join(cells)

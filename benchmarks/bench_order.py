@@ -1,5 +1,6 @@
-"""``hsurf run`` (asyncio's order of one instant) against ``hsurf run --order lockstep`` (the order
-of ``hsurf sim``, which writes the same bytes: tests/integration/test_lockstep.py), per seed.
+"""``hsurf run --order asyncio`` (asyncio's order of one instant, the order of the results before
+lockstep became the default) against ``hsurf run`` (lockstep, the order of ``hsurf sim``, which
+writes the same bytes: tests/integration/test_lockstep.py), per seed.
 
 For each behaviour and seed: both orders in one process, the relative difference of each metric,
 and beside it the spread of the same metric across the seeds (what a different draw moves). Prints
@@ -39,8 +40,8 @@ def main() -> None:
         for seed in seeds:
             cfg = load(None, {"agents": a.agents, "behaviour": beh, "duration_s": a.duration,
                               "seed": seed, "output.figure": False})
-            x = run_scenario(cfg).metrics["run"]
-            y = run_scenario(cfg, order="lockstep").metrics["run"]
+            x = run_scenario(cfg, order="asyncio").metrics["run"]
+            y = run_scenario(cfg).metrics["run"]
             cells, worst = [], 0.0
             for k in keys:
                 d = (y[k] - x[k]) / abs(x[k]) if x[k] else 0.0

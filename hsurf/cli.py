@@ -744,10 +744,11 @@ def parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="one scenario in one process under virtual time")
     _scenario_args(r)
     r.add_argument("--out", default="out/run", metavar="DIR")
-    r.add_argument("--order", choices=("asyncio", "lockstep"), default="asyncio",
-                   help="order of the events of one instant: asyncio's (default), or lockstep, "
-                        "that of hsurf sim, which then writes the same trajectory.csv and "
-                        "metrics, byte for byte (docs/distributed.md)")
+    r.add_argument("--order", choices=("lockstep", "asyncio"), default="lockstep",
+                   help="order of the events of one instant: lockstep (default), that of hsurf "
+                        "sim, which writes the same trajectory.csv and metrics, byte for byte; "
+                        "or asyncio's, the order of the results before lockstep became the "
+                        "default (docs/distributed.md)")
     r.set_defaults(func=cmd_run)
     sm = sub.add_parser("sim", help="the scenario as separate processes over Zenoh")
     _scenario_args(sm)

@@ -2,7 +2,8 @@
 
 This is ``hsurf run``: the same floater, agent, emulator and vehicle services as the distributed
 simulation, with only the bus (in-process) and the clock (virtual) changed. Deterministic for a
-seed: the same scenario writes the same files, byte for byte.
+seed: the same scenario writes the same files, byte for byte; by default in the order of events
+of ``hsurf sim`` (lockstep), which writes the same files too (:func:`in_process`).
 """
 
 from __future__ import annotations
@@ -411,28 +412,47 @@ class RunResult:
     swarm: Swarm
 
 
-def run_scenario(cfg: ScenarioConfig, out_dir: str | Path | None = None,
-                 progress: Any = None, figure: bool | None = None,
-                 order: str = "asyncio") -> RunResult:
-    """Run ``cfg`` under virtual time; write metrics.json, trajectory.csv and figure.png.
+ORDERS = ("lockstep", "asyncio")
 
-    ``order="lockstep"``: deliver the simulated interactions in the order of the distributed
-    lockstep run (``common.lockstep.LockstepOrderBus``), which then writes the same files."""
-    loop: VirtualTimeLoop
-    bus: InProcessBus
+
+def in_process(order: str = "lockstep") -> tuple[VirtualTimeLoop, InProcessBus]:
+    """The event loop and bus of a one-process run, in ``order``:
+
+    * ``lockstep`` (the default): the order of events of the distributed lockstep run
+      (``common.lockstep.LockstepOrderBus`` on a ``LockstepOrderLoop``), so ``hsurf run`` and
+      ``hsurf sim`` write the same files; timers run at their exact time, ties in the order
+      scheduled, so nothing else in the loop (an idle task, an observer on the bus) changes it;
+    * ``asyncio``: asyncio's order of one instant (its timer heap, timers within 1 ns together),
+      the order of every one-process result before lockstep became the default; the run then
+      depends on which other tasks and timers share the loop."""
     if order == "lockstep":
         from common.lockstep import LockstepOrderBus, LockstepOrderLoop
 
-        loop = LockstepOrderLoop(0.0)
-        bus = loop.bus = LockstepOrderBus()
-    elif order == "asyncio":
-        loop = VirtualTimeLoop(0.0)
-        bus = InProcessBus()
-    else:
-        raise ValueError(f"order {order!r}: expected 'asyncio' or 'lockstep'")
+        ls = LockstepOrderLoop(0.0)
+        ls.bus = LockstepOrderBus()
+        return ls, ls.bus
+    if order == "asyncio":
+        return VirtualTimeLoop(0.0), InProcessBus()
+    raise ValueError(f"order {order!r}: expected one of {', '.join(ORDERS)}")
+
+
+def run_scenario(cfg: ScenarioConfig, out_dir: str | Path | None = None,
+                 progress: Any = None, figure: bool | None = None,
+                 order: str = "lockstep") -> RunResult:
+    """Run ``cfg`` under virtual time; write metrics.json, trajectory.csv and figure.png.
+
+    ``order``: see :func:`in_process` (by default that of ``hsurf sim``, which then writes the
+    same files)."""
+    loop, bus = in_process(order)
     clock = VirtualClock(loop)
     swarm = Swarm.build(cfg, bus, clock)
     run_on(loop, swarm.run(cfg.duration_s, progress))
+    return results(cfg, swarm, out_dir, figure)
+
+
+def results(cfg: ScenarioConfig, swarm: Swarm, out_dir: str | Path | None = None,
+            figure: bool | None = None) -> RunResult:
+    """The metrics of a finished one-process run, and its files if ``out_dir``."""
     metrics = compute_metrics(cfg, swarm.recorder)
     metrics["counters"] = {
         "broadcasts": swarm.floater.broadcasts,

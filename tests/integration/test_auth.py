@@ -10,11 +10,10 @@ import pytest
 from acoustic_channel_emulator.rogue import RogueService
 from common import acoustic, auth
 from common import messages as m
-from common.bus import InProcessBus
-from common.clock import VirtualClock, VirtualTimeLoop, run_on
+from common.clock import VirtualClock, run_on
 from common.config import ConfigError, load
 from common.keys import Keys, agent_node
-from hsurf.simulation import Swarm, run_scenario
+from hsurf.simulation import Swarm, in_process, run_scenario
 
 KEY_HEX = "00112233445566778899aabbccddeeff"
 KEY = bytes.fromhex(KEY_HEX)
@@ -82,9 +81,8 @@ def test_security_config_is_validated(over: dict, field: str) -> None:
 def _rogue_run(mode: str, duration: float = 150.0) -> tuple[Swarm, RogueService, dict]:
     cfg = load(None, {"agents": 3, "duration_s": duration, "output.figure": False,
                       "security.auth": mode, "security.key_hex": KEY_HEX})
-    loop = VirtualTimeLoop()
+    loop, bus = in_process()  # the default order, that of hsurf run and hsurf sim
     clock = VirtualClock(loop)
-    bus = InProcessBus()
     swarm = Swarm.build(cfg, bus, clock)
     keys = Keys(cfg.fleet)
     rogue = RogueService(bus, clock, keys, [agent_node(i) for i in (1, 2, 3)], start_s=30.0,

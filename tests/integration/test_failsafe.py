@@ -13,18 +13,17 @@ import pytest
 
 from common import acoustic
 from common import messages as m
-from common.bus import BusClosed, InProcessBus
-from common.clock import VirtualClock, VirtualTimeLoop, run_on
+from common.bus import BusClosed
+from common.clock import VirtualClock, run_on
 from common.config import ConfigError, load
 from common.keys import Keys
-from hsurf.simulation import Swarm, run_scenario
+from hsurf.simulation import Swarm, in_process, run_scenario
 
 
 def _run(cfg: Any, probe_node: str = "agent1", inject: Any = None) -> tuple[Swarm, dict]:
     """Run ``cfg``, recording agent1's vehicle commands, status replies and telemetry."""
-    loop = VirtualTimeLoop()
+    loop, bus = in_process()  # the default order, that of hsurf run and hsurf sim
     clock = VirtualClock(loop)
-    bus = InProcessBus()
     swarm = Swarm.build(cfg, bus, clock)
     keys = Keys(cfg.fleet)
     seen: dict[str, list] = {"cmd": [], "status": [], "tel": []}

@@ -70,8 +70,8 @@ def test_same_seed_twice_gives_byte_identical_results_and_those_of_hsurf_run(
     sim = json.loads((tmp_path / "a" / "metrics.json").read_text())
     assert "distributed" not in sim
     assert json.loads((tmp_path / "a" / "distributed.json").read_text())["clock"] == "lockstep"
-    # hsurf run --order lockstep: one process, the same events in the same order.
-    run = run_scenario(cfg, tmp_path / "run", order="lockstep").metrics
+    # hsurf run (its default order, lockstep): one process, the same events in the same order.
+    run = run_scenario(cfg, tmp_path / "run").metrics
     assert (tmp_path / "run" / "trajectory.csv").read_bytes() == \
         (tmp_path / "a" / "trajectory.csv").read_bytes()
     assert {k: v for k, v in run.items() if k != "counters"} == sim  # hsurf run adds counters

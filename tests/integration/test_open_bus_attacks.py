@@ -19,11 +19,10 @@ import numpy as np
 
 from common import acoustic
 from common import messages as m
-from common.bus import InProcessBus
-from common.clock import VirtualClock, VirtualTimeLoop, run_on
+from common.clock import VirtualClock, run_on
 from common.config import load
 from common.keys import Keys
-from hsurf.simulation import Swarm
+from hsurf.simulation import Swarm, in_process
 from tests.attacks import inject, wildcard_forms
 
 FLEET = "sim"
@@ -61,8 +60,7 @@ def forged() -> list[tuple[str, bytes]]:
 def run(attack: bool) -> tuple[Swarm, dict[str, int]]:
     cfg = load(None, {"agents": 2, "duration_s": DURATION_S, "fleet": FLEET,
                       "output.figure": False})
-    loop = VirtualTimeLoop(0.0)
-    bus = InProcessBus()
+    loop, bus = in_process()  # the default order, that of hsurf run and hsurf sim
     clock = VirtualClock(loop)
     swarm = Swarm.build(cfg, bus, clock)
     reached: dict[str, int] = {}
@@ -75,14 +73,13 @@ def run(attack: bool) -> tuple[Swarm, dict[str, int]]:
                     reached[key] = reached.get(key, 0) + inject(bus, key, payload)
 
     async def main() -> None:
-        # The calm run has the attacker's task and timers too, idle: a task more in the event
-        # loop reorders the services' timers that fall at one instant (asyncio's heap breaks
-        # ties by its own history), and the fencing guard's loiter before the first range
-        # depends on whether a vehicle state or a tick of the same instant comes first. The
-        # test compares what the forged samples do, not what a task more does.
-        task = asyncio.create_task(attacker())
+        # The calm run has no attacker task at all: in the default (lockstep) order a task more
+        # in the loop changes nothing (in asyncio's order it reordered the services' timers of
+        # one instant: its heap breaks ties by its own history).
+        task = asyncio.create_task(attacker()) if attack else None
         await swarm.run(DURATION_S)
-        await task
+        if task is not None:
+            await task
 
     run_on(loop, main())
     return swarm, reached

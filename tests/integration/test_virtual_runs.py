@@ -12,11 +12,10 @@ from pathlib import Path
 import pytest
 
 from common import messages as m
-from common.bus import InProcessBus
-from common.clock import VirtualClock, VirtualTimeLoop, run_on
+from common.clock import VirtualClock, run_on
 from common.config import load
 from common.keys import Keys
-from hsurf.simulation import Swarm, compute_metrics, run_scenario
+from hsurf.simulation import Swarm, compute_metrics, in_process, run_scenario
 
 
 @pytest.mark.parametrize(
@@ -78,9 +77,8 @@ def test_trajectory_has_every_node_every_half_second(tmp_path: Path) -> None:
 
 def test_malformed_packets_are_counted_and_dropped() -> None:
     cfg = load(None, {"agents": 2, "duration_s": 200})
-    loop = VirtualTimeLoop()
+    loop, bus = in_process()  # the default order, that of hsurf run and hsurf sim
     clock = VirtualClock(loop)
-    bus = InProcessBus()
     swarm = Swarm.build(cfg, bus, clock)
     keys = Keys(cfg.fleet)
 
@@ -114,9 +112,8 @@ def test_malformed_packets_are_counted_and_dropped() -> None:
 
 def test_runtime_behaviour_switch_by_operator_command() -> None:
     cfg = load(None, {"agents": 2, "duration_s": 400})
-    loop = VirtualTimeLoop()
+    loop, bus = in_process()  # the default order, that of hsurf run and hsurf sim
     clock = VirtualClock(loop)
-    bus = InProcessBus()
     swarm = Swarm.build(cfg, bus, clock)
     keys = Keys(cfg.fleet)
 

@@ -23,12 +23,11 @@ from hypothesis import strategies as st
 
 from common import acoustic
 from common import messages as m
-from common.bus import InProcessBus
-from common.clock import VirtualClock, VirtualTimeLoop, run_on
+from common.clock import VirtualClock, run_on
 from common.config import load
 from common.keys import Keys
 from common.protocols import esp32, micromodem, nmea, nmea_gps, s2c
-from hsurf.simulation import Swarm
+from hsurf.simulation import Swarm, in_process
 
 N = int(os.environ.get("HSURF_FUZZ_EXAMPLES", "300"))
 FUZZ = settings(max_examples=N, deadline=None, derandomize=True,
@@ -187,9 +186,8 @@ def _injections(k: Keys) -> st.SearchStrategy[list[tuple[float, str, bytes]]]:
 def test_no_exception_escapes_any_service(inj: list[tuple[float, str, bytes]]) -> None:
     _tried("swarm services")
     cfg = load(None, {"agents": 2, "duration_s": 60, "output.figure": False})
-    loop = VirtualTimeLoop()
+    loop, bus = in_process()  # the default order, that of hsurf run and hsurf sim
     clock = VirtualClock(loop)
-    bus = InProcessBus()
     swarm = Swarm.build(cfg, bus, clock)
     from hsurf.monitor.view import FleetView
 

@@ -9,8 +9,7 @@ import pytest
 
 from common import acoustic
 from common import messages as m
-from common.bus import InProcessBus
-from common.clock import VirtualClock, VirtualTimeLoop
+from common.clock import VirtualClock
 from common.config import load
 from common.keys import Keys
 from floater.commands import (
@@ -22,7 +21,7 @@ from floater.commands import (
     validate,
 )
 from hsurf.monitor.view import FleetView
-from hsurf.simulation import Swarm
+from hsurf.simulation import Swarm, in_process
 
 AGENTS = (1, 2, 3)
 
@@ -89,9 +88,8 @@ def test_tracker_follows_each_target_from_queued_to_applied_and_requeues_the_new
 def _swarm_with(requests: list[tuple[float, m.OperatorCommand]], duration: float = 80.0
                 ) -> tuple[Swarm, FleetView, list[m.OperatorAck], list[acoustic.Command]]:
     cfg = load(None, {"agents": 3, "duration_s": duration})
-    loop = VirtualTimeLoop()
+    loop, bus = in_process()  # the default order, that of hsurf run and hsurf sim
     clock = VirtualClock(loop)
-    bus = InProcessBus()
     swarm = Swarm.build(cfg, bus, clock)
     keys = Keys(cfg.fleet)
     view = FleetView(cfg.fleet)

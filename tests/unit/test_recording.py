@@ -13,7 +13,7 @@ from jsonschema import Draft202012Validator
 
 from common import messages as m
 from common.bus import InProcessBus
-from common.clock import VirtualClock, VirtualTimeLoop
+from common.clock import VirtualClock
 from common.config import load
 from common.keys import Keys
 from hsurf.recording import (
@@ -29,7 +29,7 @@ from hsurf.recording import (
     to_json,
 )
 from hsurf.schemas import FOXGLOVE_SCHEMAS
-from hsurf.simulation import Swarm
+from hsurf.simulation import Swarm, in_process
 
 EPOCH = 1_765_000_000.0  # Unix time of the run's t = 0
 
@@ -40,9 +40,8 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, 
     carried, per key, as an independent subscriber saw it."""
     path = tmp_path_factory.mktemp("rec") / "run.mcap"
     cfg = load(None, {"agents": 2, "duration_s": 60})
-    loop = VirtualTimeLoop()
+    loop, bus = in_process()  # the default order, that of hsurf run and hsurf sim
     clock = VirtualClock(loop)
-    bus = InProcessBus()
     swarm = Swarm.build(cfg, bus, clock, truth_on_bus=True)
     keys = Keys(cfg.fleet)
     rec = McapRecorder(bus, keys, path, chunk_bytes=16 * 1024, epoch=EPOCH, clock=clock)
