@@ -192,6 +192,17 @@ DEPTH_RESOLUTION_M = 0.1
 DEPTH_MAX_M = 25.5
 HEADING_CODES = 256
 
+# Host-side slack after a ping's listen window, one constant for the modem drivers
+# (``ModemSettings.ping_margin_s``) and the Floater's scheduler (``SchedulerConfig.
+# answer_margin_s``), docs/drivers.md "Ping deadlines": a driver gives a ping up this long after
+# its window (the modem's report may still be crossing the serial line: a Micro-Modem's
+# ``$CAMPR``, the S2C's ``AT?T`` round trip), and the scheduler waits as long again for that
+# timeout to reach it over the bus, so that the driver, not the scheduler, ends a ping (a
+# scheduler that gave up first sent its next ping while the driver still waited: the driver's
+# late timeout then ended the new ping). Wall time: on a clock running X times faster it is X
+# times as many simulated seconds (``hsurf sim --hil`` at time scale 5: 1 s).
+PING_REPORT_MARGIN_S = 0.2
+
 _ARG_BYTES = {"start": 0, "stop": 0, "abort": 0, "set_behaviour": 7, "set_shape": 9}
 _F16 = struct.Struct(">e")
 _F32 = struct.Struct(">f")

@@ -21,7 +21,7 @@ _AGENT_RE = re.compile(r"^agent([1-9][0-9]{0,2})$")
 _FLEET_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
 # Modem message types, as they appear in the key (``modem/<node>/<direction>/<kind>``).
-MODEM_TX_KINDS = ("ping", "unicast", "broadcast", "reply")
+MODEM_TX_KINDS = ("ping", "unicast", "broadcast", "reply", "poll")
 MODEM_RX_KINDS = ("range", "ping", "unicast", "broadcast")
 
 

@@ -271,6 +271,18 @@ class BroadcastRequest(Message):
 
 
 @dataclass(frozen=True, slots=True)
+class PollRequest(Message):
+    """``modem/<node>/tx/poll``: ask ``dst`` for its data with an uplink (a Micro-Modem
+    ``$CCCYC`` naming ``dst`` as the source): its answer arrives as ``rx/unicast`` from ``dst``.
+    Only modems with uplinks serve it (the Floater polls agents' whole status on Micro-Modems)."""
+
+    kind: ClassVar[str] = "tx/poll"
+    dst: str
+    t: float | None = None
+    timeout_s: float | None = None  # how long the answer may take (the scheduler's window)
+
+
+@dataclass(frozen=True, slots=True)
 class ReplyPayload(Message):
     """``modem/<node>/tx/reply``: the short payload this modem attaches to its ping answers."""
 

@@ -12,8 +12,33 @@ deadline by which its answer is due).
 * A lost ping or answer is a timeout, not a crash. A range rate is only computed between two
   consecutive successful pings of that agent: across a gap the broadcast says "no rate"
   (``rate_across_gaps`` allows it, flagged in the telemetry).
-* ``miss_limit`` consecutive timeouts mark an agent inactive; inactive agents are probed once every
-  ``probe_every`` cycles; an inactive agent that answers is admitted again at once.
+* **Revisits.** ``miss_limit`` consecutive timeouts mark an agent inactive; an inactive agent
+  that answers is admitted again at once. An inactive agent is probed (pinged once more) on the
+  cycles ``k`` with ``k % every == 1``: ``every = probe_every`` (5) for an agent that answered
+  before (it left, or a run of losses took it out: a dead agent costs a fifth of a slot a
+  cycle), ``every = probe_unheard_every`` (2) for one the Floater never heard (its modem or
+  process came up late, or it started out of reach). An agent that comes up after its first
+  ``miss_limit`` pings is then pinged within ``probe_unheard_every`` cycles of coming up, and
+  every cycle once it answers: on a lossless channel its own range comes before its no-range
+  failsafe (``failsafe_cycles`` = 4 cycles, agent/failsafe.py) without the agent's workaround
+  for a swarm it hears but is not ranged in (``failsafe_heard_cycles``, which covers the agents
+  that answered before: ``miss_limit`` + 2 ``probe_every`` = 13 < 16 cycles).
+  ``test_scheduler_revisits.py`` drives this with the agent's own failsafe (``CycleWatch``).
+* **Busy refusals.** A ping the modem refused as busy (still in an earlier exchange, which it
+  ends by its own timeout) is a timeout whose next ping waits ``busy_retry_s`` (1 s):
+  ``on_ping_timeout(now, busy=True)``, counted in ``busy_retries``; without it every slot of a
+  cycle went in a burst of refusals at one instant.
+* **Status polls** (``poll_every`` > 0, the Floater on Micro-Modems): a Micro-Modem's ping
+  answer carries no data, so an agent's whole status (heading, depth, flags; its 13-bit
+  mini-packet after the answer holds only the command sequence, state and behaviour) comes by
+  an uplink poll, a :class:`SendPoll` slot of its own at the start of every ``poll_every``-th
+  cycle: one agent per poll, an agent that has not confirmed a pending command first, then the
+  one whose whole status is oldest. Its window is the poll's cycle init (a ping's airtime), the
+  agent's data packet of ``STATUS_BYTES``, ``2 r / c``, the turnaround, the guard and
+  ``poll_latency_s`` (both modems' decoding and serial lines); the answer is
+  ``on_poll_answer``, no answer by the deadline ``on_poll_timeout``. A poll slot needs the
+  modem's uplink (``tx/poll``): 0, no polls, where the ping answer carries the whole status
+  (the S2C's piggy-back message, the emulator's reply payload). docs/drivers.md has its cost.
 * Slots follow the measured ranges: a ping's deadline is its airtimes and turnaround plus
   ``2 r / c`` for the range expected now (the last range grown by ``speed_bound_mps`` times its
   age) plus a guard, so a cycle is close to its physical minimum.
@@ -30,7 +55,14 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from common.acoustic import Broadcast, BroadcastEntry, Command, broadcast_capacity
+from common.acoustic import (
+    PING_REPORT_MARGIN_S,
+    STATUS_BYTES,
+    Broadcast,
+    BroadcastEntry,
+    Command,
+    broadcast_capacity,
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -45,10 +77,16 @@ class SchedulerConfig:
     max_range_m: float = 2000.0
     speed_bound_mps: float = 1.0
     miss_limit: int = 3
-    probe_every: int = 5
+    probe_every: int = 5  # inactive agents heard before: probed every this many cycles
+    probe_unheard_every: int = 2  # inactive agents never heard: probed every this many cycles
+    busy_retry_s: float = 1.0  # the next ping after one the modem refused as busy waits this
     rate_across_gaps: bool = False
     command_repeats: int = 3
-    answer_margin_s: float = 0.2  # host-side slack after the modem's listen window
+    # Host-side slack after the modem's listen window (common.acoustic.PING_REPORT_MARGIN_S):
+    # the driver gives a ping up this long after its window, the scheduler as long again after.
+    answer_margin_s: float = PING_REPORT_MARGIN_S
+    poll_every: int = 0  # a status poll slot every this many cycles (0: none)
+    poll_latency_s: float = 0.5  # a poll's decoding and serial lines beyond airtimes and travel
     # Entries younger than this are held back from broadcasts. 0 is the protocol of Fig. 9 (a
     # fresh range goes out in the broadcast right after its ping); ``paper-sim`` delay sets it
     # to (N - 1) slots so that each agent's range reaches it N seconds late, as in the paper's
@@ -60,8 +98,10 @@ class SchedulerConfig:
             raise ValueError("scheduler needs at least one agent id")
         if len(set(self.agents)) != len(self.agents):
             raise ValueError(f"agent ids {self.agents} repeat")
-        if self.miss_limit < 1 or self.probe_every < 1:
-            raise ValueError("miss_limit and probe_every must be >= 1")
+        if self.miss_limit < 1 or self.probe_every < 1 or self.probe_unheard_every < 1:
+            raise ValueError("miss_limit, probe_every and probe_unheard_every must be >= 1")
+        if self.poll_every < 0 or self.busy_retry_s < 0:
+            raise ValueError("poll_every and busy_retry_s must be >= 0")
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,7 +118,17 @@ class SendBroadcast:
     deadline: float
 
 
-Action = SendPing | SendBroadcast
+@dataclass(frozen=True, slots=True)
+class SendPoll:
+    """Poll ``agent_id`` for its whole status (an uplink: its modem asks its host for data)."""
+
+    agent_id: int
+    at: float
+    deadline: float
+    window_s: float = 0.0
+
+
+Action = SendPing | SendBroadcast | SendPoll
 
 
 @dataclass(slots=True)
@@ -98,8 +148,9 @@ class AgentSlot:
     successes: int = 0
     last_broadcast_t: float = -1e18
     times_sent: int = 0  # broadcasts that carried the current measurement
-    status: object | None = None  # last StatusReply from its ping answer
+    status: object | None = None  # last StatusReply from its ping answer or a poll
     t_status: float | None = None
+    t_polled: float | None = None  # when its last poll was answered (its whole status)
 
 
 @dataclass
@@ -112,8 +163,12 @@ class TdmaScheduler:
     last_cycle_s: float | None = field(init=False, default=None)
     broadcast_seq: int = field(init=False, default=0)
     timeouts: int = field(init=False, default=0)
-    _queue: list[int] = field(init=False, default_factory=list)
+    busy_retries: int = field(init=False, default=0)  # pings held back after a busy refusal
+    polls: int = field(init=False, default=0)
+    polls_answered: int = field(init=False, default=0)
+    _queue: list[tuple[str, int]] = field(init=False, default_factory=list)
     _current: int | None = field(init=False, default=None)
+    _polling: int | None = field(init=False, default=None)
     _commands: list[tuple[Command, int]] = field(init=False, default_factory=list)
 
     def __post_init__(self) -> None:
@@ -147,11 +202,29 @@ class TdmaScheduler:
             self.last_cycle_s = now - self.cycle_start
         self.cycle += 1
         self.cycle_start = now
-        probe = self.cycle % self.config.probe_every == 1 or self.config.probe_every == 1
+        c = self.config
         active = [a for a, s in self.slots.items() if s.active]
-        if not active:
-            probe = True  # nobody answers: keep looking for everyone
-        self._queue = [a for a, s in self.slots.items() if s.active or probe]
+
+        def probed(s: AgentSlot) -> bool:
+            every = c.probe_every if s.successes else c.probe_unheard_every
+            return not active or every == 1 or self.cycle % every == 1
+
+        self._queue = [("ping", a) for a, s in self.slots.items() if s.active or probed(s)]
+        if c.poll_every and active and (self.cycle - 1) % c.poll_every == 0:
+            self._queue.insert(0, ("poll", self._poll_choice()))
+
+    def _poll_choice(self) -> int:
+        """The active agent to poll: one that has not confirmed a pending command first, then
+        the one whose whole status is oldest (never polled first), then the lowest id."""
+        def unconfirmed(s: AgentSlot) -> bool:
+            return any((cmd.target in (0, s.agent_id))
+                       and getattr(s.status, "cmd_seq", -1) != cmd.seq
+                       for cmd, _ in self._commands)
+
+        best = min((s for s in self.slots.values() if s.active),
+                   key=lambda s: (not unconfirmed(s),
+                                  -1e18 if s.t_polled is None else s.t_polled, s.agent_id))
+        return best.agent_id
 
     def _expected_range(self, slot: AgentSlot, now: float) -> float:
         if slot.range_m is None or slot.t_meas is None:
@@ -166,17 +239,62 @@ class TdmaScheduler:
         return 2 * c.ping_airtime_s + c.turnaround_s + 2 * r / c.sound_speed_mps + c.guard_s + 1e-3
 
     def ping_deadline(self, agent_id: int, now: float) -> float:
-        return now + self.ping_window(agent_id, now) + self.config.answer_margin_s
+        """The window, the driver's margin, and as much again for its timeout to reach us."""
+        return now + self.ping_window(agent_id, now) + 2 * self.config.answer_margin_s
 
-    def _next_ping(self, now: float) -> SendPing:
+    def poll_window(self, agent_id: int, now: float) -> float:
+        """The cycle init (a ping's airtime), the agent's status packet, 2 r / c, turnaround,
+        guard and the modems' decoding and serial lines (``poll_latency_s``)."""
+        c = self.config
+        r = self._expected_range(self.slots[agent_id], now)
+        status = c.data_airtime_s + c.data_airtime_per_byte_s * STATUS_BYTES
+        return (c.ping_airtime_s + c.turnaround_s + status + 2 * r / c.sound_speed_mps
+                + c.guard_s + c.poll_latency_s)
+
+    def _next_ping(self, now: float) -> SendPing | SendPoll:
         self._build_cycle(now)
-        agent_id = self._queue.pop(0)
+        kind, agent_id = self._queue.pop(0)
+        if kind == "poll":
+            self._polling = agent_id
+            self.polls += 1
+            w = self.poll_window(agent_id, now)
+            return SendPoll(agent_id, now, now + w + 2 * self.config.answer_margin_s, w)
         self._current = agent_id
         self.slots[agent_id].attempts += 1
         return SendPing(agent_id, now, self.ping_deadline(agent_id, now),
                         self.ping_window(agent_id, now))
 
     def start(self, now: float) -> Action:
+        return self._next_ping(now)
+
+    @property
+    def polling(self) -> int | None:
+        """The agent whose poll answer is awaited, if any."""
+        return self._polling
+
+    def on_poll_answer(self, now: float, agent_id: int, status: object) -> Action | None:
+        """The whole status of ``agent_id`` arrived (its answer to an uplink poll): recorded;
+        the next ping if it is the poll awaited now, None otherwise (a late answer)."""
+        if not self.record_status(now, agent_id, status) or agent_id != self._polling:
+            return None
+        self._polling = None
+        self.polls_answered += 1
+        return self._next_ping(now + self.config.guard_s)
+
+    def record_status(self, now: float, agent_id: int, status: object) -> bool:
+        """Keep ``agent_id``'s whole status (a poll's answer) without ending anything; False if
+        the agent is unknown."""
+        s = self.slots.get(agent_id)
+        if s is None or status is None:
+            return False
+        s.status, s.t_status, s.t_polled = status, now, now
+        return True
+
+    def on_poll_timeout(self, now: float) -> Action | None:
+        """No answer to the poll by its deadline (or the modem refused it): the next ping."""
+        if self._polling is None:
+            return None
+        self._polling = None
         return self._next_ping(now)
 
     @property
@@ -225,8 +343,14 @@ class TdmaScheduler:
             s.status = status
             s.t_status = t_meas
 
-    def on_ping_timeout(self, now: float, agent_id: int | None = None) -> Action | None:
-        """No answer by the deadline (or the modem reported a timeout); None if not current."""
+    def on_ping_timeout(self, now: float, agent_id: int | None = None, *,
+                        busy: bool = False) -> Action | None:
+        """No answer by the deadline (or the modem reported a timeout); None if not current.
+
+        ``busy``: the modem refused the ping as busy (still in an earlier exchange, which it
+        ends by its own timeout): the next ping waits ``busy_retry_s`` instead of being refused
+        too (a broadcast for a pending command still goes at once: the modem refuses it or
+        sends it, and the ping after it waits its guard)."""
         aid = self._current if agent_id is None else agent_id
         if aid is None or aid != self._current:
             return None
@@ -239,6 +363,9 @@ class TdmaScheduler:
             s.active = False
         if self._commands:
             return self._broadcast(now, None)
+        if busy:
+            self.busy_retries += 1
+            return self._next_ping(now + self.config.busy_retry_s)
         return self._next_ping(now)
 
     def _broadcast(self, now: float, ranged: int | None) -> SendBroadcast:
@@ -288,7 +415,7 @@ class TdmaScheduler:
         airtime = c.data_airtime_s + c.data_airtime_per_byte_s * 64
         return SendBroadcast(packet, now + airtime + c.guard_s + 0.5)
 
-    def on_broadcast_done(self, now: float) -> SendPing:
+    def on_broadcast_done(self, now: float) -> SendPing | SendPoll:
         """The broadcast left the modem (status idle): ping the next agent after the guard."""
         at = now + self.config.guard_s
         ping = self._next_ping(at)

@@ -6,12 +6,14 @@ Floater. Operator commands arrive on ``operator/command``: each is accepted or r
 reason (:mod:`floater.commands`), answered on ``operator/ack``, and, if accepted, rides in the
 next broadcasts; every change of its state at an agent (queued, sent, applied) is published on
 ``operator/ack`` again. What the swarm was last told goes out on ``telemetry/floater/mission``.
+A scheduler with status polls (``SchedulerConfig.poll_every``, the Floater on Micro-Modems)
+sends each :class:`~floater.scheduler.SendPoll` as ``tx/poll`` and takes the agent's whole
+status from the ``rx/unicast`` it answers with.
 """
 
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import logging
 import math
 
@@ -30,12 +32,10 @@ from floater.commands import (
     apply_to_mission,
     validate,
 )
-from floater.scheduler import SendBroadcast, SendPing, TdmaScheduler
+from floater.scheduler import SendBroadcast, SendPing, SendPoll, TdmaScheduler
 
 log = logging.getLogger("hsurf.floater")
-# Simulated seconds the next ping waits after the modem refused one as busy (still in an
-# earlier exchange, which it ends by its own timeout).
-BUSY_RETRY_S = 1.0
+Action = SendPing | SendBroadcast | SendPoll
 
 
 class FloaterService:
@@ -60,8 +60,9 @@ class FloaterService:
         self._cmd_seq = 0
         self.broadcasts = 0
         self.ranges = 0
-        self.busy_retries = 0  # pings held back after a busy refusal
         self._k_range = keys.modem_rx(FLOATER, "range")
+        self._k_unicast = keys.modem_rx(FLOATER, "unicast")
+        self._k_poll = keys.modem_tx(FLOATER, "poll")
         self._k_status = keys.modem_status(FLOATER)
         self._k_operator = keys.operator_command()
         self._k_ping = keys.modem_tx(FLOATER, "ping")
@@ -128,11 +129,19 @@ class FloaterService:
             state=mi.state, agents={agent_node(a): v for a, v in sorted(mi.agents.items())}))
 
     # -- the loop ----------------------------------------------------------------------------
-    def _send(self, action: SendPing | SendBroadcast) -> None:
+    @property
+    def busy_retries(self) -> int:
+        """Pings held back after a busy refusal (the scheduler's ``busy_retry_s``)."""
+        return self.scheduler.busy_retries
+
+    def _send(self, action: Action) -> None:
         now = self.clock.now()
         if isinstance(action, SendPing):
             req = m.PingRequest(dst=agent_node(action.agent_id), t=now, timeout_s=action.window_s)
             self.bus.publish(self._k_ping, req)
+        elif isinstance(action, SendPoll):
+            self.bus.publish(self._k_poll, m.PollRequest(dst=agent_node(action.agent_id), t=now,
+                                                         timeout_s=action.window_s))
         else:
             pkt = action.packet
             if self.auth_mode == "all" or (self.auth_mode == "commands"
@@ -161,7 +170,7 @@ class FloaterService:
 
     def _bad_key(self, key: str) -> None:
         """A sample on none of the inbox keys (a wildcard or foreign key): counted, ignored."""
-        inbox = (self._k_range, self._k_status, self._k_operator)
+        inbox = (self._k_range, self._k_status, self._k_operator, self._k_unicast)
         self.errors.record("bad_key", key, self.keys.refusal(key, inbox))
 
     def _range(self, sample: Sample) -> tuple[int, m.RangeEvent] | None:
@@ -176,25 +185,41 @@ class FloaterService:
             return None
         return aid, ev
 
-    def _status_reply(self, ev: m.RangeEvent) -> acoustic.StatusReply | None:
+    def _status_reply(self, ev: m.RangeEvent | m.UnicastEvent) -> acoustic.StatusReply | None:
         if not ev.payload:
             return None
+        peer = ev.peer if isinstance(ev, m.RangeEvent) else ev.src
         try:
             pkt = acoustic.decode(ev.payload)
         except acoustic.AcousticCodecError as e:
-            self.errors.record("bad_status_reply", f"{self._k_range} from {ev.peer}", e)
+            self.errors.record("bad_status_reply", f"{self._k_range} from {peer}", e)
             return None
         return pkt if isinstance(pkt, acoustic.StatusReply) else None
 
+    def _polled(self, sample: Sample) -> tuple[int, acoustic.StatusReply] | None:
+        """An agent's whole status, its answer to a poll (``rx/unicast``); None otherwise."""
+        try:
+            ev = m.take(m.UnicastEvent, sample, self._k_unicast)
+            aid = agent_id_of(ev.src)
+        except (m.MessageError, KeyError_) as e:
+            self.errors.record("bad_unicast", self._k_unicast, e)
+            return None
+        if aid not in self.scheduler.slots:
+            self.errors.record("unknown_agent", self._k_unicast, ev.src)
+            return None
+        status = self._status_reply(ev)
+        return None if status is None else (aid, status)
+
     async def run(self) -> None:
-        sub = self.stopper.track(
-            self.bus.subscribe([self._k_range, self._k_status, self._k_operator], maxsize=1000)
-        )
+        keys = [self._k_range, self._k_status, self._k_operator]
+        if self.scheduler.config.poll_every > 0:
+            keys.append(self._k_unicast)
+        sub = self.stopper.track(self.bus.subscribe(keys, maxsize=1000))
         sched = self.scheduler
         try:
-            action: SendPing | SendBroadcast = sched.start(self.clock.now())
+            action: Action = sched.start(self.clock.now())
             while True:
-                if isinstance(action, SendPing) and action.at > self.clock.now():
+                if isinstance(action, SendPing | SendPoll) and action.at > self.clock.now():
                     # Guard time: handle operator commands meanwhile.
                     while True:
                         sample = await next_sample(sub, self.clock, action.at)
@@ -202,25 +227,33 @@ class FloaterService:
                             break
                         if sample.key == self._k_operator:
                             self._operator(sample.payload)
+                        elif sample.key == self._k_unicast:
+                            self._on_polled(sample, None)
                         elif sample.key not in (self._k_range, self._k_status):
                             self._bad_key(sample.key)
                 self._send(action)
                 deadline = action.deadline
                 busy_seen = False  # an idle counts only after this broadcast's busy
                 refused_busy = False  # the modem refused this ping: still busy with an old one
-                nxt: SendPing | SendBroadcast | None = None
+                nxt: Action | None = None
                 while nxt is None:
                     sample = await next_sample(sub, self.clock, deadline)
                     now = self.clock.now()
                     if sample is None:  # deadline passed
                         if isinstance(action, SendPing):
                             nxt = sched.on_ping_timeout(now)
+                        elif isinstance(action, SendPoll):
+                            self.warnings.record("poll_not_answered", self._k_unicast,
+                                                 agent_node(action.agent_id))
+                            nxt = sched.on_poll_timeout(now)
                         else:
                             self.warnings.record("broadcast_not_confirmed", self._k_status, now)
                             nxt = sched.on_broadcast_done(now)
                         continue
                     if sample.key == self._k_operator:
                         self._operator(sample.payload)
+                    elif sample.key == self._k_unicast:
+                        nxt = self._on_polled(sample, now)
                     elif sample.key == self._k_range:
                         got = self._range(sample)
                         if got is None:
@@ -228,9 +261,7 @@ class FloaterService:
                         aid, ev = got
                         if ev.timeout:
                             if isinstance(action, SendPing):
-                                nxt = sched.on_ping_timeout(now, aid)
-                                if refused_busy and isinstance(nxt, SendPing):
-                                    nxt = self._after_busy(nxt, now)
+                                nxt = sched.on_ping_timeout(now, aid, busy=refused_busy)
                         else:
                             assert ev.range_m is not None
                             self.ranges += 1
@@ -240,6 +271,13 @@ class FloaterService:
                                 self._acks(self.tracker.on_status(aid, status.cmd_seq))
                             if not isinstance(action, SendPing):
                                 nxt = None  # late answer while broadcasting: recorded only
+                    elif sample.key == self._k_status and isinstance(action, SendPoll):
+                        # The modem refused the uplink request ($CAERR): the poll is over.
+                        with contextlib.suppress(m.MessageError):
+                            st = m.take(m.ModemStatus, sample, self._k_status)
+                            if st.state == "error":
+                                self.warnings.record("poll_refused", self._k_status, st.reason)
+                                nxt = sched.on_poll_timeout(now)
                     elif sample.key == self._k_status and isinstance(action, SendPing):
                         # A refused ping: the modem is still in an earlier exchange (its answer
                         # came after our deadline: a slow serial line, a loaded host). Its
@@ -270,11 +308,22 @@ class FloaterService:
         finally:
             sub.close()
 
-    def _after_busy(self, nxt: SendPing, now: float) -> SendPing:
-        """``nxt`` held back by :data:`BUSY_RETRY_S` after a ping the modem refused as busy."""
-        self.busy_retries += 1
-        shift = max(0.0, now + BUSY_RETRY_S - nxt.at)
-        return dataclasses.replace(nxt, at=nxt.at + shift, deadline=nxt.deadline + shift)
+    def _on_polled(self, sample: Sample, now: float | None) -> Action | None:
+        """An ``rx/unicast``: an agent's whole status, its answer to our poll. Recorded (and
+        its command confirmations acknowledged); the next action if it ends the poll under way
+        (``now`` given), None otherwise."""
+        got = self._polled(sample)
+        if got is None:
+            return None
+        aid, status = got
+        if now is None:  # waiting out a guard: the next action is already chosen
+            self.scheduler.record_status(self.clock.now(), aid, status)
+            nxt = None
+        else:
+            nxt = self.scheduler.on_poll_answer(now, aid, status)
+        if self.tracker.tracked:
+            self._acks(self.tracker.on_status(aid, status.cmd_seq))
+        return nxt
 
     def stop(self) -> None:
         self.stopper.stop()

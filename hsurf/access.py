@@ -160,6 +160,7 @@ def grant(keys: Keys, role: str, node: str | None = None, *, nodes: Sequence[str
             raise ValueError(f"role floater is the node {FLOATER!r}, not {node!r}")
         return Grant(
             put=(keys.modem_tx(node, "ping"), keys.modem_tx(node, "broadcast"),
+                 keys.modem_tx(node, "poll"),
                  keys.floater_schedule(), keys.floater_mission(), keys.operator_ack(),
                  *clock_out, *driver_put, *((keys.floater_gps(),) if drivers else ())),
             receive=(*world, keys.operator_command(), *clock_in, *driver_receive),

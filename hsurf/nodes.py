@@ -204,7 +204,12 @@ def _services(opts: NodeOptions, cfg: ScenarioConfig, bus: Any, clock: Any) -> l
         return [SimGps(bus, clock, keys, world),
                 *emulator_services(cfg, bus, clock, keys, world, profile)]
     if opts.kind == "floater":
-        return [floater_service(cfg, bus, clock, keys, profile)]
+        poll = 0
+        if hw is not None and hw.driver != "sim":
+            from common.drivers import modem_driver_class
+
+            poll = modem_driver_class(hw.driver).status_poll_every
+        return [floater_service(cfg, bus, clock, keys, profile, poll_every=poll)]
     assert opts.agent_id is not None
     return [agent_service(cfg, bus, clock, keys, opts.agent_id, profile)]
 

@@ -68,6 +68,7 @@ KEY_MESSAGES: tuple[tuple[str, type[m.Message]], ...] = (
     ("hsurf/*/modem/*/tx/unicast", m.UnicastRequest),
     ("hsurf/*/modem/*/tx/broadcast", m.BroadcastRequest),
     ("hsurf/*/modem/*/tx/reply", m.ReplyPayload),
+    ("hsurf/*/modem/*/tx/poll", m.PollRequest),
     ("hsurf/*/modem/*/rx/range", m.RangeEvent),
     ("hsurf/*/modem/*/rx/ping", m.PingEvent),
     ("hsurf/*/modem/*/rx/unicast", m.UnicastEvent),

@@ -220,8 +220,12 @@ def emulator_services(cfg: ScenarioConfig, bus: Bus, clock: Clock, keys: Keys, w
 
 
 def floater_service(cfg: ScenarioConfig, bus: Bus, clock: Clock, keys: Keys,
-                    profile: ChannelProfile) -> FloaterService:
+                    profile: ChannelProfile, *, poll_every: int = 0) -> FloaterService:
+    """``poll_every``: a status poll slot every this many cycles (the Floater's modem driver's
+    ``status_poll_every``; 0 in simulation, where the ping answer carries the status)."""
     sc = scheduler_config(cfg, profile)
+    if poll_every:
+        sc = dataclasses.replace(sc, poll_every=poll_every)
     if isinstance(clock, ScaledClock) and clock.scale > 1.0:
         # The host-side slack after a listen window is wall time (serial lines, process
         # wake-ups): on a clock running X times faster it is X times as many simulated seconds

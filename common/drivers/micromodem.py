@@ -27,7 +27,8 @@ port (NMEA 0183, 19200 baud by default), used as WHOI's acomms and Goby's MMDriv
 * Uplinks: another modem's ``$CCCYC`` naming us as the source makes our modem ask us for a frame
   (``$CACYC`` and ``$CADRQ`` with SRC ours, no cycle of ours pending): an agent answers with its
   whole status reply (heading, depth and flags too, which a mini-packet cannot hold).
-  :meth:`MicroModemDriver.poll` sends such a request; the frame comes back as ``rx/unicast``.
+  :meth:`MicroModemDriver.poll` (``tx/poll {dst}``) sends such a request; the frame comes back
+  as ``rx/unicast``.
 * ``$CACST``'s Doppler has 0.1 m/s resolution on the classic modem
   (:data:`~common.protocols.micromodem.DOPPLER_RESOLUTION_MPS`).
 * ``$CAREV ... INIT`` (the modem rebooted) -> ``status error`` ``modem rebooted``, whatever was in
@@ -110,6 +111,9 @@ def unpack_status(bits: int) -> bytes:
 
 class MicroModemDriver(SerialModemDriver):
     kind = "micromodem"
+    # A ping answer carries no data and the status mini-packet after it only 13 bits: the
+    # Floater polls one agent's whole status every this many cycles (docs/drivers.md).
+    status_poll_every = 3
     # Waited for an agent's status mini-packet beyond its airtime and travel: two serial lines
     # and the pinged host's reaction.
     status_margin_s = 0.3
@@ -165,6 +169,11 @@ class MicroModemDriver(SerialModemDriver):
             self._reply = bytes(msg.payload)
             if pack_status(self._reply) is None:
                 self.errors.counts["reply_not_carried"] += 1
+            return
+        if kind == "poll":
+            self._release(None)
+            if not self.poll(msg.dst):
+                self.errors.counts["poll_not_sent"] += 1
             return
         if kind == "ping":
             self._release(None)  # a range still awaiting its status goes out now, without it
@@ -413,7 +422,8 @@ class MicroModemDriver(SerialModemDriver):
         polling host such as Goby's AMAC does): ``dst``'s modem asks its host for a frame, and
         the frame comes back as an ``rx/unicast`` from ``dst``; an agent's driver answers with
         its whole status reply (:meth:`_uplink`). False if the request could not be written.
-        (The Floater's TDMA scheduler does not poll: it has no slot for it, docs/drivers.md.)"""
+        ``tx/poll {dst}`` calls it: the Floater's scheduler gives a poll a slot of its own
+        (``SchedulerConfig.poll_every``, docs/drivers.md)."""
         try:
             peer = self.book.address(dst)
             cmd = self.codec.send(mm.CycleInit(peer, self.address, self.rate, False, 1))

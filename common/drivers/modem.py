@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 from common import messages as m
+from common.acoustic import PING_REPORT_MARGIN_S
 from common.bus import Bus, BusClosed
 from common.clock import Clock
 from common.drivers.serial_link import Backoff, SerialLink
@@ -51,6 +52,7 @@ _REQUESTS: dict[str, type[m.Message]] = {
     "unicast": m.UnicastRequest,
     "broadcast": m.BroadcastRequest,
     "reply": m.ReplyPayload,
+    "poll": m.PollRequest,
 }
 MAX_PAYLOAD_BYTES = 64
 
@@ -113,8 +115,10 @@ class ModemSettings:
     airtime_per_byte_s: float = 0.0
     command_timeout_s: float = 2.0  # longest wait for the modem's answer to a command
     # Waited beyond a ping's listen window for the modem's report to cross the serial line
-    # (the S2C needs one more command, AT?T, after the acknowledgement).
-    ping_margin_s: float = 0.1
+    # (the S2C needs one more command, AT?T, after the acknowledgement): wall time, one
+    # constant with the Floater's scheduler, which waits as long again for our timeout
+    # (common.acoustic.PING_REPORT_MARGIN_S, docs/drivers.md "Ping deadlines").
+    ping_margin_s: float = PING_REPORT_MARGIN_S
     # Airtime of a ping's answer, from the start of the answer to its end at our modem: the
     # range is dated at the start of the answer (when the pinged modem replied).
     reply_airtime_s: float = 0.0
@@ -142,6 +146,10 @@ class SerialModemDriver(abc.ABC):
     """The bus side and the transport of a serial modem driver; subclasses add the codec."""
 
     kind = "serial"
+    # How often the Floater's scheduler gives a status poll (``tx/poll``) a slot over this
+    # modem, in cycles (``SchedulerConfig.poll_every``): 0 where a ping's answer carries the
+    # agent's whole status.
+    status_poll_every = 0
 
     def __init__(self, bus: Bus, clock: Clock, keys: Keys, node: str,
                  settings: ModemSettings) -> None:
@@ -224,6 +232,13 @@ class SerialModemDriver(abc.ABC):
             self.errors.record("unknown_address", self.settings.url, f"modem address {address}")
         return node
 
+    def ping_margin_s(self) -> float:
+        """``ping_margin_s`` in simulated seconds: it is wall time (a serial line, a host), so
+        on a clock running X > 1 times faster it is X times as long, as the Floater's
+        scheduler scales its own (``hsurf.simulation.floater_service``)."""
+        scale = float(getattr(self.clock, "scale", 1.0))
+        return self.settings.ping_margin_s * max(1.0, scale)
+
     def start_ping(self, dst: str, timeout_s: float | None) -> _Ping | None:
         """Register a ping to ``dst``; None (and a timeout published) if it cannot start."""
         if self._ping is not None:
@@ -236,7 +251,7 @@ class SerialModemDriver(abc.ABC):
             self.refuse("ping", dst, f"bad request: {e}")
             return None
         wait = self.settings.ping_timeout_s if timeout_s is None else max(0.0, timeout_s)
-        wait += self.settings.ping_margin_s
+        wait += self.ping_margin_s()
         p = _Ping(dst, addr, deadline=self.now() + wait)
         p.timer = self.later(wait, lambda: self.end_ping(p, None, why="no answer in its window"))
         self._ping = p
@@ -304,7 +319,7 @@ class SerialModemDriver(abc.ABC):
             return
         try:
             msg = m.decode(_REQUESTS[kind], payload, key)
-            if kind in ("ping", "unicast"):
+            if kind in ("ping", "unicast", "poll"):
                 check_node(msg.dst)  # type: ignore[attr-defined]
         except (m.MessageError, KeyError_) as e:
             self.errors.record("bad_request", key, e)

@@ -125,6 +125,10 @@ class S2CDriver(SerialModemDriver):
             # The status rides the acknowledgement of the Floater's next ping.
             self._send(s2c.SendPbm(floater, bytes(msg.payload)), "pbm")
             return
+        if kind == "poll":
+            # The S2C has no uplink: an agent's whole status rides its acknowledgement (above).
+            self.refuse(kind, msg.dst, "bad request: the S2C has no uplink poll")
+            return
         if kind == "ping":
             p = self.start_ping(msg.dst, msg.timeout_s)
             if p is None:

@@ -77,6 +77,7 @@ ALIVE_FORMS = sorted({*(K.alive(p) for p in PROCESSES), K.alive("*"), K.alive("*
 # -- what each role needs (by hand, from the services) -------------------------------------------
 NEEDS_PUT: dict[str, set[str]] = {
     FLOATER: {K.modem_tx(FLOATER, "ping"), K.modem_tx(FLOATER, "broadcast"),
+              K.modem_tx(FLOATER, "poll"),
               K.floater_schedule(), K.floater_mission(), K.operator_ack(),
               K.clock_report(FLOATER)},
     **{a: {K.modem_tx(a, "reply"), K.vehicle_cmd(a), K.agent_telemetry(a), K.clock_report(a)}

@@ -14,8 +14,10 @@ from common.bus import InProcessBus
 from common.clock import VirtualClock, VirtualTimeLoop, run_on
 from common.config import load
 from common.keys import Keys
-from floater.service import BUSY_RETRY_S
+from floater.scheduler import SchedulerConfig
 from hsurf.simulation import floater_service
+
+BUSY_RETRY_S = SchedulerConfig(agents=(1,)).busy_retry_s
 
 K = Keys("fb")
 

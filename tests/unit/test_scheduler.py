@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from common.acoustic import Command, encode_broadcast
+from common.acoustic import PING_REPORT_MARGIN_S, Command, encode_broadcast
 from floater.scheduler import SchedulerConfig, SendBroadcast, SendPing, TdmaScheduler
 
 
@@ -63,7 +63,8 @@ def test_no_rate_across_a_gap_unless_asked() -> None:
 
 
 def test_silent_agent_goes_inactive_is_probed_and_readmitted() -> None:
-    s = sched(2, miss_limit=2, probe_every=3)
+    # Never heard: probed as often as one heard before (test_scheduler_revisits.py has both).
+    s = sched(2, miss_limit=2, probe_every=3, probe_unheard_every=3)
     t = 0.0
     a = s.start(t)
     seen: list[int] = []
@@ -95,7 +96,8 @@ def test_slot_deadline_follows_the_measured_range() -> None:
               max_range_m=1500.0)
     p = ping(s.start(0.0))
     assert p.window_s == pytest.approx(0.25 + 2 * 1500 / 1500 + 0.1, abs=2e-3)  # unknown: max
-    assert p.deadline == pytest.approx(p.window_s + 0.2)
+    # The driver's margin after the window, and as much again for its timeout to reach us.
+    assert p.deadline == pytest.approx(p.window_s + 2 * PING_REPORT_MARGIN_S)
     bcast(s.on_range(0.3, 1, 15.0, 0.2))
     s.on_broadcast_done(1.3)
     bcast(s.on_range(1.6, 2, 750.0, 1.5))
