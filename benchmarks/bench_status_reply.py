@@ -14,7 +14,12 @@ the ping request to the range event is measured:
   (``MicroModemDriver.poll``: the Floater's cycle init, the agent's data packet): the ping
   without hold plus the time from the poll to the status's ``rx/unicast``.
 
-    python benchmarks/bench_status_reply.py [--pings 20]     (the pool profile)
+Then the cost on the whole TDMA cycle of the status polls the Floater's scheduler gives a slot
+of their own (``SchedulerConfig.poll_every``): the real Floater service pings agent1 (50 m) and
+agent2 (40 m) over the same rig for ``--duration`` simulated seconds, polling one agent every
+``poll_every`` cycles (0: never), and the mean cycle is printed side by side.
+
+    python benchmarks/bench_status_reply.py [--pings 20] [--duration 300]   (the pool profile)
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "drivers"))
 
 from memory_rig import Bench, next_sample, run_bench
+from test_floater_polls import run_floater
 
 from common import acoustic
 from common import messages as m
@@ -97,6 +103,7 @@ def measure_poll(pings: int) -> list[float]:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--pings", type=int, default=20)
+    ap.add_argument("--duration", type=float, default=300.0)
     a = ap.parse_args()
     rows: list[tuple[str, Any]] = []
     ref = statistics.median(measure(a.pings, reply=False, hold=False))
@@ -112,6 +119,18 @@ def main() -> None:
     print("|---|---|---|")
     for name, med in rows:
         print(f"| {name} | {med:.3f} | {med - ref:+.3f} |")
+    print()
+    print(f"| Floater service, 2 agents, {a.duration:.0f} s | mean cycle (s) | vs no polls "
+          "| polls answered / sent | whole statuses a minute |")
+    print("|---|---|---|---|---|")
+    base = None
+    for every in (0, 10, 3, 1):
+        r = run_floater(every, a.duration)
+        cyc = r["mean_cycle_s"]
+        base = cyc if base is None else base
+        rate = 60.0 * r["answered"] / a.duration
+        print(f"| poll_every = {every} | {cyc:.3f} | {cyc / base - 1:+.1%} "
+              f"| {r['answered']} / {r['polls']} | {rate:.1f} |")
 
 
 if __name__ == "__main__":

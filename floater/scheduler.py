@@ -32,8 +32,10 @@ deadline by which its answer is due).
   answer carries no data, so an agent's whole status (heading, depth, flags; its 13-bit
   mini-packet after the answer holds only the command sequence, state and behaviour) comes by
   an uplink poll, a :class:`SendPoll` slot of its own at the start of every ``poll_every``-th
-  cycle: one agent per poll, an agent that has not confirmed a pending command first, then the
-  one whose whole status is oldest. Its window is the poll's cycle init (a ping's airtime), the
+  cycle, and of every cycle while a command that went out awaits an active target's
+  confirmation (its mini-packet was lost, or came before the agent applied it): one agent per
+  poll, an agent that has not confirmed a pending command first, then the one whose whole
+  status is oldest. Its window is the poll's cycle init (a ping's airtime), the
   agent's data packet of ``STATUS_BYTES``, ``2 r / c``, the turnaround, the guard and
   ``poll_latency_s`` (both modems' decoding and serial lines); the answer is
   ``on_poll_answer``, no answer by the deadline ``on_poll_timeout``. A poll slot needs the
@@ -210,19 +212,26 @@ class TdmaScheduler:
             return not active or every == 1 or self.cycle % every == 1
 
         self._queue = [("ping", a) for a, s in self.slots.items() if s.active or probed(s)]
-        if c.poll_every and active and (self.cycle - 1) % c.poll_every == 0:
+        if c.poll_every and active and ((self.cycle - 1) % c.poll_every == 0
+                                        or self._awaiting_confirmation()):
             self._queue.insert(0, ("poll", self._poll_choice()))
+
+    def _unconfirmed(self, s: AgentSlot) -> bool:
+        return any(cmd.target in (0, s.agent_id) and getattr(s.status, "cmd_seq", -1) != cmd.seq
+                   for cmd, _ in self._commands)
+
+    def _awaiting_confirmation(self) -> bool:
+        """A pending command went out at least once and an active target has not confirmed it."""
+        sent = [cmd for cmd, left in self._commands if left < self.config.command_repeats]
+        return any(s.active and cmd.target in (0, s.agent_id)
+                   and getattr(s.status, "cmd_seq", -1) != cmd.seq
+                   for cmd in sent for s in self.slots.values())
 
     def _poll_choice(self) -> int:
         """The active agent to poll: one that has not confirmed a pending command first, then
         the one whose whole status is oldest (never polled first), then the lowest id."""
-        def unconfirmed(s: AgentSlot) -> bool:
-            return any((cmd.target in (0, s.agent_id))
-                       and getattr(s.status, "cmd_seq", -1) != cmd.seq
-                       for cmd, _ in self._commands)
-
         best = min((s for s in self.slots.values() if s.active),
-                   key=lambda s: (not unconfirmed(s),
+                   key=lambda s: (not self._unconfirmed(s),
                                   -1e18 if s.t_polled is None else s.t_polled, s.agent_id))
         return best.agent_id
 

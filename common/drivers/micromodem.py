@@ -113,7 +113,7 @@ class MicroModemDriver(SerialModemDriver):
     kind = "micromodem"
     # A ping answer carries no data and the status mini-packet after it only 13 bits: the
     # Floater polls one agent's whole status every this many cycles (docs/drivers.md).
-    status_poll_every = 3
+    status_poll_every = 10
     # Waited for an agent's status mini-packet beyond its airtime and travel: two serial lines
     # and the pinged host's reaction.
     status_margin_s = 0.3

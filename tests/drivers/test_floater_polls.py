@@ -52,6 +52,7 @@ def run_floater(poll_every: int, duration_s: float, *, command_at: float | None 
         await asyncio.sleep(0.1)
         sched = scheduler(b, poll_every)
         fl = FloaterService(b.bus, b.clock, b.keys, sched)
+        t0 = b.clock.now()
         task = asyncio.ensure_future(fl.run())
         req = None
         if command_at is not None:
@@ -69,7 +70,8 @@ def run_floater(poll_every: int, duration_s: float, *, command_at: float | None 
         out.update(sched=sched, floater=fl, polls=sched.polls, answered=sched.polls_answered,
                    cycles=sched.cycle, ranges=fl.ranges, command=req,
                    warnings=dict(fl.warnings.counts), errors=dict(fl.errors.counts),
-                   uplinks=[d.uplinks for d in agents])
+                   uplinks=[d.uplinks for d in agents],
+                   mean_cycle_s=(sched.cycle_start - t0) / max(1, sched.cycle - 1))
         await b.close()
 
     run_bench(main)

@@ -87,3 +87,19 @@ def test_an_agent_that_has_not_confirmed_a_command_is_polled_first() -> None:
     assert isinstance(nxt, SendPing)
     b = s.on_range(t + 2.0, nxt.agent_id, 30.0, t + 1.9)
     assert isinstance(b, SendBroadcast) and b.packet.command is None
+
+
+def test_a_command_awaiting_confirmation_opens_each_cycle_with_a_poll() -> None:
+    s = TdmaScheduler(SchedulerConfig(agents=(1, 2), poll_every=100, **POOL))  # type: ignore[arg-type]
+    t, a, seen = cycle(s, 0.0, s.start(0.0))  # cycle 1: its routine poll
+    t, a, seen = cycle(s, t, a)
+    assert not any(isinstance(x, SendPoll) for x in seen)  # cycle 2: none due
+    s.queue_command(Command(seq=4, target=2, op="stop"))
+    t, a, seen = cycle(s, t, a)  # cycle 3 broadcasts it; agent 2's status says 0
+    assert not any(isinstance(x, SendPoll) for x in seen)  # not sent when cycle 3 began
+    assert isinstance(a, SendPoll) and a.agent_id == 2  # cycle 4 asks agent 2 first
+    nxt = s.on_poll_answer(t + 1.0, 2, status(4))  # it applied it
+    t, a, seen = cycle(s, t + 1.0, nxt)
+    t, a, seen = cycle(s, t, a)
+    assert not any(isinstance(x, SendPoll) for x in seen)  # confirmed: no more polls
+    assert s.pending_commands() == []
