@@ -507,7 +507,12 @@ class S2CModemDevice(_ModemDevice):
         elif o.kind in ("unicast", "broadcast"):
             assert isinstance(msg, m.UnicastEvent | m.BroadcastEvent)
             dst = self.address if o.kind == "unicast" else s2c.BROADCAST
-            self._recvim(msg.src, dst, False, msg.payload, msg.doppler_mps or 0.0)
+            # A Doppler the channel dropped is "nan" (none measured), not a standstill; with the
+            # channel's Doppler off the modem's reading is 0.0 (the driver ignores it then).
+            v = msg.doppler_mps
+            if v is None:
+                v = math.nan if self.hub.profile.doppler else 0.0
+            self._recvim(msg.src, dst, False, msg.payload, v)
 
     def _recvim(self, src: str, dst: int, ack: bool, data: bytes, velocity: float) -> None:
         if not 1 <= len(data) <= s2c.MAX_IM_BYTES or src not in self.addresses:
@@ -890,8 +895,14 @@ class MicroModemModemDevice(_ModemDevice):
         # The channel's Doppler is positive when the two separate; the modem's Doppler speed
         # is positive when they come closer (a compression of the signal), and it is printed
         # with one decimal (mm.DOPPLER_RESOLUTION_MPS): what the modem reports, not the channel.
+        # A Doppler the channel dropped is "nan" (none measured: acomms' float() and Goby's
+        # lexical_cast read it as a number that is none), not 0.0, a measured standstill; with
+        # the channel's Doppler off, 0.0 (the driver then ignores it).
         res = mm.doppler_resolution(6)
-        dop = 0.0 if doppler_mps is None else round(round(-doppler_mps / res) * res, 6) + 0.0
+        if doppler_mps is None:
+            dop = math.nan if self.hub.profile.doppler else 0.0
+        else:
+            dop = round(round(-doppler_mps / res) * res, 6) + 0.0
         return mm.CycleStats(mode=mm.RX_GOOD, toa=toa, rate=rate, src=src, dest=dest,
                              packet_type=ptype, nframes=nframes, bad_frames=0,
                              snr_in_db=snr, snr_out_db=max(0.0, snr - 2.0),

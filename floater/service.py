@@ -185,14 +185,13 @@ class FloaterService:
             return None
         return aid, ev
 
-    def _status_reply(self, ev: m.RangeEvent | m.UnicastEvent) -> acoustic.StatusReply | None:
+    def _status_reply(self, ev: m.RangeEvent) -> acoustic.StatusReply | None:
         if not ev.payload:
             return None
-        peer = ev.peer if isinstance(ev, m.RangeEvent) else ev.src
         try:
             pkt = acoustic.decode(ev.payload)
         except acoustic.AcousticCodecError as e:
-            self.errors.record("bad_status_reply", f"{self._k_range} from {peer}", e)
+            self.errors.record("bad_status_reply", f"{self._k_range} from {ev.peer}", e)
             return None
         return pkt if isinstance(pkt, acoustic.StatusReply) else None
 
@@ -207,8 +206,14 @@ class FloaterService:
         if aid not in self.scheduler.slots:
             self.errors.record("unknown_agent", self._k_unicast, ev.src)
             return None
-        status = self._status_reply(ev)
-        return None if status is None else (aid, status)
+        try:
+            pkt = acoustic.decode(ev.payload)
+        except acoustic.AcousticCodecError as e:
+            # Not an answer to a poll: e.g. an agent's status mini-packet that came after its
+            # range was released (2 bytes). Not bad input: nothing is wrong with it.
+            self.warnings.record("unicast_not_status", f"{self._k_unicast} from {ev.src}", e)
+            return None
+        return (aid, pkt) if isinstance(pkt, acoustic.StatusReply) else None
 
     async def run(self) -> None:
         keys = [self._k_range, self._k_status, self._k_operator]

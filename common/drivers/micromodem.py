@@ -344,7 +344,7 @@ class MicroModemDriver(SerialModemDriver):
         tt = ev.travel_time_s
         t = self._t_line - self._line_len * self._byte_s() - self.settings.reply_airtime_s - tt
         rng = self.settings.sound_speed_mps * tt
-        window = min(self.settings.reply_airtime_s + 2 * tt + self.status_margin_s,
+        window = min(self.settings.reply_airtime_s + 2 * tt + self.wall_s(self.status_margin_s),
                      p.deadline - self.now() - 0.01)
         if self._reply_expected() and window > 0:
             # Hold the range for the status mini-packet that follows the answer (it leaves the

@@ -232,12 +232,15 @@ class SerialModemDriver(abc.ABC):
             self.errors.record("unknown_address", self.settings.url, f"modem address {address}")
         return node
 
+    def wall_s(self, seconds: float) -> float:
+        """``seconds`` of host-side slack (serial lines, process wake-ups: wall time) in
+        simulated seconds: on a clock running X > 1 times faster X times as many, as the
+        Floater's scheduler scales its own (``hsurf.simulation.floater_service``)."""
+        return seconds * max(1.0, float(getattr(self.clock, "scale", 1.0)))
+
     def ping_margin_s(self) -> float:
-        """``ping_margin_s`` in simulated seconds: it is wall time (a serial line, a host), so
-        on a clock running X > 1 times faster it is X times as long, as the Floater's
-        scheduler scales its own (``hsurf.simulation.floater_service``)."""
-        scale = float(getattr(self.clock, "scale", 1.0))
-        return self.settings.ping_margin_s * max(1.0, scale)
+        """``ping_margin_s`` in simulated seconds (:meth:`wall_s`)."""
+        return self.wall_s(self.settings.ping_margin_s)
 
     def start_ping(self, dst: str, timeout_s: float | None) -> _Ping | None:
         """Register a ping to ``dst``; None (and a timeout published) if it cannot start."""

@@ -33,6 +33,7 @@ on the serial line, minus the acknowledgement's airtime (``reply_airtime_s``), m
 from __future__ import annotations
 
 import asyncio
+import math
 from collections import deque
 from dataclasses import dataclass
 from typing import Any
@@ -321,6 +322,8 @@ class S2CDriver(SerialModemDriver):
                 self.publish("ping", m.PingEvent(src=src, t=now))
             return
         doppler = ev.velocity_mps if self.settings.doppler else None
+        if doppler is not None and not math.isfinite(doppler):
+            doppler = None  # the modem measured none (nan): absent, not a standstill
         if ev.dst == s2c.BROADCAST:
             self.publish("broadcast", m.BroadcastEvent(src=src, payload=ev.data, t=now,
                                                        doppler_mps=doppler))

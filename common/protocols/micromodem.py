@@ -347,8 +347,8 @@ class CycleStats:
     ``toa`` is the time of arrival on the modem's clock (``YYYYMMDDhhmmss.ffffff`` for
     version 6); ``doppler_mps`` the radial speed measured on the packet, m/s, positive when the
     two modems come closer (a Doppler *compression*), written with the resolution of the
-    version (:func:`doppler_resolution`: 0.1 m/s, one decimal, before version 8); ``dqf`` the
-    data quality factor 0..255.
+    version (:func:`doppler_resolution`: 0.1 m/s, one decimal, before version 8), ``nan`` (written
+    ``nan``) when none was measured; ``dqf`` the data quality factor 0..255.
     """
 
     mode: int
@@ -447,6 +447,14 @@ def _float(text: str, name: str) -> float:
     if not math.isfinite(v):
         raise RemoteProtocolError("bad_field", f"{name} = {text!r} is out of range")
     return v
+
+
+def _doppler(text: str) -> float:
+    """``$CACST``'s Doppler speed; ``nan`` (no Doppler measured on the packet: how the emulated
+    modem reports a Doppler the channel dropped, docs/drivers.md) -> ``math.nan``."""
+    if text.lower() == "nan":
+        return math.nan
+    return _float(text, "DOP")
 
 
 def _hex(text: str, name: str) -> bytes:
@@ -585,7 +593,7 @@ def _cacst(s: Sentence) -> CycleStats:
             snr_rss=_sint(g[19], "SNR_RSS"), snr_in_db=_float(g[20], "SNR_IN"),
             snr_out_db=_float(g[21], "SNR_OUT"), snr_sym_db=_float(g[22], "SNR_SYM"),
             mse_db=_float(g[23], "MSE"), dqf=_int(g[24], "DQF"),
-            doppler_mps=_float(g[25], "DOP"), noise=_sint(g[26], "NOISE"),
+            doppler_mps=_doppler(g[25]), noise=_sint(g[26], "NOISE"),
             carrier_hz=_int(g[27], "CARRIER"), bandwidth_hz=_int(g[28], "BW"), version=version,
         )
     except IndexError:

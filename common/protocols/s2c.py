@@ -720,7 +720,8 @@ class S2CCodec(_LineStream):
         if f[3] not in (b"ack", b"noack", b"force"):
             raise RemoteProtocolError("bad_header", f"flag {f[3][:20]!r}")
         duration = _uint(f[4], "duration", 1 << 32)
-        if not _INT.fullmatch(f[5]) or not _INT.fullmatch(f[6]) or not _DECIMAL.fullmatch(f[7]):
+        if not _INT.fullmatch(f[5]) or not _INT.fullmatch(f[6]) or not (
+                _DECIMAL.fullmatch(f[7]) or f[7].lower() == b"nan"):  # nan: no Doppler measured
             raise RemoteProtocolError("bad_header", "rssi, integrity or velocity")
         return n, (prefix, src, dst, f[3] == b"ack", duration, int(f[5]), int(f[6]),
                    float(f[7]))

@@ -270,3 +270,24 @@ def test_a_reception_reaches_the_host_as_late_as_the_channel_model_says(nbytes: 
         await b.close()
 
     run_bench(main)
+
+
+@pytest.mark.parametrize("kind", ["micromodem", "s2c"])
+def test_a_doppler_the_channel_drops_is_absent_not_zero(kind: str) -> None:
+    """The channel drops the Doppler of every packet (``doppler_dropout_prob`` 1): the emulated
+    modem says so (``nan``, docs/drivers.md) and ``rx/broadcast`` has no ``doppler_mps``; a
+    0.0 would be taken by the agents' Doppler and fused range rates for a measured standstill."""
+    async def main(loop: VirtualTimeLoop) -> None:
+        b = Bench(loop, doppler=True, doppler_dropout_prob=1.0)
+        b.modem("floater", kind=kind)
+        b.modem("agent1", kind=kind)
+        sub = b.bus.subscribe(b.keys.modem_rx("agent1", "broadcast"))
+        await asyncio.sleep(1.0)
+        b.put("floater", "broadcast", m.BroadcastRequest(payload=bytes(range(20))))
+        ev = m.decode(m.BroadcastEvent, (await next_sample(sub)).payload)
+        assert ev.payload == bytes(range(20))
+        assert ev.doppler_mps is None
+        assert not b.drivers["agent1"].errors.counts, b.drivers["agent1"].errors.counts
+        await b.close()
+
+    run_bench(main)
