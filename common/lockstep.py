@@ -60,7 +60,13 @@ import zenoh
 
 from common import messages as m
 from common.bus import InProcessBus, QueueSubscription, Sample, _match, validate_keyexpr
-from common.clock import FifoTimerHandle, VirtualTimeLoop
+from common.clock import (
+    _MAX_TIMEOUT,
+    _MIN_CANCELLED_FRACTION,
+    _MIN_SCHEDULED,
+    FifoTimerHandle,
+    VirtualTimeLoop,
+)
 from common.keys import (
     FLOATER,
     KeyError_,
@@ -990,19 +996,7 @@ class _PhasedSelector(selectors.DefaultSelector):
         loop = self.loop
         if ready or timeout == 0 or loop is None:
             return ready
-        if loop.bus is not None and loop.bus.release():
-            return []
-        waiters, loop.idle_waiters = loop.idle_waiters, []
-        if waiters:  # everything of this instant is done: wake those who waited for that
-            for w in waiters:
-                if not w.done():
-                    w.set_result(None)
-            return []
-        nxt = loop.next_timer()
-        if nxt is None:
-            raise RuntimeError("virtual time deadlock: no timer is scheduled and nothing is "
-                               "ready to run")
-        loop.set_time(nxt)
+        loop.on_idle()
         return []
 
 
@@ -1020,6 +1014,65 @@ class LockstepOrderLoop(LockstepLoop):
         self._timer_seq = 0
         self.bus: LockstepOrderBus | None = None
         self.idle_waiters: list[asyncio.Future[None]] = []
+
+    def on_idle(self) -> None:
+        """Nothing is runnable and no timer is due: deliver what the bus holds (the nodes'
+        samples of this instant), else wake the waiters of the instant's end, else move time
+        to the next timer."""
+        bus = self.bus
+        if bus is not None and bus.release():
+            return
+        waiters, self.idle_waiters = self.idle_waiters, []
+        if waiters:  # everything of this instant is done: wake those who waited for that
+            for w in waiters:
+                if not w.done():
+                    w.set_result(None)
+            return
+        nxt = self.next_timer()
+        if nxt is None:
+            raise RuntimeError("virtual time deadlock: no timer is scheduled and nothing is "
+                               "ready to run")
+        self.set_time(nxt)
+
+    def _run_once(self) -> None:
+        """asyncio's iteration (``BaseEventLoop._run_once``: the same cancelled-timer clean-up,
+        timeout, due timers and callbacks, in the same order) with :class:`_PhasedSelector`'s
+        work called directly where asyncio would select with a non-zero timeout: no ``epoll``
+        call per iteration when no file descriptor but the loop's own is registered (the
+        in-process run). Same events in the same order as the selector path."""
+        if self._debug or len(self._selector.get_map()) > 1:  # type: ignore[attr-defined]
+            asyncio.base_events.BaseEventLoop._run_once(self)  # type: ignore[attr-defined]
+            return
+        sched, ready = self._scheduled, self._ready  # type: ignore[attr-defined]
+        n = len(sched)
+        if n > _MIN_SCHEDULED and self._timer_cancelled_count / n > _MIN_CANCELLED_FRACTION:
+            kept = []
+            for h in sched:
+                if h._cancelled:
+                    h._scheduled = False
+                else:
+                    kept.append(h)
+            heapq.heapify(kept)
+            self._scheduled = sched = kept
+            self._timer_cancelled_count = 0
+        else:
+            while sched and sched[0]._cancelled:
+                self._timer_cancelled_count -= 1
+                heapq.heappop(sched)._scheduled = False
+        # asyncio's timeout: the selector is asked to wait (and so the idle work is done)
+        # unless something is ready or a timer is due now (timeout 0).
+        if not ready and not self._stopping and (  # type: ignore[attr-defined]
+                not sched or min(max(0, sched[0]._when - self._vt), _MAX_TIMEOUT) != 0):
+            self.on_idle()
+        end_time = self._vt + self._clock_resolution
+        while sched and sched[0]._when < end_time:
+            h = heapq.heappop(sched)
+            h._scheduled = False
+            ready.append(h)
+        for _ in range(len(ready)):
+            h = ready.popleft()
+            if not h._cancelled:
+                h._run()
 
     async def until_idle(self) -> None:
         """Return once everything due at the present instant has run and been delivered (the
@@ -1044,6 +1097,13 @@ class LockstepOrderBus(InProcessBus):
         self._to_node: dict[str, list[Sample]] = {}
         self._to_master: dict[str, list[Sample]] = {}
         self._routes: dict[str, tuple[str, bool] | None] = {}
+        self._ranks: dict[str, tuple[int, int]] = {}
+
+    def _rank(self, node: str) -> tuple[int, int]:
+        r = self._ranks.get(node)
+        if r is None:
+            r = self._ranks[node] = node_rank(node)
+        return r
 
     def _route(self, key: str) -> tuple[str, bool] | None:
         try:
@@ -1073,16 +1133,23 @@ class LockstepOrderBus(InProcessBus):
                    else Sample(key, message.encode()))
 
     def release(self) -> bool:
-        for attr in ("_to_node", "_to_master"):
-            held = getattr(self, attr)
-            if held:
-                setattr(self, attr, {})
-                for node in sorted(held, key=node_rank):
-                    for sample in held[node]:
-                        self.published += 1  # counted when delivered, as before
-                        self.deliver(sample)
-                return True
-        return False
+        """Deliver what the emulator sent the nodes, else what the nodes sent the emulator (in
+        :func:`node_rank` order, each node's in the order put); False when nothing is held."""
+        held = self._to_node
+        if held:
+            self._to_node = {}
+        else:
+            held = self._to_master
+            if not held:
+                return False
+            self._to_master = {}
+        subscribers = self._subscribers
+        for node in sorted(held, key=self._rank) if len(held) > 1 else held:
+            for sample in held[node]:
+                self.published += 1  # counted when delivered, as before
+                for sub in subscribers(sample.key):
+                    sub.push(sample)
+        return True
 
 
 __all__ = ["EMULATOR", "EXIT_MASTER_GONE", "LOCKSTEP_PRIORITY", "LockstepBus", "LockstepLoop",
