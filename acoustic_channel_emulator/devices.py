@@ -402,6 +402,7 @@ class S2CModemDevice(_ModemDevice):
         if isinstance(self.endpoint, TcpEndpoint):
             baudrate = None
         self.uart = _Uart(self.endpoint, self.hub.clock, baudrate)
+        self.uart_in = _UartIn(self.hub.clock, baudrate, self._receive)
         self.extended = False
         self.last_us = 0
         self._ping_dest: int | None = None
@@ -416,6 +417,9 @@ class S2CModemDevice(_ModemDevice):
         self.uart.write(line)
 
     def receive(self, data: bytes) -> None:
+        self.uart_in.feed(data)
+
+    def _receive(self, data: bytes) -> None:
         self.codec.receive_data(data)
         for ev in self.codec.events():
             if self.data_mode and not self.codec.escaped:
@@ -545,6 +549,32 @@ class _Uart:
         loop.call_later(self.clock.loop_seconds(end - now), self.endpoint.write, data)
 
 
+class _UartIn:
+    """The modem's serial input at its baud rate: host bytes reach the modem when their last
+    byte would have arrived (10 bits a byte, one chunk after the other), as over a real UART: a
+    ``$CCMPC`` is read 7 ms after the host wrote it at 19200 baud, a 64-byte ``$CCTXD`` frame
+    (hex) 78 ms after. Without it the host's commands took no time on the line."""
+
+    def __init__(self, clock: Clock, baudrate: int | None,
+                 deliver: Callable[[bytes], None]) -> None:
+        self.clock, self.baudrate, self.deliver = clock, baudrate, deliver
+        self._busy_until = -math.inf
+
+    def feed(self, data: bytes) -> None:
+        if not self.baudrate or not data:
+            self.deliver(data)
+            return
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:  # no loop (a unit test feeding a device by hand): at once
+            self.deliver(data)
+            return
+        now = self.clock.now()
+        end = max(now, self._busy_until) + len(data) * 10.0 / self.baudrate
+        self._busy_until = end
+        loop.call_later(self.clock.loop_seconds(end - now), self.deliver, data)
+
+
 @dataclass
 class _Downlink:
     """A cycle this modem transmits: its frames are collected one CADRQ at a time."""
@@ -617,7 +647,10 @@ class MicroModemModemDevice(_ModemDevice):
     def __init__(self, *a: Any, baudrate: int | None = 19200, **kw: Any) -> None:
         super().__init__(*a, **kw)
         self.codec = mm.MicroModemDevice()
+        # Over TCP too: a Micro-Modem is reached through a serial-to-Ethernet bridge, its UART
+        # behind it still runs at the baud rate.
         self.uart = _Uart(self.endpoint, self.hub.clock, baudrate)
+        self.uart_in = _UartIn(self.hub.clock, baudrate, self._receive)
         self.config = dict(self.DEFAULTS, SRC=str(self.address),
                            TAT=str(round(self.hub.profile.turnaround_s * 1000)))
         self._downlink: _Downlink | None = None
@@ -654,6 +687,9 @@ class MicroModemModemDevice(_ModemDevice):
 
     # -- host commands ----------------------------------------------------------------------
     def receive(self, data: bytes) -> None:
+        self.uart_in.feed(data)
+
+    def _receive(self, data: bytes) -> None:
         self.codec.receive_data(data)
         for ev in self.codec.events():
             self._command(ev)

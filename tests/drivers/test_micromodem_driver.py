@@ -16,6 +16,7 @@ from common import acoustic
 from common import messages as m
 from common.clock import VirtualTimeLoop
 from common.drivers.micromodem import pack_status, unpack_status
+from common.protocols import micromodem as mm
 
 
 def test_range_is_dated_when_the_agent_answered_within_10_ms() -> None:
@@ -288,6 +289,29 @@ def test_a_doppler_the_channel_drops_is_absent_not_zero(kind: str) -> None:
         assert ev.payload == bytes(range(20))
         assert ev.doppler_mps is None
         assert not b.drivers["agent1"].errors.counts, b.drivers["agent1"].errors.counts
+        await b.close()
+
+    run_bench(main)
+
+
+def test_the_emulated_modem_reads_host_lines_at_its_baud_rate() -> None:
+    """A query written at t0 is read when its last byte has crossed the line at 19200 baud,
+    and its answer reaches the host when its own last byte has: t0 + (in + out) x 10 / 19200."""
+    async def main(loop: VirtualTimeLoop) -> None:
+        b = Bench(loop)
+        drv = b.modem("floater")
+        await asyncio.sleep(1.0)  # set-up lines and their answers are over
+        seen: list[tuple[float, bytes]] = []
+        drv._on_data = lambda data: seen.append((b.clock.now(), data))
+        query = mm.MicroModemParser().send(mm.ConfigQuery("SRC"))
+        t0 = b.clock.now()
+        b.lines["floater"].to_device(query)
+        while not seen:
+            await asyncio.sleep(0.001)
+        t, answer = seen[0]
+        assert answer.startswith(b"$CACFG,SRC,1")
+        byte_s = 10.0 / 19200
+        assert t - t0 == pytest.approx((len(query) + len(answer)) * byte_s, abs=1e-6)
         await b.close()
 
     run_bench(main)
