@@ -60,6 +60,9 @@ class World:
             wps.append((float(tw), float(xw), float(yw)))
         self._waypoints = wps if len(wps) > 1 else None
         self.last_cmd_t = np.full(len(self.agents), -math.inf)
+        # A lower bound of last_cmd_t.min() (commands only ever move an entry later): the cut
+        # check at every event needs the true minimum only when the bound is too old.
+        self._oldest_cmd_t = -math.inf
 
     @property
     def nodes(self) -> list[str]:
@@ -140,8 +143,11 @@ class World:
     def cut_stale_thrust(self, timeout_s: float) -> list[str]:
         """The low-level controller stops the thrusters when commands stop (ESP32 failsafe)."""
         cut: list[str] = []
-        if not self.agents or self.t - float(self.last_cmd_t.min()) <= timeout_s:
+        if not self.agents or self.t - self._oldest_cmd_t <= timeout_s:
             return cut  # no command is that old (the common case, checked at every event)
+        self._oldest_cmd_t = float(self.last_cmd_t.min())
+        if self.t - self._oldest_cmd_t <= timeout_s:
+            return cut
         p = self._plant  # commands only: no integration unless a thrust is cut
         for i, n in enumerate(self.agents):
             if self.t - self.last_cmd_t[i] > timeout_s and p.surge_n[i] != 0.0:

@@ -143,8 +143,16 @@ class FifoTimerHandle(_TimerHandle):
     def __init__(self, when: float, callback: Any, args: tuple[Any, ...],
                  loop: asyncio.AbstractEventLoop, context: contextvars.Context | None,
                  seq: int) -> None:
-        super().__init__(when, callback, args, loop, context)
-        self._seq = seq
+        self._context = contextvars.copy_context() if context is None else context
+        self._loop = loop
+        self._callback = callback
+        self._args = args
+        self._cancelled = False
+        self._repr = None
+        self._source_traceback = None
+        self._when = when
+        self._scheduled = False
+        self._seq = seq  # (_TimerHandle.__init__ inline: one frame less per timer)
 
     def __lt__(self, other: Any) -> bool:
         w, o = self._when, other._when

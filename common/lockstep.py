@@ -192,12 +192,12 @@ class LockstepLoop(VirtualTimeLoop):
         (``hsurf run``), and no observer (an idle task, a timer more) changes it."""
         if when is None:
             raise TypeError("when cannot be None")
-        self._check_closed()  # type: ignore[attr-defined]
-        if self._debug:  # type: ignore[attr-defined]
+        if self._closed or self._debug:  # type: ignore[attr-defined]
+            self._check_closed()  # type: ignore[attr-defined]
             self._check_thread()  # type: ignore[attr-defined]
             self._check_callback(callback, "call_at")  # type: ignore[attr-defined]
-        self._timer_seq += 1
-        h = FifoTimerHandle(when, callback, args, self, context, self._timer_seq)
+        self._timer_seq = seq = self._timer_seq + 1
+        h = FifoTimerHandle(when, callback, args, self, context, seq)
         heapq.heappush(self._scheduled, h)  # type: ignore[attr-defined]
         h._scheduled = True  # type: ignore[attr-defined]
         return h
@@ -1064,7 +1064,8 @@ class LockstepOrderLoop(LockstepLoop):
         if not ready and not self._stopping and (  # type: ignore[attr-defined]
                 not sched or min(max(0, sched[0]._when - self._vt), _MAX_TIMEOUT) != 0):
             self.on_idle()
-        end_time = self._vt + self._clock_resolution
+        vt = self._vt
+        end_time = vt + math.ulp(vt)  # = self._clock_resolution
         while sched and sched[0]._when < end_time:
             h = heapq.heappop(sched)
             h._scheduled = False

@@ -15,6 +15,7 @@ import functools
 import io
 import json
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -388,10 +389,18 @@ def trajectory_csv(rec: TruthRecorder) -> str:
         for row in rec.rows[node]:
             merged.append((row[0], rank, node, row))
     merged.sort(key=lambda r: (r[0], r[1]))
-    for t, _rank, node, row in merged:
-        w.writerow([f"{t:.3f}", node, f"{row[1]:.4f}", f"{row[2]:.4f}", f"{row[3]:.5f}",
-                    f"{row[4]:.4f}", f"{row[5]:.4f}"])
+    if any(not _PLAIN_NODE.fullmatch(node) for node in order):  # csv's quoting, if ever needed
+        for t, _rank, node, row in merged:
+            w.writerow([f"{t:.3f}", node, f"{row[1]:.4f}", f"{row[2]:.4f}", f"{row[3]:.5f}",
+                        f"{row[4]:.4f}", f"{row[5]:.4f}"])
+        return buf.getvalue()
+    # Node names that csv writes as they are (no quoting): the same lines, formatted at once.
+    buf.writelines([f"{t:.3f},{node},{row[1]:.4f},{row[2]:.4f},{row[3]:.5f},{row[4]:.4f},"
+                    f"{row[5]:.4f}\n" for t, _rank, node, row in merged])
     return buf.getvalue()
+
+
+_PLAIN_NODE = re.compile(r"[A-Za-z0-9_.-]+")
 
 
 def failsafe_time_s(log: list[tuple[float, str, str | None]], t_end: float) -> float:
