@@ -32,7 +32,7 @@ deadline by which its answer is due).
   answer carries no data, so an agent's whole status (heading, depth, flags; its 13-bit
   mini-packet after the answer holds only the command sequence, state and behaviour) comes by
   an uplink poll, a :class:`SendPoll` slot of its own at the start of every ``poll_every``-th
-  cycle, and of every cycle while a command that went out awaits an active target's
+  cycle (cycles ``poll_every``, ``2 poll_every``, ...), and of every cycle while a command that went out awaits an active target's
   confirmation (its mini-packet was lost, or came before the agent applied it): one agent per
   poll, an agent that has not confirmed a pending command first, then the one whose whole
   status is oldest. Its window is the poll's cycle init (a ping's airtime), the
@@ -212,7 +212,9 @@ class TdmaScheduler:
             return not active or every == 1 or self.cycle % every == 1
 
         self._queue = [("ping", a) for a, s in self.slots.items() if s.active or probed(s)]
-        if c.poll_every and active and ((self.cycle - 1) % c.poll_every == 0
+        # Routine polls from the poll_every-th cycle on: not before the first ranges (at start-up
+        # the modems may not be connected yet, and the ranges matter first).
+        if c.poll_every and active and (self.cycle % c.poll_every == 0
                                         or self._awaiting_confirmation()):
             self._queue.insert(0, ("poll", self._poll_choice()))
 

@@ -48,13 +48,13 @@ def test_a_poll_slot_every_poll_every_cycles_round_robin() -> None:
     for k in range(1, 9):
         t, a, seen = cycle(s, t, a)
         polls = [x for x in seen if isinstance(x, SendPoll)]
-        assert len(polls) == (1 if k % 2 == 1 else 0), (k, seen)
+        assert len(polls) == (1 if k % 2 == 0 else 0), (k, seen)
         if polls:
             assert seen[0] is polls[0]  # the poll opens its cycle, before the pings
             polled.append(polls[0].agent_id)
         assert [x.agent_id for x in seen if isinstance(x, SendPing)] == [1, 2, 3]
     assert polled == [1, 2, 3, 1]  # the oldest whole status first
-    assert (s.polls, s.polls_answered) == (5, 4)  # the 9th cycle's poll is under way
+    assert (s.polls, s.polls_answered) == (4, 4)
     assert s.slots[1].status == status()
 
 
@@ -77,7 +77,7 @@ def test_poll_window_and_timeout() -> None:
 def test_an_agent_that_has_not_confirmed_a_command_is_polled_first() -> None:
     s = TdmaScheduler(SchedulerConfig(agents=(1, 2, 3), poll_every=1, **POOL))  # type: ignore[arg-type]
     t, a = 0.0, s.start(0.0)
-    t, a, _ = cycle(s, t, a)  # agent 1 polled; all ranged
+    t, a, _ = cycle(s, t, a)  # agent 1 polled (every cycle); all ranged
     s.slots[1].status = status(9)
     s.slots[3].status = status(9)
     s.queue_command(Command(seq=9, target=0, op="stop"))
@@ -91,9 +91,9 @@ def test_an_agent_that_has_not_confirmed_a_command_is_polled_first() -> None:
 
 def test_a_command_awaiting_confirmation_opens_each_cycle_with_a_poll() -> None:
     s = TdmaScheduler(SchedulerConfig(agents=(1, 2), poll_every=100, **POOL))  # type: ignore[arg-type]
-    t, a, seen = cycle(s, 0.0, s.start(0.0))  # cycle 1: its routine poll
+    t, a, seen = cycle(s, 0.0, s.start(0.0))
     t, a, seen = cycle(s, t, a)
-    assert not any(isinstance(x, SendPoll) for x in seen)  # cycle 2: none due
+    assert not any(isinstance(x, SendPoll) for x in seen)  # cycles 1, 2: none due
     s.queue_command(Command(seq=4, target=2, op="stop"))
     t, a, seen = cycle(s, t, a)  # cycle 3 broadcasts it; agent 2's status says 0
     assert not any(isinstance(x, SendPoll) for x in seen)  # not sent when cycle 3 began
