@@ -32,13 +32,13 @@ deadline by which its answer is due).
   answer carries no data, so an agent's whole status (heading, depth, flags; its 13-bit
   mini-packet after the answer holds only the command sequence, state and behaviour) comes by
   an uplink poll, a :class:`SendPoll` slot of its own at the start of every ``poll_every``-th
-  cycle (cycles ``poll_every``, ``2 poll_every``, ...), and of every cycle while a command that went out awaits an active target's
-  confirmation (its mini-packet was lost, or came before the agent applied it): one agent per
-  poll, an agent that has not confirmed a pending command first, then the one whose whole
-  status is oldest. Its window is the poll's cycle init (a ping's airtime), the
-  agent's data packet of ``STATUS_BYTES``, ``2 r / c``, the turnaround, the guard and
-  ``poll_latency_s`` (both modems' decoding and serial lines); the answer is
-  ``on_poll_answer``, no answer by the deadline ``on_poll_timeout``. A poll slot needs the
+  cycle (cycles ``poll_every``, ``2 poll_every``, ...), and of every cycle while a command
+  that went out awaits an active target's confirmation (its mini-packet was lost, or came
+  before the agent applied it): one agent per poll, an agent that has not confirmed a pending
+  command first, then the one whose whole status is oldest. Its window is the poll's cycle
+  init (a ping's airtime), the agent's data packet of ``STATUS_BYTES``, ``2 r / c``, the
+  turnaround, the guard and ``poll_latency_s`` (both modems' decoding and serial lines); the
+  answer is ``on_poll_answer``, no answer by the deadline ``on_poll_timeout``. A poll slot needs the
   modem's uplink (``tx/poll``): 0, no polls, where the ping answer carries the whole status
   (the S2C's piggy-back message, the emulator's reply payload). docs/drivers.md has its cost.
 * Slots follow the measured ranges: a ping's deadline is its airtimes and turnaround plus
