@@ -68,6 +68,9 @@ class ModemSection:
     doppler: bool = True
     data_mode: bool = False  # EvoLogics S2C data mode (+++AT framing)
     micromodem_rate: int = 1  # WHOI Micro-Modem packet rate 0..6
+    # The Floater: a status poll slot every this many TDMA cycles (0: none; unset: the
+    # driver's, 10 for the Micro-Modem, 0 for the S2C), docs/drivers.md.
+    status_poll_every: int | None = None
 
 
 @dataclass(frozen=True)
@@ -231,6 +234,9 @@ def validate(cfg: NodeConfig, expect_kind: str | None = None) -> None:
         _positive(f"modem.{name}", getattr(md, name))
     if not 0 <= md.micromodem_rate <= 6:
         raise ConfigError("modem.micromodem_rate", md.micromodem_rate, "allowed range 0..6")
+    if md.status_poll_every is not None and not 0 <= md.status_poll_every <= 1000:
+        raise ConfigError("modem.status_poll_every", md.status_poll_every,
+                          "allowed range 0..1000 (cycles; 0: no status polls)")
     for name in ("airtime_s", "airtime_per_byte_s", "reply_airtime_s"):
         if getattr(md, name) < 0:
             raise ConfigError(f"modem.{name}", getattr(md, name), "must be >= 0")

@@ -208,7 +208,9 @@ def _services(opts: NodeOptions, cfg: ScenarioConfig, bus: Any, clock: Any) -> l
         if hw is not None and hw.driver != "sim":
             from common.drivers import modem_driver_class
 
-            poll = modem_driver_class(hw.driver).status_poll_every
+            poll = hw.status_poll_every
+            if poll is None:
+                poll = modem_driver_class(hw.driver).status_poll_every
         return [floater_service(cfg, bus, clock, keys, profile, poll_every=poll)]
     assert opts.agent_id is not None
     return [agent_service(cfg, bus, clock, keys, opts.agent_id, profile)]

@@ -66,6 +66,7 @@ def test_the_examples_are_valid_and_build_their_drivers() -> None:
     ("modem", {"addresses": {"floater": 1, "agent1": 2}}, "modem.addresses"),
     ("modem", {"sound_speed_mps": -1.0}, "modem.sound_speed_mps"),
     ("modem", {"colour": "red"}, "modem.colour"),
+    ("modem", {"status_poll_every": -1}, "modem.status_poll_every"),
     ("vehicle", {"timeout_ms": 50}, "vehicle.timeout_ms"),
     ("vehicle", {"heartbeat_s": 2.0}, "vehicle.heartbeat_s"),
     ("vehicle", {"baudrate": "fast"}, "vehicle.baudrate"),
