@@ -204,7 +204,7 @@ class VehicleSimService:
 
     def _publish_state(self, t: float) -> None:
         plant, index, hb = self.world.plant, self.world.index, self.state_heartbeat_s
-        psis, thrusts = plant.psi.tolist(), plant.surge_n.tolist()  # Python floats, as float()
+        psis, thrusts = plant.values("psi"), plant.surge_n.tolist()  # Python floats, as float()
         for n, key in self._state_keys.items():
             i = index[n]
             sample = (t, psis[i], thrusts[i])
@@ -250,7 +250,9 @@ class VehicleSimService:
                 except BusClosed:
                     return
                 if sample is not None:
-                    self._apply(sample)
+                    while sample is not None:  # and whatever else is queued, in order
+                        self._apply(sample)
+                        sample = sub.get_nowait()
                     continue
                 now = max(self.clock.now(), deadline)
                 self.world.advance_to(now)

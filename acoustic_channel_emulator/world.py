@@ -110,14 +110,14 @@ class World:
             return self.floater_position()
         i = self.index[node]
         p = self.plant
-        return float(p.x[i]), float(p.y[i])
+        return p.values("x")[i], p.values("y")[i]
 
     def positions(self) -> dict[str, tuple[float, float]]:
         """Every node's :meth:`position` at once (the same floats)."""
         p = self.plant
         fx, fy = self.floater_position()
         out = {FLOATER: (float(fx), float(fy))}
-        out.update(zip(self.agents, zip(p.x.tolist(), p.y.tolist(), strict=True), strict=True))
+        out.update(zip(self.agents, zip(p.values("x"), p.values("y"), strict=True), strict=True))
         return out
 
     def velocity(self, node: str) -> tuple[float, float]:
@@ -133,7 +133,7 @@ class World:
         return self.floater_velocity
 
     def heading(self, node: str) -> float:
-        return float(self.plant.psi[self.index[node]])
+        return self.plant.values("psi")[self.index[node]]
 
     def set_command(self, node: str, surge_n: float, heading_rad: float) -> None:
         i = self.index[node]
@@ -163,4 +163,5 @@ class World:
             return fx, fy, math.atan2(vy, vx) % (2 * math.pi), math.hypot(vx, vy), 0.0
         i = self.index[node]
         p = self.plant
-        return float(p.x[i]), float(p.y[i]), float(p.psi[i]), float(p.u[i]), float(p.v[i])
+        return (p.values("x")[i], p.values("y")[i], p.values("psi")[i], p.values("u")[i],
+                p.values("v")[i])

@@ -716,8 +716,16 @@ class HebFencing(_HebBase, _FencingBase):
 
     def _r_d(self, theta: float | None) -> float:
         if theta is None:  # bearing unknown: the nearest point of the boundary
-            return min(self.shape.r_d(k * _TAU / 72) for k in range(72))
+            # The same 72 samples every time for a shape (the guard asks at every tick while
+            # no bearing is known: with many agents, most ticks): computed once per shape.
+            shape, cached = self._r_d_nearest
+            if shape is not self.shape:
+                cached = min(self.shape.r_d(k * _TAU / 72) for k in range(72))
+                self._r_d_nearest = (self.shape, cached)
+            return cached
         return self.shape.r_d(theta)
+
+    _r_d_nearest: tuple[Any, float] = (None, math.nan)
 
     def on_range(self, ev: RangeUpdate) -> ControlOutput:
         if not self._accept(ev):

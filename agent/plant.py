@@ -117,8 +117,39 @@ def _array(name: str, value: ArrayLike, n: int | None) -> FloatArray:
     return arr
 
 
+_STATE_ATTRS = {n: (f"_{n}_l", f"_{n}_a") for n in ("x", "y", "psi", "u", "v")}
+
+
+def _state(name: str) -> property:
+    """A state array of :class:`Plant` (``x``, ``y``, ``psi``, ``u``, ``v``) that the scalar
+    integration may hold as a list of floats instead: the array is made from it when first read
+    (then it is the state again, so writes into it count), and ``Plant.values`` reads the list
+    without making one. Converting to and from numpy was most of a few vehicles' step."""
+    arr, lst = f"_{name}_a", f"_{name}_l"
+
+    def get(self: Plant) -> FloatArray:
+        a = getattr(self, arr)
+        if a is None:
+            a = np.array(getattr(self, lst))
+            setattr(self, arr, a)
+            setattr(self, lst, None)
+        return a  # type: ignore[no-any-return]
+
+    def set_(self: Plant, value: FloatArray) -> None:
+        setattr(self, arr, value)
+        setattr(self, lst, None)
+
+    return property(get, set_)
+
+
 class Plant:
     """N vehicles integrated together. Arrays are public and may be read (and, with care, set)."""
+
+    x = _state("x")
+    y = _state("y")
+    psi = _state("psi")
+    u = _state("u")
+    v = _state("v")
 
     def __init__(
         self,
@@ -130,6 +161,7 @@ class Plant:
         v: ArrayLike | None = None,
     ) -> None:
         self.params = params
+        self._x_l = self._y_l = self._psi_l = self._u_l = self._v_l = None
         self.x = _array("x", x, None)
         n = self.x.shape[0]
         self.y = _array("y", y, n)
@@ -142,7 +174,16 @@ class Plant:
 
     @property
     def n(self) -> int:
-        return int(self.x.shape[0])
+        return int(self.surge_n.shape[0])
+
+    def values(self, name: str) -> list[float]:
+        """State ``name`` (``x``, ``y``, ``psi``, ``u``, ``v``) as Python floats: the same
+        numbers as ``getattr(plant, name).tolist()``, without making the array."""
+        lst_name, arr_name = _STATE_ATTRS[name]
+        lst = getattr(self, lst_name)
+        if lst is not None:
+            return lst  # type: ignore[no-any-return]
+        return getattr(self, arr_name).tolist()  # type: ignore[no-any-return]
 
     def set_command(self, i: int, surge_n: float, heading_cmd_rad: float) -> None:
         """Command vehicle ``i``: surge force (N) and absolute compass heading (rad)."""
@@ -207,8 +248,10 @@ class Plant:
                                          p.mass_kg)
         cx, cy = p.current_x_mps, p.current_y_mps
         pi, tau = math.pi, _TWO_PI
-        psis, us, vs = self.psi.tolist(), self.u.tolist(), self.v.tolist()
-        xs, ys = self.x.tolist(), self.y.tolist()
+        values = self.values
+        # copies: the loop below writes into them
+        psis, us, vs = list(values("psi")), list(values("u")), list(values("v"))
+        xs, ys = list(values("x")), list(values("y"))
         cmds, fxs = self.heading_cmd.tolist(), self.surge_n.tolist()
         cos, sin = math.cos, math.sin
         for i in range(self.n):
@@ -238,8 +281,9 @@ class Plant:
                     x += (u * c + cx) * dt
                     y += (u * s + cy) * dt
             psis[i], us[i], vs[i], xs[i], ys[i] = psi, u, v, x, y
-        self.psi, self.u, self.v = np.array(psis), np.array(us), np.array(vs)
-        self.x, self.y = np.array(xs), np.array(ys)
+        # Held as lists: the arrays are made only if read (_state).
+        self._psi_a = self._u_a = self._v_a = self._x_a = self._y_a = None
+        self._psi_l, self._u_l, self._v_l, self._x_l, self._y_l = psis, us, vs, xs, ys
         self.t += sum(d for d in steps if d > 0.0)
 
     def ground_velocity(self) -> tuple[FloatArray, FloatArray]:

@@ -509,12 +509,18 @@ class AgentService:
                 if sample is None:
                     self._on_tick()
                     next_tick += self.tick_s
-                elif sample.key == self._k_state:
-                    self._on_state(sample)
-                elif sample.key == self._k_bcast:
-                    self._on_broadcast(sample)
-                else:  # a wildcard or foreign key (Zenoh delivers those as written): never acted on
-                    self._bad_key(sample.key)
+                    continue
+                # This sample and whatever else is queued, in order (a queued sample always
+                # comes before the tick: get_timeout returns it first), without a wait each.
+                k_state, k_bcast = self._k_state, self._k_bcast
+                while sample is not None:
+                    if sample.key == k_state:
+                        self._on_state(sample)
+                    elif sample.key == k_bcast:
+                        self._on_broadcast(sample)
+                    else:  # a wildcard or foreign key (Zenoh delivers those as written)
+                        self._bad_key(sample.key)
+                    sample = sub.get_nowait()
         finally:
             # Thrust to zero first, whatever stopped us.
             self.state = "stopped" if self.state == "running" else self.state
