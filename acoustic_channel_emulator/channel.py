@@ -535,6 +535,10 @@ class Medium:
         out.extend(self._request(t, node, kind, dst, bytes(payload), timeout_s, airtime_s))
         return out
 
+    def reply_of(self, node: str) -> bytes:
+        """The payload ``node``'s host gave its modem to attach to its answers (``reply``)."""
+        return self._modems[node].reply
+
     def abandon_ping(self, t: float, node: str) -> list[Output]:
         """``node``'s host gave up its pending ping (a modem told to ping again stops listening
         for the old answer): no timeout is reported for it, a late answer is ignored."""

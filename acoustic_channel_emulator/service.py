@@ -21,7 +21,7 @@ from collections.abc import Callable
 import msgpack
 import numpy as np
 
-from acoustic_channel_emulator.channel import ChannelProfile, Medium
+from acoustic_channel_emulator.channel import ChannelProfile, Medium, Output
 from acoustic_channel_emulator.faults import FaultPlan
 from acoustic_channel_emulator.world import World
 from common import messages as m
@@ -37,8 +37,12 @@ _REQUESTS: dict[str, type[m.Message]] = {
     "unicast": m.UnicastRequest,
     "broadcast": m.BroadcastRequest,
     "reply": m.ReplyPayload,
+    "poll": m.PollRequest,
 }
 _EPS = 1e-9
+# The payload of a poll's cycle init on the medium (never published): the polled modem answers
+# it with its host's reply payload, as a Micro-Modem's host answers an uplink's $CADRQ.
+POLL_MARK = b"\xc1poll"
 
 
 class EmulatorService:
@@ -61,9 +65,13 @@ class EmulatorService:
         self.errors = ErrorLog("emulator")
         self.stopper = Stopper()
         self.requests = 0
+        self.polls = 0  # poll cycle inits delivered
 
     def _publish(self, outputs: list) -> None:
         for o in outputs:
+            if o.kind == "unicast" and o.message.payload == POLL_MARK:
+                self._polled(o)
+                continue
             jump = self.faults.clock_offset(self.medium.now, o.node) if self.faults.faults else 0.0
             if jump and getattr(o.message, "t", None) is not None:
                 o = dataclasses.replace(o, message=dataclasses.replace(
@@ -74,6 +82,18 @@ class EmulatorService:
                     self.keys.modem_status(o.node) if o.kind == "status"
                     else self.keys.modem_rx(o.node, o.kind))
             self.bus.publish(key, o.message)
+
+    def _polled(self, o: Output) -> None:
+        """A poll's cycle init reached ``o.node``: its modem sends its host's reply payload
+        (an agent's whole status) back to the poller at once, as a unicast of its own airtime;
+        a node with no reply payload does not answer."""
+        reply = self.medium.reply_of(o.node)
+        self.polls += 1
+        if not reply:
+            return
+        now = max(self.clock.now(), self.medium.now)
+        self._publish(self.medium.request(now, o.node, "unicast", dst=o.message.src,
+                                          payload=reply))
 
     def _on_fault(self, payload: bytes) -> None:
         try:
@@ -110,6 +130,10 @@ class EmulatorService:
             self.errors.record("unknown_dst", key, f"dst {dst!r} unknown")
             return
         self.requests += 1
+        if kind == "poll":  # an uplink: the cycle init (a ping's airtime), then the answer
+            self._publish(self.medium.request(now, node, "unicast", dst=dst, payload=POLL_MARK,
+                                              airtime_s=self.medium.profile.ping_airtime_s))
+            return
         self._publish(self.medium.request(now, node, kind, dst=dst,
                                           payload=getattr(msg, "payload", b""),
                                           timeout_s=getattr(msg, "timeout_s", None)))

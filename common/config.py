@@ -125,6 +125,7 @@ class SchedulerSection:
     speed_bound_mps: float = 1.0
     rate_across_gaps: bool = False
     range_delay: str = "protocol"  # "protocol" (Fig. 9) or "paper-sim" (N s, section 2.4)
+    poll_every: int = 0  # a status poll slot every this many cycles (0: none), as on Micro-Modems
 
 
 @dataclass(frozen=True)
@@ -394,6 +395,7 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
         _num("scheduler.guard_s", s.guard_s, lo=0.0, hi=10.0)
     _int("scheduler.miss_limit", s.miss_limit, lo=1, hi=100)
     _int("scheduler.probe_every", s.probe_every, lo=1, hi=1000)
+    _int("scheduler.poll_every", s.poll_every, lo=0, hi=1000)
     _num("scheduler.speed_bound_mps", s.speed_bound_mps, lo=0.0, hi=20.0)
     _choice("scheduler.range_delay", s.range_delay, RANGE_DELAYS)
     if not isinstance(s.rate_across_gaps, bool):

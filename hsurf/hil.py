@@ -33,6 +33,7 @@ from typing import Any
 from acoustic_channel_emulator.channel import get_profile
 from acoustic_channel_emulator.devices import MicroModemModemDevice
 from common.config import ScenarioConfig
+from common.drivers.micromodem import MicroModemDriver
 from common.keys import FLOATER, agent_node
 from common.protocols import micromodem as mm
 from hsurf.deploy import MODEM_BROADCAST, to_toml
@@ -54,9 +55,13 @@ def modem_scenario(cfg: ScenarioConfig, modem: str) -> ScenarioConfig:
     * ``rx_latency_s`` / ``rx_latency_per_byte_s``: a received packet reaches the host after the
       modem's decoding and its ``$CACYC``, ``$CARXD`` and ``$CACST`` lines at 19200 baud
       (:meth:`~acoustic_channel_emulator.devices.MicroModemModemDevice.rx_latency`), as it does
-      over the serial drivers.
+      over the serial drivers;
+    * ``scheduler.poll_every``: the Floater polls agents' whole status as it does on
+      Micro-Modems (``MicroModemDriver.status_poll_every``, 10 cycles), which the in-process
+      emulator serves too; the HIL Floater's configuration says the same (:func:`prepare`).
 
-    Other modems, and fields already set coarser or longer, are left as they are."""
+    Other modems, and fields already set coarser or longer (or polls already set), are left as
+    they are."""
     if modem != "micromodem":
         return cfg
     p = get_profile(cfg.profile, **cfg.channel)
@@ -69,7 +74,11 @@ def modem_scenario(cfg: ScenarioConfig, modem: str) -> ScenarioConfig:
     if p.rx_latency_s < fixed:
         channel["rx_latency_s"] = round(fixed, 6)
         channel["rx_latency_per_byte_s"] = round(per_byte, 6)
-    return cfg if channel == cfg.channel else dataclasses.replace(cfg, channel=channel)
+    out = cfg if channel == cfg.channel else dataclasses.replace(cfg, channel=channel)
+    if not cfg.scheduler.poll_every:
+        out = dataclasses.replace(out, scheduler=dataclasses.replace(
+            cfg.scheduler, poll_every=MicroModemDriver.status_poll_every))
+    return out
 
 
 def addresses(cfg: ScenarioConfig) -> dict[str, int]:
@@ -110,7 +119,8 @@ def prepare(cfg: ScenarioConfig, out: Path, listen: str, modem: str) -> dict[str
                       "airtime_s": profile.data_airtime_s,
                       "airtime_per_byte_s": profile.data_airtime_per_byte_s,
                       "reply_airtime_s": profile.ping_airtime_s,
-                      "doppler": profile.doppler, "addresses": book},
+                      "doppler": profile.doppler, "addresses": book,
+                      **({} if agent else {"status_poll_every": cfg.scheduler.poll_every})},
             "reconnect": {"initial_s": 0.05, "max_s": 1.0},
         }
         if agent:

@@ -204,7 +204,7 @@ def _services(opts: NodeOptions, cfg: ScenarioConfig, bus: Any, clock: Any) -> l
         return [SimGps(bus, clock, keys, world),
                 *emulator_services(cfg, bus, clock, keys, world, profile)]
     if opts.kind == "floater":
-        poll = 0
+        poll = None  # the scenario's
         if hw is not None and hw.driver != "sim":
             from common.drivers import modem_driver_class
 

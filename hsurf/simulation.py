@@ -123,6 +123,7 @@ def scheduler_config(cfg: ScenarioConfig, profile: ChannelProfile) -> SchedulerC
         miss_limit=s.miss_limit,
         probe_every=s.probe_every,
         rate_across_gaps=s.rate_across_gaps,
+        poll_every=s.poll_every,
     )
 
 
@@ -221,11 +222,12 @@ def emulator_services(cfg: ScenarioConfig, bus: Bus, clock: Clock, keys: Keys, w
 
 
 def floater_service(cfg: ScenarioConfig, bus: Bus, clock: Clock, keys: Keys,
-                    profile: ChannelProfile, *, poll_every: int = 0) -> FloaterService:
-    """``poll_every``: a status poll slot every this many cycles (the Floater's modem driver's
-    ``status_poll_every``; 0 in simulation, where the ping answer carries the status)."""
+                    profile: ChannelProfile, *, poll_every: int | None = None) -> FloaterService:
+    """``poll_every``: a status poll slot every this many cycles, for a Floater on its own modem
+    (its configuration's ``status_poll_every`` or its driver's); None: the scenario's
+    ``scheduler.poll_every`` (0 by default: the emulator's ping answer carries the status)."""
     sc = scheduler_config(cfg, profile)
-    if poll_every:
+    if poll_every is not None:
         sc = dataclasses.replace(sc, poll_every=poll_every)
     if isinstance(clock, ScaledClock) and clock.scale > 1.0:
         # The host-side slack after a listen window is wall time (serial lines, process

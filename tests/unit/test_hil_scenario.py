@@ -27,8 +27,11 @@ def test_micromodems_report_doppler_to_a_tenth_and_the_agents_know_it() -> None:
     assert hil.channel["rx_latency_s"] == round(fixed, 6)
     assert hil.channel["rx_latency_per_byte_s"] == round(per_byte, 6)
     assert 0.25 < fixed < 0.35 and per_byte == pytest.approx(2 * 10 / 19200)
+    # The Floater polls agents' whole status as on Micro-Modems.
+    assert hil.scheduler.poll_every == 10
     # The same scenario as `hsurf run` with those fields as --set.
     assert hil == load(None, {"profile": "pool", "range_rate": "doppler",
+                              "scheduler.poll_every": 10,
                               **{f"channel.{k}": v for k, v in hil.channel.items()}})
 
 
@@ -36,7 +39,8 @@ def test_other_modems_and_coarser_or_no_doppler_are_left_as_they_are() -> None:
     pool = load(None, {"profile": "pool"})
     assert modem_scenario(pool, "s2c") is pool
     coarse = load(None, {"profile": "pool", "channel.doppler_resolution_mps": 0.2,
-                         "channel.status_airtime_s": 0.3, "channel.rx_latency_s": 0.5})
+                         "channel.status_airtime_s": 0.3, "channel.rx_latency_s": 0.5,
+                         "scheduler.poll_every": 3})
     assert modem_scenario(coarse, "micromodem") is coarse
     paper = load(None, {})  # Doppler off, pings of no airtime: only the reception latency
     assert set(modem_scenario(paper, "micromodem").channel) == {"rx_latency_s",
