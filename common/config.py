@@ -122,6 +122,7 @@ class SchedulerSection:
     guard_s: float | None = None  # None: the channel profile's guard
     miss_limit: int = 3
     probe_every: int = 5
+    probe_unheard_every: int = 2  # ... an inactive agent never heard (floater/scheduler.py)
     speed_bound_mps: float = 1.0
     rate_across_gaps: bool = False
     range_delay: str = "protocol"  # "protocol" (Fig. 9) or "paper-sim" (N s, section 2.4)
@@ -395,6 +396,7 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
         _num("scheduler.guard_s", s.guard_s, lo=0.0, hi=10.0)
     _int("scheduler.miss_limit", s.miss_limit, lo=1, hi=100)
     _int("scheduler.probe_every", s.probe_every, lo=1, hi=1000)
+    _int("scheduler.probe_unheard_every", s.probe_unheard_every, lo=1, hi=1000)
     _int("scheduler.poll_every", s.poll_every, lo=0, hi=1000)
     _num("scheduler.speed_bound_mps", s.speed_bound_mps, lo=0.0, hi=20.0)
     _choice("scheduler.range_delay", s.range_delay, RANGE_DELAYS)

@@ -122,6 +122,7 @@ def scheduler_config(cfg: ScenarioConfig, profile: ChannelProfile) -> SchedulerC
         speed_bound_mps=s.speed_bound_mps,
         miss_limit=s.miss_limit,
         probe_every=s.probe_every,
+        probe_unheard_every=s.probe_unheard_every,
         rate_across_gaps=s.rate_across_gaps,
         poll_every=s.poll_every,
     )
