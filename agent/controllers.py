@@ -242,6 +242,7 @@ class _Base:
         self._cmd: float | None = None
         self._outside: bool | None = None
         self._theta: float | None = None
+        self._loiter_t: float | None = None  # when the loiter last turned (see _loiter_dt)
 
     @property
     def current_cmd(self) -> float | None:
@@ -250,6 +251,15 @@ class _Base:
 
     def reset(self) -> None:
         _Base.__init__(self)
+
+    def _loiter_dt(self, t: float) -> float:
+        """Time the loiter circle turns through at ``t``: since it last turned, none at the
+        same instant (a tick and a range at one time, or two ticks: a whole second's turn each
+        before), a tick's 1 s at its first turn."""
+        dt = 1.0 if self._loiter_t is None else max(0.0, t - self._loiter_t)
+        if self._loiter_t is None or t > self._loiter_t:
+            self._loiter_t = t
+        return dt
 
     def _accept(self, ev: RangeUpdate) -> bool:
         if not (math.isfinite(ev.t) and math.isfinite(ev.range_m)):
@@ -348,12 +358,11 @@ class _FencingBase(_Base):
         if not self._guard_on:
             return None
         assert self.speed_mps is not None
-        last = self.tracker._path[-1][0] if self.tracker._path else None
         self.tracker.propagate(t, current_heading, self.speed_mps)  # from the launch on
         if self.tracker.fix is None:
             # No range yet: nothing says where the fence is; stay where launched (a tight
             # circle, u / 1.2 m) rather than wander off (one range per 32 s with 30 agents).
-            dt = t - last if last is not None and t > last else 1.0
+            dt = self._loiter_dt(t)
             base = self._cmd if self._cmd is not None else current_heading
             self._guarding = True
             return base + self.speed_mps / self.LOITER_M * dt
@@ -949,9 +958,8 @@ class HebMilling(_HebBase, _Base):
         has a bearing, ``start = "loiter"`` circles."""
         if self._loitering():
             assert self.speed_mps is not None
-            last = self.start_fix._path[-1][0] if self.start_fix._path else None
             self.start_fix.propagate(t, current_heading, self.speed_mps)
-            dt = t - last if last is not None and t > last else 1.0
+            dt = self._loiter_dt(t)
             self._cmd = wrap_2pi(self._loiter_cmd(t, current_heading, dt))
             return self._cmd
         if not self.track or not self.tracker.ready:

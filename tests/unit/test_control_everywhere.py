@@ -382,3 +382,45 @@ def test_heb_milling_start_is_validated_and_loiters_before_a_bearing() -> None:
 
     steps = [math.remainder(b - a, 2 * math.pi) for a, b in itertools.pairwise(cmds)]
     assert all(s == pytest.approx(0.34 / HebMilling.LOITER_MIN_M) for s in steps)  # circling
+
+
+def _loiter_turns(c: object, times: list[float]) -> float:
+    """Total heading turned by a controller's loiter over ticks at ``times`` (None: unchanged)."""
+    cmd: float | None = None
+    first: float | None = None
+    total = 0.0
+    for t in times:
+        new = c.on_tick(t, 0.0 if cmd is None else cmd)  # type: ignore[attr-defined]
+        if new is None:
+            continue
+        if cmd is not None:
+            total += math.remainder(new - cmd, 2 * math.pi)
+        cmd = new
+        if first is None:
+            first = new
+    return total
+
+
+@pytest.mark.parametrize("behaviour", ["heb-fencing", "rvb-fencing", "heb-milling"])
+def test_loiter_turns_by_time_not_by_call(behaviour: str) -> None:
+    """The loiter before the first range (fencing guard, HEB Milling's start) turns u / R per
+    second of time: called twice at one instant (a tick and a range, two timers) it turned a
+    whole second's worth more each time (``dt = ... else 1.0``)."""
+    from agent.controllers import HebFencing, HebMilling, KeepHeading, RvbFencingTurnBack
+
+    shape = parse_shape("circle:30")
+
+    def make() -> object:
+        if behaviour == "heb-fencing":
+            return HebFencing(shape, inside=KeepHeading(), guard=True, speed_mps=0.34)
+        if behaviour == "rvb-fencing":
+            return RvbFencingTurnBack(30.0, inside=KeepHeading(), guard=True, speed_mps=0.34)
+        return HebMilling(shape, track=True, speed_mps=0.34, start="loiter")
+
+    once = [float(t) for t in range(6)]
+    twice = [t for t in once for _ in range(2)]
+    half = [0.5 * k for k in range(11)]  # the same 5 s in half-second calls
+    want = _loiter_turns(make(), once)
+    assert want == pytest.approx(5 * 0.34 / 1.2)
+    assert _loiter_turns(make(), twice) == pytest.approx(want)
+    assert _loiter_turns(make(), half) == pytest.approx(want)
