@@ -37,6 +37,9 @@ BEHAVIOURS = ("rvb-fencing", "heb-fencing", "rvb-milling", "heb-milling")
 CIRCLES = ("circle:10", "circle:20", "circle:30", "circle:60")
 OTHERS = ("square:60", "star:30,10", "ellipse:40,20")
 LOSSES = (0.0, 0.1, 0.3)
+# The order of the events of one instant: the distributed lockstep run's, the lead's choice of
+# the in-process default; passed explicitly so that the grid does not depend on that default.
+ORDER = "lockstep"
 
 
 def run_one(job: dict[str, Any]) -> dict[str, Any]:
@@ -47,7 +50,7 @@ def run_one(job: dict[str, Any]) -> dict[str, Any]:
             "seed": job["seed"], "duration_s": job["duration"],
             "channel.loss_base": job["loss"], "output.figure": False}
     t0 = time.perf_counter()
-    met = run_scenario(load(None, over)).metrics
+    met = run_scenario(load(None, over), order=job.get("order", ORDER)).metrics
     wall = time.perf_counter() - t0
     run, c = met["run"], met["counters"]
     fs = sum(c["failsafe_time_s_per_agent"].values()) / (job["agents"] * job["duration"])
@@ -92,7 +95,7 @@ def explain(behaviour: str, shape: str, agents: int, loss: float, seed: int,
     for kv in sets:
         k, v = kv.split("=", 1)
         over[k] = cli_value(v)
-    res = run_scenario(load(None, over))
+    res = run_scenario(load(None, over), order=ORDER)
     svc.AgentService._act = act  # type: ignore[method-assign]
     per = res.metrics["per_agent"]
     fencing = behaviour.endswith("fencing")
@@ -127,12 +130,13 @@ def jobs_for(a: argparse.Namespace) -> list[dict[str, Any]]:
                 for loss in LOSSES:
                     for seed in range(1, a.seeds + 1):
                         jobs.append({"behaviour": b, "shape": shape, "agents": n, "loss": loss,
-                                     "seed": seed, "duration": a.duration})
+                                     "seed": seed, "duration": a.duration, "order": ORDER})
         if a.big:
             for loss in (0.0, 0.1):
                 for seed in (1, 2):
                     jobs.append({"behaviour": b, "shape": "circle:30", "agents": a.big,
-                                 "loss": loss, "seed": seed, "duration": a.duration})
+                                 "loss": loss, "seed": seed, "duration": a.duration,
+                                 "order": ORDER})
     return jobs
 
 
@@ -224,9 +228,9 @@ def main() -> None:
         if log.exists():
             for line in log.read_text().splitlines():
                 r = json.loads(line)
-                done.add((*_key(r), r["seed"], r["duration"]))
+                done.add((*_key(r), r["seed"], r["duration"], r.get("order", "asyncio")))
         jobs = [j for j in jobs if (j["behaviour"], j["shape"], j["agents"], j["loss"],
-                                    j["seed"], j["duration"]) not in done]
+                                    j["seed"], j["duration"], j["order"]) not in done]
         # Seed by seed, so that a grid stopped early has every cell with fewer seeds.
         jobs.sort(key=lambda j: (j["seed"], -j["agents"]))
         t0 = time.perf_counter()
@@ -238,7 +242,8 @@ def main() -> None:
                 print(f"\r{i}/{len(jobs)} runs, {time.perf_counter() - t0:.0f} s", end="",
                       flush=True)
         print()
-    rows = [json.loads(line) for line in log.read_text().splitlines()]
+    rows = [r for r in map(json.loads, log.read_text().splitlines())
+            if r.get("order", "asyncio") == ORDER]
     summary = summarise(rows)
     (out / "robustness.json").write_text(json.dumps({"summary": summary}, indent=1) + "\n")
     table = markdown(summary)
