@@ -95,6 +95,20 @@ class RangeUpdate:
     # HEB only: (u_r, psi, weight) pairs to add instead of (range_rate_mps, heading_rad), e.g.
     # a Doppler and a differenced pair with inverse-variance weights (agent/range_rate.py).
     pairs: tuple[tuple[float, float, float], ...] | None = None
+    # Doppler / fused range rate (agent/range_rate.py): ``range_m`` is the own range carried to
+    # ``t`` by the integrated Doppler, not a measurement at ``t`` (``carried``); ``own_range`` is
+    # ``(t_m, r_m)`` of the new own range this update brings, if it brings one. An estimator
+    # that takes ranges as measurements takes only these: a carried range repeats the last own
+    # range plus the Doppler it already gets as pairs, with errors that grow and are correlated.
+    carried: bool = False
+    own_range: tuple[float, float] | None = None
+    # The time each of ``pairs`` belongs to (None: all at ``t``): a Doppler at its reception, a
+    # differenced rate at the middle of its interval (a cycle: 32 s with 30 agents).
+    pair_times: tuple[float, ...] | None = None
+
+    def measured(self) -> tuple[float, float] | None:
+        """The range measured by this update, ``(t_m, r_m)``, if any."""
+        return self.own_range if self.carried else (self.t, self.range_m)
 
 
 @dataclass(frozen=True)
@@ -330,7 +344,9 @@ class _FencingBase(_Base):
         if self._guard_on:
             assert self.speed_mps is not None
             self.tracker.propagate(now, ev.current_heading_rad, self.speed_mps)
-            self.tracker.on_range(ev.t, ev.range_m, prior_theta)
+            own = ev.measured()
+            if own is not None:  # not a Doppler-carried range: the mirrors need measured ones
+                self.tracker.on_range(own[0], own[1], prior_theta)
         return now
 
     def _beyond(self, t: float, margin: float = 0.0) -> bool:
@@ -804,6 +820,7 @@ class HebMilling(_HebBase, _Base):
         self.start_fix = DeadReckoning()
         self._ready_since: float | None = None  # when the tracker last got its bearing
         self._start_ranges = 0  # ranges seen by the start's dead reckoning
+        self._carried_range: tuple[float, float] | None = None  # (t, r) the last carried one
         self.predict = bool(predict)
         self.track = bool(track)
         self.range_var_m2 = _check_nonneg("range_var_m2", range_var_m2)
@@ -829,6 +846,7 @@ class HebMilling(_HebBase, _Base):
         self.start_fix.clear()
         self._ready_since = None
         self._start_ranges = 0
+        self._carried_range = None
 
     # How the tracker starts (``track``): "fit", the first well-conditioned FIFO fit (Eq. 9),
     # Alg. 4 on the FIFO estimate until then; "loiter", beyond the paper: until the tracker has a
@@ -841,6 +859,7 @@ class HebMilling(_HebBase, _Base):
     DR_THETA_VAR: ClassVar[float] = math.radians(5.0) ** 2
     DR_RESOLVED: ClassVar[float] = 0.97  # weight of the mirror hypothesis the start takes
     FIT_AFTER: ClassVar[int] = 8  # ranges of loiter after which a fit may start it all the same
+    CARRIED_MARGIN_M: ClassVar[float] = 0.3  # error allowed a Doppler-carried range (a cycle)
 
     def _loitering(self) -> bool:
         return self.track and self.start == "loiter" and self.speed_mps is not None and (
@@ -851,6 +870,11 @@ class HebMilling(_HebBase, _Base):
         last range and the worst-case distance run since, within [1.2, 6] m."""
         assert self.speed_mps is not None
         worst = self.start_fix.worst_range(t)
+        if worst is not None and self._carried_range is not None:
+            # Doppler: the carried range is a tighter bound than the last own range plus all
+            # the distance run since (a cycle is 32 s with 30 agents: 11 m).
+            t_c, r_c = self._carried_range
+            worst = min(worst, r_c + self.CARRIED_MARGIN_M + self.speed_mps * max(0.0, t - t_c))
         rho = self.LOITER_MIN_M
         if worst is not None:
             r_min = min(self.shape.r_d(k * _TAU / 72) for k in range(72))
@@ -884,7 +908,11 @@ class HebMilling(_HebBase, _Base):
         now = ev.t_now if ev.t_now is not None else ev.t
         speed = self.speed_mps or self.estimator.speed_ref or est.speed
         self.tracker.propagate(now, ev.current_heading_rad, speed)
-        self.tracker.on_range(ev.t, ev.range_m, self.range_var_m2)
+        own = ev.measured()
+        if own is not None:  # not a Doppler-carried range (its error grows between own ones,
+            # and it repeats the Doppler the tracker gets as pairs)
+            self.tracker.on_range(own[0], own[1], self.range_var_m2)
+
         half = 0.5 * ev.rate_interval_s if ev.rate_interval_s else 0.0
         # A well-conditioned FIFO fit (Eq. 9) starts the filter, and starts it again if the
         # ranges say it lost track; once it runs, each pair is its own measurement of the
@@ -913,8 +941,10 @@ class HebMilling(_HebBase, _Base):
             cmd, outside = self._command(self.tracker.theta, self.tracker.r)  # type: ignore[arg-type]
             return self._emit(cmd, outside, self.tracker.theta)
         if ev.pairs is not None:
-            for u_r, psi, w in ev.pairs:
-                self.tracker.on_rate(ev.t, u_r, psi, 1.0 / w)
+            times = ev.pair_times if ev.pair_times is not None and len(ev.pair_times) == len(
+                ev.pairs) else (ev.t,) * len(ev.pairs)
+            for (u_r, psi, w), t_pair in zip(ev.pairs, times, strict=True):
+                self.tracker.on_rate(t_pair, u_r, psi, 1.0 / w)
         elif ev.range_rate_mps is not None and ev.heading_rad is not None:
             self.tracker.on_rate(ev.t - half, ev.range_rate_mps, ev.heading_rad,
                                  self.rate_var_mps2(ev.rate_interval_s))
@@ -929,8 +959,14 @@ class HebMilling(_HebBase, _Base):
         if self.track and self.start == "loiter" and self.speed_mps is not None:
             now = ev.t_now if ev.t_now is not None else ev.t
             self.start_fix.propagate(now, ev.current_heading_rad, self.speed_mps)
-            self.start_fix.on_range(ev.t, ev.range_m)  # no fit prior: its pairs are loiter
-            self._start_ranges += 1
+            own = ev.measured()
+            if own is not None:
+                self.start_fix.on_range(*own)  # no fit prior: its pairs are loiter
+                self._start_ranges += 1
+            if ev.carried:
+                # A Doppler-carried range bounds the loiter (where the agent may be now) but is
+                # no fix for the mirror geometry (its error grows between own ranges).
+                self._carried_range = (ev.t, ev.range_m)
         if est is None:
             return self._emit(None, None, None)
         if self.track:

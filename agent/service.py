@@ -372,9 +372,12 @@ class AgentService:
         their inverse variances. The range is the own range carried to the reception time.
         """
         pairs: list[tuple[float, float, float]] = []
+        times: list[float] = []  # the time of each pair (controllers.RangeUpdate.pair_times)
         noise = self.params.rate_noise
+        own_range: tuple[float, float] | None = None
         if mine is not None and (own := self._new_own(ev, mine)) is not None:
             tm, t_prev = own
+            own_range = (tm, mine.range_m)
             self.track.on_range(tm, mine.range_m)
             if self.params.range_rate == "fused" and t_prev is not None:
                 assert mine.range_rate_mps is not None
@@ -383,6 +386,7 @@ class AgentService:
                     psi_bar, length = res
                     pairs.append((mine.range_rate_mps / length, psi_bar,
                                   noise.differenced_weight(tm - t_prev, length)))
+                    times.append(0.5 * (t_prev + tm))
         psi_rx = self.history.at(ev.t)
         d = ev.doppler_mps
         if d is not None and abs(d) > self.params.doppler_gate_mps:
@@ -392,6 +396,7 @@ class AgentService:
             self.track.on_doppler(ev.t, d)
             d -= self.track.bias  # fused: the bias the ranges show (0 otherwise)
             pairs.append((d, psi_rx, noise.doppler_weight()))
+            times.append(ev.t)
             self.doppler_updates += 1
         r = self.track.range_at(ev.t)
         if r is None or self.state != "running" or not pairs:
@@ -399,6 +404,7 @@ class AgentService:
         self._act(RangeUpdate(
             t=ev.t, range_m=r, range_rate_mps=d, heading_rad=psi_rx,
             current_heading_rad=self._current(), t_now=self.clock.now(), pairs=tuple(pairs),
+            carried=True, own_range=own_range, pair_times=tuple(times),
         ), self.track.t_anchor if self.track.t_anchor is not None else ev.t)
 
     def _act(self, upd: RangeUpdate, t_range: float) -> None:

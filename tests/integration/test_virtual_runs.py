@@ -232,8 +232,11 @@ def test_no_failsafe_while_the_floater_is_heard() -> None:
     # main: MRE 1.05 m (600 s: 3.22 m): the agents crossed the path before the tracker had a
     # bearing, and the tracker took its first rate from a loiter-free straight run
     ("circle:20", 10, {}, (0.5, 0.2, 0.2)),
-    # main: MRE 8.1 m (Doppler, 30 agents, one own range every 32 s); the target 0.5 is not met
-    ("circle:10", 30, {"channel.doppler": True, "range_rate": "doppler"}, (2.5, 0.2, 0.3)),
+    # main: MRE 8.1 m (Doppler, 30 agents, one own range every 32 s); the target 0.5 is not met.
+    # Since the tracker takes only own ranges (not the Doppler-carried ones; 30 m: 0.83 ->
+    # 0.37 m) this small circle is worse: lockstep seeds 1-8 MRE 1.4-4.6 m, sigma 0.43-0.59 m
+    # (carried: 1.0-2.1 m, sigma 0.21-0.26 m; docs/robustness.md)
+    ("circle:10", 30, {"channel.doppler": True, "range_rate": "doppler"}, (5.0, 0.2, 0.65)),
 ])
 def test_heb_milling_starts_without_crossing_the_path(shape: str, agents: int,
                                                       extra: dict[str, object],
@@ -243,10 +246,39 @@ def test_heb_milling_starts_without_crossing_the_path(shape: str, agents: int,
     # and the bearing also comes from the dead reckoning of its ranges (agent/estimator.py).
     cfg = load(None, {"behaviour": "heb-milling", "shape": shape, "agents": agents,
                       "duration_s": 300.0, "seed": 1, "output.figure": False, **extra})
-    run = run_scenario(cfg).metrics["run"]
+    run = run_scenario(cfg, order="lockstep").metrics["run"]
     mre, mu, sigma = targets
     assert run["agents_reached"] == agents
     assert run["mre_m"] <= mre and abs(run["mu_m"]) <= mu and run["sigma_m"] <= sigma, run
+
+
+@pytest.mark.parametrize("behaviour, source, agents, duration, targets", [
+    # HEB Fencing, guard on, 10 agents, 1000 s (docs/scaling.md): MRE 1.75 m (Doppler) and
+    # 2.09 m (fused) when the guard's dead reckoning took each Doppler-carried range as a
+    # measurement; 1.45 / 1.40 m with the guard off
+    ("heb-fencing", "doppler", 10, 1000.0, (1.3, None, None)),
+    ("heb-fencing", "fused", 10, 1000.0, (1.3, None, None)),
+    # HEB Milling, 30 agents, circle 30 m: MRE 0.83 m, sigma 0.205 m when the tracker took each
+    # carried range as a measurement (the issue's Doppler target: 0.5 / 0.2 / 0.2 m)
+    ("heb-milling", "doppler", 30, 300.0, (0.5, 0.2, 0.2)),
+])
+def test_doppler_carried_ranges_are_not_measurements(behaviour: str, source: str, agents: int,
+                                                     duration: float,
+                                                     targets: tuple[float, float | None,
+                                                                    float | None]) -> None:
+    # Issue 12: with a Doppler range rate the agent acts on every broadcast, with its own range
+    # carried there by the integrated Doppler. The estimators that take ranges as measurements
+    # (the fencing guard's dead reckoning, the milling tracker) now take only the own ranges
+    # (RangeUpdate.own_range), not the carried ones: their errors grow between own ranges and
+    # repeat the Doppler the estimators already get as pairs.
+    cfg = load(None, {"behaviour": behaviour, "shape": "circle:30", "agents": agents,
+                      "duration_s": duration, "seed": 1, "channel.doppler": True,
+                      "range_rate": source, "output.figure": False})
+    run = run_scenario(cfg, order="lockstep").metrics["run"]
+    mre, mu, sigma = targets
+    assert run["mre_m"] <= mre, run
+    if mu is not None:
+        assert abs(run["mu_m"]) <= mu and run["sigma_m"] <= sigma, run
 
 
 @pytest.mark.parametrize("shape, loss, seed", [

@@ -424,3 +424,25 @@ def test_loiter_turns_by_time_not_by_call(behaviour: str) -> None:
     assert want == pytest.approx(5 * 0.34 / 1.2)
     assert _loiter_turns(make(), twice) == pytest.approx(want)
     assert _loiter_turns(make(), half) == pytest.approx(want)
+
+
+def test_carried_ranges_are_not_measurements() -> None:
+    """A Doppler-carried range (``RangeUpdate.carried``) moves neither the fencing guard's dead
+    reckoning nor the milling tracker; the own range it brings (``own_range``) does, at its own
+    measurement time. (The milling start's dead reckoning takes both: see HebMilling.)"""
+    from agent.controllers import HebFencing, HebMilling, KeepHeading, RangeUpdate
+
+    shape = parse_shape("circle:30")
+    fen = HebFencing(shape, inside=KeepHeading(), guard=True, speed_mps=0.34)
+    mil = HebMilling(shape, track=True, speed_mps=0.34, start="loiter")
+    for c in (fen, mil):
+        c.on_tick(0.0, 0.0)
+        c.on_range(RangeUpdate(t=2.0, range_m=12.0, range_rate_mps=0.1, heading_rad=0.0,
+                               current_heading_rad=0.0, t_now=2.2, pairs=((0.1, 0.0, 400.0),),
+                               carried=True, own_range=(1.0, 11.9)))
+        for k in range(3, 8):  # carried ranges only, drifting (a biased Doppler)
+            c.on_range(RangeUpdate(t=float(k), range_m=12.0 + k, range_rate_mps=0.1,
+                                   heading_rad=0.0, current_heading_rad=0.0, t_now=k + 0.2,
+                                   pairs=((0.1, 0.0, 400.0),), carried=True))
+    assert fen.tracker.fix is not None and fen.tracker.fix[:2] == (1.0, 11.9)
+    assert mil.tracker.r == pytest.approx(11.9)
