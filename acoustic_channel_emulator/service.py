@@ -206,16 +206,20 @@ class VehicleSimService:
         self._sent: dict[str, tuple[float, float, float]] = {}  # node -> (t, heading, thrust)
         self._held: dict[str, tuple[float, float, float]] = {}  # the last sample not sent
         self.states_skipped = 0
+        self._cmd_nodes: dict[str, str] = {}  # command key -> its node, once checked
 
     def _apply(self, sample: Sample) -> None:
         key = sample.key
-        try:
-            node = parse_node_key(key, "vehicle", self.keys.fleet)
-            if key != self.keys.vehicle_cmd(node):
-                raise KeyRejected(key, "unexpected", "not a vehicle command")
-        except KeyRejected as e:
-            self.errors.record("bad_key", key, e)
-            return
+        node = self._cmd_nodes.get(key)
+        if node is None:
+            try:
+                node = parse_node_key(key, "vehicle", self.keys.fleet)
+                if key != self.keys.vehicle_cmd(node):
+                    raise KeyRejected(key, "unexpected", "not a vehicle command")
+            except KeyRejected as e:
+                self.errors.record("bad_key", key, e)
+                return
+            self._cmd_nodes[key] = node  # a valid command key: checked once
         try:
             if node not in self.world.index:
                 raise KeyError_(f"no simulated vehicle {node!r}")
@@ -251,7 +255,7 @@ class VehicleSimService:
 
     def _publish_truth(self, t: float) -> None:
         if self.truth_sink is not None:  # in-process run: straight to its recorder
-            self.truth_sink(t, [(n, *self.world.truth(n)) for n in self._truth_keys])
+            self.truth_sink(t, self.world.truths(self._truth_keys))
             return
         for n, key in self._truth_keys.items():
             x, y, psi, u, v = self.world.truth(n)

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 
@@ -154,6 +154,21 @@ class World:
                 self.plant.set_command(i, 0.0, float(p.heading_cmd[i]))
                 cut.append(n)
         return cut
+
+    def truths(self, nodes: Iterable[str]) -> list[tuple[str, float, float, float, float, float]]:
+        """``(node, *truth(node))`` for each of ``nodes``: the same floats, the plant read once."""
+        p = self.plant
+        xs, ys, psis, us, vs = (p.values("x"), p.values("y"), p.values("psi"), p.values("u"),
+                                p.values("v"))
+        index = self.index
+        out: list[tuple[str, float, float, float, float, float]] = []
+        for n in nodes:
+            i = index.get(n)
+            if i is None:
+                out.append((n, *self.truth(n)))
+            else:
+                out.append((n, xs[i], ys[i], psis[i], us[i], vs[i]))
+        return out
 
     def truth(self, node: str) -> tuple[float, float, float, float, float]:
         """(x, y, psi, u, v) of a node now."""

@@ -1040,7 +1040,7 @@ class LockstepOrderLoop(LockstepLoop):
         work called directly where asyncio would select with a non-zero timeout: no ``epoll``
         call per iteration when no file descriptor but the loop's own is registered (the
         in-process run). Same events in the same order as the selector path."""
-        if self._debug or len(self._selector.get_map()) > 1:  # type: ignore[attr-defined]
+        if self._debug or len(self._selector._fd_to_key) > 1:  # type: ignore[attr-defined]
             asyncio.base_events.BaseEventLoop._run_once(self)  # type: ignore[attr-defined]
             return
         sched, ready = self._scheduled, self._ready  # type: ignore[attr-defined]
