@@ -12,7 +12,10 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import random
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +28,7 @@ from common.keys import Keys
 from hsurf.simulation import Swarm, in_process, results, run_scenario
 
 DURATION_S = 120.0
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _cfg() -> Any:
@@ -92,3 +96,24 @@ def test_observers_change_no_byte_of_the_default_run(tmp_path: Path, kind: str) 
     ma, mb = (json.loads((d / "metrics.json").read_text()) for d in (a, b))
     assert mb["counters"].pop("bus_messages") > ma["counters"].pop("bus_messages")
     assert ma == mb
+
+
+
+def test_asyncio_order_stays_selectable_as_the_old_reference(tmp_path: Path) -> None:
+    """``hsurf run --order asyncio`` runs asyncio's order; plain ``hsurf run`` is lockstep's,
+    the same bytes as ``run_scenario``'s default."""
+    base = ["--agents", "2", "--duration", "30", "--set", "output.figure=false"]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    for name, extra in (("asyncio", ["--order", "asyncio"]), ("plain", [])):
+        p = subprocess.run([sys.executable, "-m", "hsurf.cli", "run", *base, *extra, "--out",
+                            str(tmp_path / name)], capture_output=True, text=True, timeout=300,
+                           cwd=tmp_path, env=env)
+        assert p.returncode == 0, p.stderr
+    run_scenario(load(None, {"agents": 2, "duration_s": 30, "output.figure": False}),
+                 tmp_path / "default")
+    traj = {n: (tmp_path / n / "trajectory.csv").read_bytes()
+            for n in ("asyncio", "plain", "default")}
+    assert traj["plain"] == traj["default"]
+    assert traj["asyncio"] != traj["plain"]  # the two orders part from t = 2 s on
+    with pytest.raises(ValueError, match="order"):
+        in_process("fifo")
