@@ -661,8 +661,13 @@ class Medium:
                 continue
             delay = d / p.sound_speed_mps
             rx = _Rx(tx, j, t + delay, end + delay, d, addressed)
-            self._modems[j].rxs.append(rx)
-            self._schedule(rx.end, "arrival", rx)
+            self._modems[j].rxs.append(rx)  # heard by j: it can collide with j's receptions
+            if addressed:
+                # Only an addressed reception has a fate to decide at its end. Another node's
+                # (a ping or an answer overheard) is only an interval in j's list, pruned with
+                # the rest; as an event of its own it made an instant at which nothing happens
+                # (with N agents, N - 2 of them per ping and per answer).
+                self._schedule(rx.end, "arrival", rx)
 
     def _fate(self, rx: _Rx) -> str | None:
         """Why ``rx`` is lost (a counter name), or None when it is received."""
@@ -688,13 +693,12 @@ class Medium:
 
     def _on_arrival(self, rx: _Rx, out: list[Output]) -> None:
         m = self._modems[rx.node]
-        if rx.addressed:
-            lost = self._fate(rx)
-            if lost is None:
-                self.counters["delivered"] += 1
-                self._deliver(rx, out)
-            else:
-                self.counters[lost] += 1
+        lost = self._fate(rx)  # (only addressed receptions are scheduled: _transmit)
+        if lost is None:
+            self.counters["delivered"] += 1
+            self._deliver(rx, out)
+        else:
+            self.counters[lost] += 1
         self._prune(m)
 
     def _deliver(self, rx: _Rx, out: list[Output]) -> None:

@@ -10,6 +10,9 @@ medians (base / new) and the issue's target. Bytecode is cached outside the tree
     git worktree add /tmp/hsurf-base <commit before the speed-up>
     python benchmarks/bench_virtual.py --base /tmp/hsurf-base --repeats 3
     python benchmarks/bench_virtual.py --base /tmp/hsurf-base --cases reproduce --repeats 1
+
+``--order lockstep`` gives the ``run`` cases ``--order lockstep``: against a tree from before the
+default became lockstep (25461cc), so that both trees run the same order.
 """
 
 from __future__ import annotations
@@ -70,8 +73,13 @@ def main() -> None:
                     help=f"comma-separated, of {', '.join(CASES)}")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--keep", type=Path, help="copy every run's output folder here")
+    ap.add_argument("--order", choices=("asyncio", "lockstep"),
+                    help="give the run cases this --order (both trees must have it; default: "
+                         "each tree's own default; since 25461cc that is lockstep)")
     a = ap.parse_args()
     names = a.cases.split(",")
+    cases = {n: ([*args, "--order", a.order] if a.order and args[0] == "run" else args, *rest)
+             for n, (args, *rest) in CASES.items()}
     trees = {"base": a.base.resolve(), "new": a.new.resolve()}
     res: dict[str, dict[str, list[tuple[float, float]]]] = {n: {"base": [], "new": []}
                                                              for n in names}
@@ -86,13 +94,14 @@ def main() -> None:
                 order = ("base", "new") if rep % 2 == 0 else ("new", "base")
                 for label in order:
                     out = tmp / f"{n}-{label}-{rep}"
-                    res[n][label].append(run_once(trees[label], CASES[n][0], out,
+                    res[n][label].append(run_once(trees[label], cases[n][0], out,
                                                   tmp / f"pyc-{label}"))
                     load.append(os.getloadavg()[0])
                     if a.keep is not None:
                         shutil.copytree(out, a.keep / out.name, dirs_exist_ok=True)
     print(f"# {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; "
-          f"{a.repeats} interleaved repeats; load average {min(load):.1f}-{max(load):.1f}")
+          f"{a.repeats} interleaved repeats; load average {min(load):.1f}-{max(load):.1f}; "
+          f"order {a.order or 'each tree default'}")
     print("| case | target | wall base (s) | wall new (s) | wall ratio | CPU base (s) "
           "| CPU new (s) | CPU ratio |")
     print("|---|---|---|---|---|---|---|---|")
