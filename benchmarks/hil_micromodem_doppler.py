@@ -43,10 +43,14 @@ def _overrides(a: argparse.Namespace, seed: int) -> dict[str, Any]:
 
 def _hsurf_run(a: argparse.Namespace, seed: int, out: Path) -> dict[str, Any]:
     """``hsurf run`` of the scenario the HIL run runs (``hsurf.hil.modem_scenario``: the
-    Micro-Modem's Doppler resolution and status mini-packet airtime), by ``--set``."""
+    Micro-Modem's Doppler resolution, status mini-packet airtime, reception latency and status
+    polls), by ``--set``."""
     cfg = modem_scenario(load(None, _overrides(a, seed)), "micromodem")
     sets = [x for kv in a.set for x in ("--set", kv)]
     sets += [x for k, v in cfg.channel.items() for x in ("--set", f"channel.{k}={v!r}")]
+    # the Micro-Modem Floater's status polls (modem_scenario: scheduler.poll_every 10), which the
+    # HIL Floater makes too (hsurf.hil.prepare writes it into its [modem] status_poll_every)
+    sets += ["--set", f"scheduler.poll_every={cfg.scheduler.poll_every}"]
     subprocess.run([sys.executable, "-m", "hsurf.cli", "run", "--agents", "3", "--profile",
                     a.profile, "--range-rate", a.range_rate, "--shape", a.shape, "--duration",
                     str(a.duration), "--seed", str(seed), "--out", str(out), *sets],
