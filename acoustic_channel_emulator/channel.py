@@ -29,8 +29,14 @@ Physics
   before the first resolved is rejected (``busy: ping pending``); data may be sent meanwhile.
   With ``status_airtime_s`` (a modem that sends the status after its answer, as a Micro-Modem's
   mini-packet) an answer that carries a reply payload lasts that much longer.
+  With ``status_gap_s`` the status starts that long after the answer (the pinged host's
+  reaction; the water counts as held meanwhile) and with ``status_rx_latency_s`` the pinger's
+  host has the range that long after the status ended (the modem's lines).
   With ``rx_latency_s`` / ``rx_latency_per_byte_s`` a received data packet reaches the host that
   much after its end (the modem's decoding and serial lines), still dated at its end.
+  With ``tx_latency_s`` / ``tx_latency_per_byte_s`` (data) and ``ping_latency_s`` a requested
+  packet starts in the water that long after the request (the host's lines to its modem first),
+  the modem busy from the request; a cycle init of a given airtime (a poll) has none.
   During its turnaround a modem is committed to its answer and rejects transmit requests
   (``busy: answering ping``); a ping received while it is committed is not answered.
 * Broadcasts are delivered to every node that receives them; unicasts only to ``dst`` (the others'
@@ -150,6 +156,11 @@ _FLOAT_RULES: dict[str, tuple[Callable[[float], bool], str]] = {
     "status_airtime_s": (_non_negative, "a finite number >= 0"),
     "rx_latency_s": (_non_negative, "a finite number >= 0"),
     "rx_latency_per_byte_s": (_non_negative, "a finite number >= 0"),
+    "tx_latency_s": (_non_negative, "a finite number >= 0"),
+    "tx_latency_per_byte_s": (_non_negative, "a finite number >= 0"),
+    "ping_latency_s": (_non_negative, "a finite number >= 0"),
+    "status_gap_s": (_non_negative, "a finite number >= 0"),
+    "status_rx_latency_s": (_non_negative, "a finite number >= 0"),
 }
 _BOOL_FIELDS = ("doppler",)
 
@@ -197,6 +208,17 @@ class ChannelProfile:
     # plus per payload byte. The event is still dated at the packet's end. 0: at once.
     rx_latency_s: float = 0.0
     rx_latency_per_byte_s: float = 0.0
+    # From a host's request to the packet's start in the water: the lines the host and the
+    # modem exchange first (a Micro-Modem's $CCCYC, $CACYC, $CADRQ and $CCTXD, two hex digits a
+    # payload byte), fixed plus per payload byte; the modem is busy from the request. 0: at once.
+    tx_latency_s: float = 0.0
+    tx_latency_per_byte_s: float = 0.0
+    ping_latency_s: float = 0.0  # the same for a ping (a Micro-Modem's $CCMPC line)
+    # With status_airtime_s: from the end of the answer to the start of the status packet (the
+    # pinged host's reaction: a Micro-Modem's $CAMPA line, its driver's wait, its $CCMUC line),
+    # and from the status's end to the pinger's host having it ($CARXP and $CAMUA lines).
+    status_gap_s: float = 0.0
+    status_rx_latency_s: float = 0.0
 
     def __post_init__(self) -> None:
         for name in _FLOAT_RULES:  # accept ints for float fields, as TOML and CLIs give them
@@ -503,6 +525,8 @@ class Medium:
                 self._on_timeout(obj, out)
             elif kind == "deliver":
                 out.append(obj)
+            elif kind == "start":  # a request's packet after the host's lines (tx_latency_s)
+                self._transmit(et, *obj)
         self._now = t
         return out
 
@@ -584,23 +608,33 @@ class Medium:
         if t < m.answer_until:
             return self._error(t, node, "busy: answering ping", "busy_rejects")
         exchange: _Exchange | None = None
+        p = self.profile
         if kind == "ping":
             if m.exchange is not None:
                 return self._error(t, node, "busy: ping pending", "busy_rejects")
             assert dst is not None
             exchange = _Exchange(src=node, dst=dst, start=t)
             m.exchange = exchange
-            wait = self.profile.ping_timeout_s if timeout_s is None else max(0.0, timeout_s)
+            wait = p.ping_timeout_s if timeout_s is None else max(0.0, timeout_s)
             self._schedule(t + wait, "timeout", exchange)
-            airtime = self.profile.ping_airtime_s
+            airtime = p.ping_airtime_s
             payload = b""
+            lag = p.ping_latency_s
         else:
-            airtime = (self.profile.data_airtime(len(payload)) if airtime_s is None
+            # A packet of the modem's own frames (not a cycle init of a given airtime) waits
+            # for the host's lines first.
+            lag = (p.tx_latency_s + p.tx_latency_per_byte_s * len(payload)
+                   if airtime_s is None else 0.0)
+            airtime = (p.data_airtime(len(payload)) if airtime_s is None
                        else max(0.0, airtime_s))
             if kind == "broadcast":
                 dst = None
         out = [Output(node, "status", ModemStatus(state="busy", t=t, reason=f"tx {kind}"))]
-        self._transmit(t, node, kind, dst, payload, airtime, exchange)
+        if lag > 0:
+            m.tx_until = t + lag + airtime  # busy from the request on
+            self._schedule(t + lag, "start", (node, kind, dst, payload, airtime, exchange))
+        else:
+            self._transmit(t, node, kind, dst, payload, airtime, exchange)
         return out
 
     # -- internals -----------------------------------------------------------------------------
@@ -712,7 +746,8 @@ class Medium:
             pr = self._pos(node)
             tx.exchange.d_forward = math.hypot(pr[0] - tx.src_pos[0], pr[1] - tx.src_pos[1])
             m.answer_until = now + p.turnaround_s + p.ping_airtime_s + (
-                p.status_airtime_s if m.reply else 0.0)
+                p.status_airtime_s + (p.status_gap_s if p.status_airtime_s else 0.0)
+                if m.reply else 0.0)
             out.append(Output(node, "ping", PingEvent(src=tx.src, t=now)))
             self._schedule(now + p.turnaround_s, "answer", (node, tx.exchange))
         elif tx.kind == "answer":
@@ -740,7 +775,11 @@ class Medium:
                 travel_time_s=2 * r / c,
                 payload=tx.payload or None,
             )
-            out.append(Output(node, "range", msg))
+            if tx.payload and p.status_airtime_s and p.status_rx_latency_s > 0:
+                # the status packet's lines at the pinger's host come first
+                self._schedule(now + p.status_rx_latency_s, "deliver", Output(node, "range", msg))
+            else:
+                out.append(Output(node, "range", msg))
         else:
             doppler = self._doppler(rx) if p.doppler else None
             if tx.kind == "unicast":
@@ -836,7 +875,9 @@ class Medium:
         p = self.profile
         # A modem that sends the status after its answer (status_airtime_s) holds the water
         # that much longer; the pinger has the range once both are in.
-        airtime = p.ping_airtime_s + (p.status_airtime_s if m.reply else 0.0)
+        airtime = p.ping_airtime_s + (
+            p.status_airtime_s + (p.status_gap_s if p.status_airtime_s else 0.0)
+            if m.reply else 0.0)
         self._transmit(now, node, "answer", ex.src, m.reply, airtime, ex)
 
     def _on_timeout(self, ex: _Exchange, out: list[Output]) -> None:

@@ -244,9 +244,13 @@ class DeviceHub:
     def __init__(self, clock: Clock, world: World, profile: ChannelProfile,
                  rng: np.random.Generator) -> None:
         self.clock, self.world, self.profile = clock, world, profile
-        # Micro-Modem packets hold up to 8 frames of 256 bytes. The emulated modems decode and
-        # print what they receive themselves: no reception latency of the channel model's.
-        water = dataclasses.replace(profile, rx_latency_s=0.0, rx_latency_per_byte_s=0.0)
+        # Micro-Modem packets hold up to 8 frames of 256 bytes. The emulated modems read their
+        # hosts' lines, decode and print what they receive themselves, and their hosts send
+        # the status after a ping answer: none of the channel model's latencies of those.
+        water = dataclasses.replace(profile, rx_latency_s=0.0, rx_latency_per_byte_s=0.0,
+                                    tx_latency_s=0.0, tx_latency_per_byte_s=0.0,
+                                    ping_latency_s=0.0, status_gap_s=0.0,
+                                    status_rx_latency_s=0.0)
         self.medium = Medium(water, world.nodes, rng, world.position, world.velocity,
                              max_payload_bytes=mm.MAX_FRAME_BYTES * 8)
         self._handlers: dict[str, Callable[[Output], None]] = {}
@@ -643,6 +647,35 @@ class MicroModemModemDevice(_ModemDevice):
                  + dev.send(mm.ReceivedData(1, 0, False, 1, b"\x00")) + dev.send(stats))
         byte_s = 10.0 / baudrate
         return cls.DECODE_S + (len(lines) - 2) * byte_s, 2 * byte_s
+
+    @classmethod
+    def tx_latency(cls, baudrate: int = 19200) -> tuple[float, float, float]:
+        """From a host's request to its packet's start in the water, as this emulated modem
+        and a host that answers at once give it: ``(fixed s, s per payload byte, ping s)``.
+        A one-frame packet: the host's ``$CCCYC``, the modem's ``$CACYC`` and ``$CADRQ``, the
+        host's ``$CCTXD`` (two hex digits a byte); a ping: the host's ``$CCMPC``; at
+        ``baudrate``, 10 bits a byte (the channel model's ``tx_latency_s``,
+        ``tx_latency_per_byte_s`` and ``ping_latency_s``, ``hsurf.hil.modem_scenario``)."""
+        host, dev = mm.MicroModemParser(), mm.MicroModemDevice()
+        cyc = mm.CycleInit(1, 0, 1, False, 1)
+        one = host.send(mm.TxData(1, 0, False, b"\x00"))
+        lines = (host.send(cyc) + dev.send(cyc)
+                 + dev.send(mm.DataRequest(_hhmmss(), 1, 0, False, mm.RATES[1][0], 1)))
+        byte_s = 10.0 / baudrate
+        return ((len(lines) + len(one) - 2) * byte_s, 2 * byte_s,
+                len(host.send(mm.Ping(1, 2))) * byte_s)
+
+    @classmethod
+    def status_lines(cls, baudrate: int = 19200) -> tuple[float, float]:
+        """A status mini-packet after a ping answer: ``(s on the pinged modem's line before
+        it is sent, s on the pinger's after it arrived)``: the modem's ``$CAMPA`` and its host's
+        ``$CCMUC``; then ``$CARXP`` and ``$CAMUA`` at the pinger, at ``baudrate``."""
+        host, dev = mm.MicroModemParser(), mm.MicroModemDevice()
+        mini = mm.MiniPacket(2, 1, 0x1FFF)
+        byte_s = 10.0 / baudrate
+        before = len(dev.send(mm.PingReceived(1, 2))) + len(host.send(mini))
+        after = len(dev.send(mm.RxStarted(mm.PACKET_FSK_MINI))) + len(dev.send(mini))
+        return before * byte_s, after * byte_s
 
     def __init__(self, *a: Any, baudrate: int | None = 19200, **kw: Any) -> None:
         super().__init__(*a, **kw)

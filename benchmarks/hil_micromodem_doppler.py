@@ -62,8 +62,9 @@ def _hil(a: argparse.Namespace, seed: int, out: Path) -> dict[str, Any]:
     cfg = load(None, _overrides(a, seed))
     for attempt in range(3):
         try:
-            return run_distributed(cfg, out / f"try{attempt}", time_scale=a.scale,
-                                   start_delay_s=40.0, hil="micromodem")
+            d = out / f"try{attempt}"
+            return run_distributed(cfg, d, time_scale=a.scale, start_delay_s=40.0,
+                                   hil="micromodem", record=d / "bus.mcap" if a.record else None)
         except Exception as e:  # the nodes not up in time on a loaded machine: try again
             if "stopped by SIG" in str(e):  # stopped by hand: stop
                 raise SystemExit(f"seed {seed}: {e}") from e
@@ -82,6 +83,8 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                     help="a scenario override for both runs, as hsurf run --set")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--record", action="store_true",
+                    help="record every bus sample of each HIL run to <out>/hil-N/tryK/bus.mcap")
     a = ap.parse_args()
     root = Path(a.out or tempfile.mkdtemp(prefix="hil-mm-"))
     runs, hils = [], []

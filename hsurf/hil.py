@@ -56,6 +56,14 @@ def modem_scenario(cfg: ScenarioConfig, modem: str) -> ScenarioConfig:
       modem's decoding and its ``$CACYC``, ``$CARXD`` and ``$CACST`` lines at 19200 baud
       (:meth:`~acoustic_channel_emulator.devices.MicroModemModemDevice.rx_latency`), as it does
       over the serial drivers;
+    * ``tx_latency_s`` / ``tx_latency_per_byte_s`` / ``ping_latency_s``: a packet starts in the
+      water after the host's lines to its modem and the modem's requests for them
+      (:meth:`~acoustic_channel_emulator.devices.MicroModemModemDevice.tx_latency`: a 64-byte
+      broadcast 0.115 s after its request at 19200 baud, a ping 8 ms);
+    * ``status_gap_s`` / ``status_rx_latency_s``: the status mini-packet leaves after the
+      pinged host read ``$CAMPA``, waited ``MicroModemDriver.status_write_margin_s`` and wrote
+      ``$CCMUC``, and reaches the pinger's host after ``$CARXP`` and ``$CAMUA``
+      (:meth:`~acoustic_channel_emulator.devices.MicroModemModemDevice.status_lines`);
     * ``scheduler.poll_every``: the Floater polls agents' whole status as it does on
       Micro-Modems (``MicroModemDriver.status_poll_every``, 10 cycles), which the in-process
       emulator serves too; the HIL Floater's configuration says the same (:func:`prepare`).
@@ -74,6 +82,18 @@ def modem_scenario(cfg: ScenarioConfig, modem: str) -> ScenarioConfig:
     if p.rx_latency_s < fixed:
         channel["rx_latency_s"] = round(fixed, 6)
         channel["rx_latency_per_byte_s"] = round(per_byte, 6)
+    fixed, per_byte, ping = MicroModemModemDevice.tx_latency(HIL_BAUDRATE)
+    if p.tx_latency_s < fixed:
+        channel["tx_latency_s"] = round(fixed, 6)
+        channel["tx_latency_per_byte_s"] = round(per_byte, 6)
+    if p.ping_latency_s < ping:
+        channel["ping_latency_s"] = round(ping, 6)
+    before, after = MicroModemModemDevice.status_lines(HIL_BAUDRATE)
+    gap = before + MicroModemDriver.status_write_margin_s
+    if p.status_gap_s < gap:
+        channel["status_gap_s"] = round(gap, 6)
+    if p.status_rx_latency_s < after:
+        channel["status_rx_latency_s"] = round(after, 6)
     out = cfg if channel == cfg.channel else dataclasses.replace(cfg, channel=channel)
     if not cfg.scheduler.poll_every:
         out = dataclasses.replace(out, scheduler=dataclasses.replace(

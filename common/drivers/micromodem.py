@@ -117,6 +117,8 @@ class MicroModemDriver(SerialModemDriver):
     # Waited for an agent's status mini-packet beyond its airtime and travel: two serial lines
     # and the pinged host's reaction.
     status_margin_s = 0.3
+    # The pinged host writes its status mini-packet this long after its modem's answer ended.
+    status_write_margin_s = 0.02
     # From the end of a received packet to its first decoded line ($CACYC): the emulated
     # modem's; a receptions' time (rx/broadcast t, the agents' heading at reception and the age
     # of their ranges) is its end, so measure your modem's if it differs.
@@ -385,7 +387,7 @@ class MicroModemDriver(SerialModemDriver):
             return
         cmd = self.codec.send(mm.MiniPacket(self.address, pinger, bits))
         # After the modem's own answer: turnaround plus its airtime, and a little margin.
-        wait = self.turnaround_s + self.settings.reply_airtime_s + 0.02
+        wait = self.turnaround_s + self.settings.reply_airtime_s + self.status_write_margin_s
         self.later(wait, lambda: self._write_status(cmd))
 
     def _write_status(self, cmd: bytes) -> None:

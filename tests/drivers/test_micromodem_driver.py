@@ -315,3 +315,94 @@ def test_the_emulated_modem_reads_host_lines_at_its_baud_rate() -> None:
         await b.close()
 
     run_bench(main)
+
+
+def _model_timing(nbytes: int) -> dict[str, float]:
+    """The channel model of ``hsurf run`` of a Micro-Modem swarm (``hsurf.hil.modem_scenario``,
+    pool profile): when a broadcast and a ping start after their requests, and, after a ping
+    answer, when the status mini-packet starts and when the pinger's host has the range."""
+    import numpy as np
+
+    from acoustic_channel_emulator.channel import Medium, get_profile
+    from common.config import load
+    from hsurf.hil import modem_scenario
+
+    cfg = modem_scenario(load(None, {"profile": "pool", "agents": 1}), "micromodem")
+    prof = get_profile(cfg.profile, **{**cfg.channel, "range_noise_std_m": 0.0})
+    where = {"floater": (0.0, 0.0), "agent1": (30.0, 40.0)}
+    med = Medium(prof, list(where), np.random.default_rng(1), where.__getitem__,
+                 lambda n: (0.0, 0.0))
+    starts: list[tuple[float, str]] = []
+    orig = med._transmit
+
+    def spy(t: float, src: str, kind: str, *a: Any) -> None:
+        starts.append((t, kind))
+        orig(t, src, kind, *a)
+
+    med._transmit = spy  # type: ignore[method-assign]
+    got: list[tuple[float, Any]] = []
+
+    def run(t: float, *req: Any, **kw: Any) -> None:
+        got.extend((t, o) for o in med.request(t, *req, **kw))
+        while (nt := med.next_time()) is not None:
+            got.extend((nt, o) for o in med.advance(nt))
+
+    run(1.0, "floater", "broadcast", payload=bytes(nbytes))
+    run(5.0, "agent1", "reply", payload=b"\x01\x02\x03\x04\x05\x06")
+    run(5.0, "floater", "ping", "agent1", timeout_s=2.0)
+    (t_range, rng), = [(t, o.message) for t, o in got if o.kind == "range"]
+    t_answer = rng.t
+    status = t_answer + prof.ping_airtime_s + getattr(prof, "status_gap_s", 0.0)  # (before: none)
+    return {"broadcast": starts[0][0] - 1.0, "ping": starts[1][0] - 5.0,
+            "status_gap": status - (t_answer + prof.ping_airtime_s),
+            "range_after_status": t_range - (status + prof.status_airtime_s)
+            - rng.travel_time_s / 2}
+
+
+@pytest.mark.parametrize("nbytes", [17, 64])
+def test_packets_leave_as_late_as_the_channel_model_says(nbytes: int) -> None:
+    """hsurf run of a Micro-Modem swarm (``hsurf.hil.modem_scenario``) starts a broadcast, a
+    ping and the status mini-packet after a ping answer as late as the serial driver and the
+    emulated modem do (the host's lines at 19200 baud first), and the pinger's host has the
+    range as late, within 2 ms. Before, the model started each at once: a 64-byte broadcast
+    0.115 s early, a HIL slot 0.2 s longer than hsurf run's (docs/benchmarks.md)."""
+    async def main(loop: VirtualTimeLoop) -> None:
+        b = Bench(loop)
+        b.modem("floater")
+        b.modem("agent1")
+        med = b.hub.medium
+        starts: list[tuple[float, str]] = []
+        orig = med._transmit
+
+        def spy(t: float, src: str, kind: str, *a: Any) -> None:
+            starts.append((t, kind))
+            orig(t, src, kind, *a)
+
+        med._transmit = spy  # type: ignore[method-assign]
+        bc = b.bus.subscribe(b.keys.modem_rx("agent1", "broadcast"))
+        rng = b.bus.subscribe(b.keys.modem_rx("floater", "range"))
+        await asyncio.sleep(1.0)
+        t0 = b.clock.now()
+        b.put("floater", "broadcast", m.BroadcastRequest(payload=bytes(nbytes)))
+        await next_sample(bc)
+        bcast = starts[-1][0] - t0
+        st = acoustic.StatusReply(behaviour=acoustic.BEHAVIOURS[2], state=acoustic.AGENT_STATES[1],
+                                  cmd_seq=7, heading_rad=1.0, depth_m=2.0, flags=1)
+        b.put("agent1", "reply", m.ReplyPayload(payload=acoustic.encode_status(st)))
+        await asyncio.sleep(1.5)
+        starts.clear()
+        t0 = b.clock.now()
+        b.put("floater", "ping", m.PingRequest(dst="agent1", timeout_s=2.0))
+        ev = m.decode(m.RangeEvent, (await next_sample(rng)).payload)
+        t_range = b.clock.now()
+        assert ev.payload  # the status came with it
+        (t_ping, _), (t_ans, _), (t_status, kind) = starts
+        assert kind == "unicast"  # the mini-packet
+        air = b.profile.ping_airtime_s
+        rig = {"broadcast": bcast, "ping": t_ping - t0, "status_gap": t_status - (t_ans + air),
+               "range_after_status": t_range - (t_status + air) - ev.travel_time_s / 2}
+        model = _model_timing(nbytes)
+        assert all(abs(rig[k] - model[k]) < 0.002 for k in rig), (rig, model)
+        await b.close()
+
+    run_bench(main)

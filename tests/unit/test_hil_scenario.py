@@ -27,6 +27,11 @@ def test_micromodems_report_doppler_to_a_tenth_and_the_agents_know_it() -> None:
     assert hil.channel["rx_latency_s"] == round(fixed, 6)
     assert hil.channel["rx_latency_per_byte_s"] == round(per_byte, 6)
     assert 0.25 < fixed < 0.35 and per_byte == pytest.approx(2 * 10 / 19200)
+    # A packet leaves after the host's lines to its modem (tests/drivers: as the driver's).
+    fixed, per_byte, ping = MicroModemModemDevice.tx_latency(19200)
+    assert (hil.channel["tx_latency_s"], hil.channel["ping_latency_s"]) == (
+        round(fixed, 6), round(ping, 6))
+    assert 0.04 < fixed < 0.06 and 0.005 < ping < 0.01
     # The Floater polls agents' whole status as on Micro-Modems.
     assert hil.scheduler.poll_every == 10
     # The same scenario as `hsurf run` with those fields as --set.
@@ -40,8 +45,11 @@ def test_other_modems_and_coarser_or_no_doppler_are_left_as_they_are() -> None:
     assert modem_scenario(pool, "s2c") is pool
     coarse = load(None, {"profile": "pool", "channel.doppler_resolution_mps": 0.2,
                          "channel.status_airtime_s": 0.3, "channel.rx_latency_s": 0.5,
+                         "channel.tx_latency_s": 0.1, "channel.ping_latency_s": 0.01,
+                         "channel.status_gap_s": 0.05, "channel.status_rx_latency_s": 0.02,
                          "scheduler.poll_every": 3})
     assert modem_scenario(coarse, "micromodem") is coarse
-    paper = load(None, {})  # Doppler off, pings of no airtime: only the reception latency
-    assert set(modem_scenario(paper, "micromodem").channel) == {"rx_latency_s",
-                                                                "rx_latency_per_byte_s"}
+    paper = load(None, {})  # Doppler off, pings of no airtime: only the serial lines
+    assert set(modem_scenario(paper, "micromodem").channel) == {
+        "rx_latency_s", "rx_latency_per_byte_s", "tx_latency_s", "tx_latency_per_byte_s",
+        "ping_latency_s", "status_gap_s", "status_rx_latency_s"}
