@@ -135,7 +135,7 @@ def cmd_reproduce(a: argparse.Namespace) -> int:
     load(None, {"duration_s": a.duration})  # the bounds of every scenario's duration
     check_out_dir(a.out)
     reproduce_paper(Path(a.out), seeds=a.seeds, duration_s=a.duration, jobs=a.jobs,
-                    cluster=a.cluster, progress=not a.quiet)
+                    cluster=a.cluster, progress=not a.quiet, order=a.order)
     print(f"wrote {a.out}/results.json, paper.md, results.csv and figures/")
     return 0
 
@@ -149,7 +149,8 @@ def cmd_sweep(a: argparse.Namespace) -> int:
         raise ConfigError("--jobs", a.jobs, "the cluster's workers decide; give --jobs or "
                                             "--cluster, not both")
     spec = build_spec(file=a.file, scenario=a.scenario, base=_overrides(a), vary=a.vary,
-                      seeds=a.seeds, samples=a.samples, random_seed=a.random_seed)
+                      seeds=a.seeds, samples=a.samples, random_seed=a.random_seed,
+                      order=a.order)
     if a.check:
         runs = expand(spec)
         print(f"hsurf sweep: {len(runs)} runs ({len(runs) // max(1, len(spec.seeds))} points x "
@@ -166,12 +167,21 @@ def cmd_sweep(a: argparse.Namespace) -> int:
     return 1 if res.failed else 0
 
 
+def _order_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--order", choices=("lockstep", "asyncio"), default="lockstep",
+                   help="order of the events of one instant: lockstep (default), that of hsurf "
+                        "sim, which writes the same trajectory.csv and metrics, byte for byte; "
+                        "or asyncio's, the order of the results before lockstep became the "
+                        "default (docs/distributed.md)")
+
+
 def _sweep_parser(sub: Any) -> None:
     sw = sub.add_parser("sweep", help="a scenario over axes of fields x seeds, every core or Dask",
                         description="Run a base scenario (SCENARIO.toml and the options of hsurf "
                                     "run) over axes of any fields times seeds; docs/sweeps.md.")
     _scenario_args(sw)
     sw.add_argument("--file", metavar="SWEEP.toml", help="a sweep file (base, axes, seeds)")
+    _order_arg(sw)
     sw.add_argument("--vary", action="append", default=[], metavar="FIELD=V1,V2,...",
                     help="an axis over a field named as in --set (repeatable); FIELD=LO..HI a "
                          "random range (with --samples), FIELD=LO..HI:N N values")
@@ -744,11 +754,7 @@ def parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="one scenario in one process under virtual time")
     _scenario_args(r)
     r.add_argument("--out", default="out/run", metavar="DIR")
-    r.add_argument("--order", choices=("lockstep", "asyncio"), default="lockstep",
-                   help="order of the events of one instant: lockstep (default), that of hsurf "
-                        "sim, which writes the same trajectory.csv and metrics, byte for byte; "
-                        "or asyncio's, the order of the results before lockstep became the "
-                        "default (docs/distributed.md)")
+    _order_arg(r)
     r.set_defaults(func=cmd_run)
     sm = sub.add_parser("sim", help="the scenario as separate processes over Zenoh")
     _scenario_args(sm)
@@ -789,6 +795,7 @@ def parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", default="out/paper", metavar="DIR")
     rp.add_argument("--seeds", type=int, default=9, help="seeds per row (median reported)")
     rp.add_argument("--duration", type=_finite, default=1000.0)
+    _order_arg(rp)
     rp.add_argument("--jobs", type=int, help="local worker processes (default: every core)")
     rp.add_argument("--cluster", metavar="ADDRESS", help="run on a Dask cluster, e.g. "
                                                          "tcp://10.0.0.5:8786 (docs/sweeps.md)")

@@ -98,21 +98,22 @@ def _fmt(v: Any) -> str:
 
 
 def paper_sweep(*, seeds: int = 5, duration_s: float = 1000.0,
-                rows: tuple[Row, ...] = ROWS) -> SweepSpec:
+                rows: tuple[Row, ...] = ROWS, order: str = "lockstep") -> SweepSpec:
     """The rows as a sweep: one case per row, ``seeds`` seeds each."""
     cases = tuple({"name": r.id, "behaviour": r.behaviour, "shape": r.shape, "agents": r.agents,
                    **r.overrides} for r in rows)
     return SweepSpec(base={"duration_s": duration_s}, cases=cases,
-                     seeds=tuple(range(1, seeds + 1)))
+                     seeds=tuple(range(1, seeds + 1)), order=order)
 
 
 def reproduce_paper(out: Path, *, seeds: int = 5, duration_s: float = 1000.0,
                     jobs: int | None = None, cluster: str | None = None,
-                    rows: tuple[Row, ...] = ROWS, progress: bool = True) -> list[dict[str, Any]]:
+                    rows: tuple[Row, ...] = ROWS, progress: bool = True,
+                    order: str = "lockstep") -> list[dict[str, Any]]:
     """Run the rows as a sweep (resumable, on every core or a Dask cluster); write
     ``results.json`` and ``paper.md`` from its runs and each row's first-seed figure."""
     out.mkdir(parents=True, exist_ok=True)
-    spec = paper_sweep(seeds=seeds, duration_s=duration_s, rows=rows)
+    spec = paper_sweep(seeds=seeds, duration_s=duration_s, rows=rows, order=order)
     backend = DaskBackend(cluster) if cluster else LocalBackend(jobs)
     res = run_sweep(spec, out, backend=backend, figures=lambda r: r.seed == 1,
                     progress=progress, plots=False)

@@ -106,7 +106,8 @@ def run_sweep(spec: SweepSpec, out: str | Path, *, backend: Any = None,
         else:
             todo.append(r)
     by_id = {r.run_id: r for r in runs}
-    jobs: list[Job] = [(r.run_id, scenario_dict(r.cfg), figure(r), trajectories) for r in todo]
+    jobs: list[Job] = [(r.run_id, scenario_dict(r.cfg), figure(r), trajectories, spec.order)
+                       for r in todo]
     from tqdm import tqdm
 
     bar = tqdm(total=len(runs), initial=len(runs) - len(todo), unit="run", desc="hsurf sweep",

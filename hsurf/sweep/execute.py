@@ -21,12 +21,13 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from typing import Any
 
-Job = tuple[str, dict[str, Any], bool, bool]  # run id, scenario data, figure?, trajectory?
+# run id, scenario data, figure?, trajectory?, order of events (hsurf.simulation.in_process)
+Job = tuple[str, dict[str, Any], bool, bool, str]
 
 
 def execute_run(job: Job) -> dict[str, Any]:
     """Run one scenario (in a worker). Never raises: a failure is returned with its traceback."""
-    rid, scenario, figure, trajectory = job
+    rid, scenario, figure, trajectory, order = job
     t0 = time.perf_counter()
     try:
         from common.config import from_dict
@@ -34,7 +35,7 @@ def execute_run(job: Job) -> dict[str, Any]:
         from hsurf.sweep.spec import code_version
 
         cfg = from_dict(scenario)
-        res = run_scenario(cfg, None, figure=False)
+        res = run_scenario(cfg, None, figure=False, order=order)
         files = {"metrics.json": (json.dumps(res.metrics, indent=2, sort_keys=True)
                                   + "\n").encode()}
         if trajectory:

@@ -88,6 +88,9 @@ class SweepSpec:
     mode: str = "grid"
     samples: int = 0
     random_seed: int = 0
+    # The order of events of every run (hsurf.simulation.in_process): lockstep, the default, or
+    # asyncio, the old reference (``--order asyncio``).
+    order: str = "lockstep"
 
     @property
     def fields(self) -> tuple[str, ...]:
@@ -115,10 +118,13 @@ class SweepSpec:
         return [{a.field: a.draw(rng) for a in self.axes} for _ in range(self.samples)]
 
     def to_dict(self) -> dict[str, Any]:
-        return {"scenario": self.scenario, "set": self.base, "seeds": list(self.seeds),
-                "cases": list(self.cases),
-                "mode": self.mode, "samples": self.samples, "random_seed": self.random_seed,
-                "vary": {a.field: _axis_dict(a) for a in self.axes}}
+        d = {"scenario": self.scenario, "set": self.base, "seeds": list(self.seeds),
+             "cases": list(self.cases),
+             "mode": self.mode, "samples": self.samples, "random_seed": self.random_seed,
+             "vary": {a.field: _axis_dict(a) for a in self.axes}}
+        if self.order != "lockstep":
+            d["order"] = self.order
+        return d
 
 
 def _axis_dict(a: Axis) -> Any:
@@ -277,8 +283,13 @@ def read_sweep_file(path: str | Path) -> dict[str, Any]:
 def build_spec(*, file: str | Path | None = None, scenario: str | None = None,
                base: dict[str, Any] | None = None, vary: list[str] | tuple[str, ...] = (),
                seeds: int | None = None, samples: int | None = None,
-               random_seed: int | None = None) -> SweepSpec:
-    """A sweep from a sweep file and/or the command line (the command line wins)."""
+               random_seed: int | None = None, order: str = "lockstep") -> SweepSpec:
+    """A sweep from a sweep file and/or the command line (the command line wins); ``order``:
+    the order of events of every run (``hsurf.simulation.in_process``)."""
+    from hsurf.simulation import ORDERS
+
+    if order not in ORDERS:
+        raise ConfigError("--order", order, f"allowed: {', '.join(ORDERS)}")
     data = read_sweep_file(file) if file is not None else {}
     axes: dict[str, Axis] = {n: _axis_from_file(n, v) for n, v in data.get("vary", {}).items()}
     for item in vary:
@@ -319,7 +330,8 @@ def build_spec(*, file: str | Path | None = None, scenario: str | None = None,
     spec = SweepSpec(scenario=scenario if scenario is not None else data.get("scenario"),
                      base=merged_base, axes=tuple(axes.values()), seeds=seeds_v, mode=mode,
                      cases=tuple(_flatten(c) for c in cases),
-                     samples=n_samples if mode == "random" else 0, random_seed=rs)
+                     samples=n_samples if mode == "random" else 0, random_seed=rs,
+                     order=order)
     points = spec.samples if mode == "random" else math.prod(len(a.grid()) for a in spec.axes)
     n_runs = max(1, len(spec.cases)) * points * len(spec.seeds)
     if n_runs > MAX_RUNS:  # a typo, not a sweep: expanding it would not end
@@ -370,10 +382,13 @@ def scenario_dict(cfg: ScenarioConfig) -> dict[str, Any]:
     return json.loads(json.dumps(cfg.to_dict(), sort_keys=True))
 
 
-def run_id(cfg: ScenarioConfig, code: str) -> str:
+def run_id(cfg: ScenarioConfig, code: str, order: str = "lockstep") -> str:
     d = scenario_dict(cfg)
     d["output"].pop("figure", None)  # drawing a figure does not change a result
-    text = json.dumps({"scenario": d, "code": code}, sort_keys=True, separators=(",", ":"))
+    key: dict[str, Any] = {"scenario": d, "code": code}
+    if order != "lockstep":  # another order is another result (the default's ids unchanged)
+        key["order"] = order
+    text = json.dumps(key, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -387,7 +402,7 @@ def expand(spec: SweepSpec) -> list[Run]:
             over = {**spec.base, **point, "seed": seed}
             cfg = load(spec.scenario, over)
             cfg = dataclasses.replace(cfg, output=dataclasses.replace(cfg.output, figure=False))
-            rid = run_id(cfg, code)
+            rid = run_id(cfg, code, spec.order)
             if rid in seen:  # e.g. a random draw repeated, or a value equal after validation
                 continue
             seen[rid] = len(runs)

@@ -173,3 +173,25 @@ def test_reproduce_paper_is_a_sweep(tmp_path: Path) -> None:
     before = (tmp_path / "results.json").read_bytes()
     reproduce_paper(tmp_path, seeds=2, duration_s=40.0, jobs=1, rows=rows, progress=False)
     assert (tmp_path / "results.json").read_bytes() == before
+
+
+def test_a_sweep_runs_in_the_order_asked_and_keeps_the_orders_apart(tmp_path: Path) -> None:
+    """``hsurf sweep --order asyncio`` (the old reference) runs each point in asyncio's order,
+    as ``hsurf run --order asyncio``; the default is lockstep's. The two never share a run."""
+    from common.config import load
+    from hsurf.simulation import run_scenario
+
+    base = {"agents": 2, "duration_s": 40.0}
+    got = {}
+    for order in ("lockstep", "asyncio"):
+        spec = build_spec(base=base, order=order)
+        res = run_sweep(spec, tmp_path, backend=LocalBackend(1), progress=False, plots=False)
+        (rid,) = [r.run_id for r in res.runs]
+        assert res.ran == [rid]  # the other order's run in the same folder was not reused
+        got[order] = res.metrics[rid]["run"]
+        want = run_scenario(load(None, base), order=order).metrics["run"]
+        assert got[order] == want
+    assert got["asyncio"] != got["lockstep"]
+    assert json.loads((tmp_path / "sweep.json").read_text())["sweep"]["order"] == "asyncio"
+    with pytest.raises(Exception, match="order"):
+        build_spec(base=base, order="fifo")
