@@ -3,7 +3,8 @@
 ``hsurf run``'s default order is lockstep's (docs/distributed.md), so one process and seven
 (router, emulator, Floater, four agents; real Zenoh sessions) give byte-identical
 ``trajectory.csv`` and ``metrics.json``, on a scenario no other test uses for this: a square
-fence, four agents, Doppler range rates, the pool profile with 15 % random loss. ``hsurf run`` adds only its ``counters``.
+fence, four agents, Doppler range rates, the pool profile with 15 % random loss. ``hsurf run``
+adds only its ``counters``.
 """
 
 from __future__ import annotations
