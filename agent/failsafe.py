@@ -41,10 +41,20 @@ tracker). So as long as a broadcast was heard within the last ``cycles`` cycles 
 from __future__ import annotations
 
 import math
-import statistics
 from collections import deque
+from collections.abc import Iterable
 
 __all__ = ["CycleWatch"]
+
+
+def _median(data: Iterable[float]) -> float:
+    """``statistics.median`` of non-empty data, the same arithmetic (sorted; the middle one, or
+    the mean of the two middle ones): without importing statistics (and with it fractions and
+    decimal) into every agent process."""
+    s = sorted(data)
+    n = len(s)
+    i = n // 2
+    return s[i] if n % 2 == 1 else (s[i - 1] + s[i]) / 2
 
 
 class CycleWatch:
@@ -92,9 +102,9 @@ class CycleWatch:
         self._cycle_stale = False
         est = []
         if self._own:
-            est.append(statistics.median(self._own))
+            est.append(_median(self._own))
         if self._slots:
-            est.append(statistics.median(self._slots) * len(self._ids))
+            est.append(_median(self._slots) * len(self._ids))
         self._cycle = max(est) if est else None
         return self._cycle
 

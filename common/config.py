@@ -17,7 +17,6 @@ import functools
 import math
 import reprlib
 import stat
-import tomllib
 import types
 import typing
 from dataclasses import dataclass, field
@@ -531,7 +530,12 @@ def _read(p: Path) -> dict[str, Any]:
                               "not a scenario file")
         text = raw.decode("utf-8")
         # A resolved scenario, as the launcher hands it to processes, is JSON.
-        data = json.loads(text) if kind == "JSON" else tomllib.loads(text)
+        if kind == "JSON":
+            data = json.loads(text)
+        else:
+            import tomllib  # only where a TOML file is read (not on every run's start)
+
+            data = tomllib.loads(text)
     except ConfigError:
         raise
     except FileNotFoundError:
