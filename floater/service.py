@@ -285,12 +285,15 @@ class FloaterService:
                                 nxt = sched.on_poll_timeout(now)
                     elif sample.key == self._k_status and isinstance(action, SendPing):
                         # A refused ping: the modem is still in an earlier exchange (its answer
-                        # came after our deadline: a slow serial line, a loaded host). Its
-                        # timeout follows; the next ping waits instead of being refused too,
-                        # or every slot of the cycle would be spent in a burst of refusals.
+                        # came after our deadline: a slow serial line, a loaded host), or its
+                        # driver has no port yet (``not connected``: at start-up, while the
+                        # serial link reconnects). Its timeout follows; the next ping waits
+                        # instead of being refused too, or every slot of the cycle would be
+                        # spent in a burst of refusals (60 pings in 0.7 s at a HIL start-up).
                         with contextlib.suppress(m.MessageError):
                             st = m.take(m.ModemStatus, sample, self._k_status)
-                            refused_busy = st.state == "error" and st.reason.startswith("busy")
+                            refused_busy = refused_busy or (st.state == "error" and (
+                                st.reason.startswith("busy") or st.reason == "not connected"))
                     elif sample.key == self._k_status and isinstance(action, SendBroadcast):
                         try:
                             st = m.take(m.ModemStatus, sample, self._k_status)

@@ -8,6 +8,8 @@ from __future__ import annotations
 import asyncio
 import itertools
 
+import pytest
+
 from acoustic_channel_emulator.channel import get_profile
 from common import messages as m
 from common.bus import InProcessBus
@@ -22,7 +24,8 @@ BUSY_RETRY_S = SchedulerConfig(agents=(1,)).busy_retry_s
 K = Keys("fb")
 
 
-async def _run(refuse_until: float, until: float) -> tuple[list[float], int]:
+async def _run(refuse_until: float, until: float,
+               reason: str = "busy: ping pending") -> tuple[list[float], int]:
     cfg = load(None, {"agents": 2, "fleet": "fb"})
     bus = InProcessBus()
     clock = VirtualClock(asyncio.get_running_loop())
@@ -37,9 +40,11 @@ async def _run(refuse_until: float, until: float) -> tuple[list[float], int]:
             now = clock.now()
             sent.append(now)
             req = m.decode(m.PingRequest, s.payload)
+            if len(sent) > 2000:  # a burst at one instant (virtual time would stand still)
+                continue
             if now < refuse_until:
                 bus.put(K.modem_status("floater"), m.ModemStatus(
-                    state="error", t=now, reason="busy: ping pending").encode())
+                    state="error", t=now, reason=reason).encode())
                 bus.put(K.modem_rx("floater", "range"),
                         m.RangeEvent(peer=req.dst, t=now, timeout=True).encode())
 
@@ -53,8 +58,13 @@ async def _run(refuse_until: float, until: float) -> tuple[list[float], int]:
     return sent, floater.busy_retries
 
 
-def test_busy_refusals_hold_the_next_ping_back() -> None:
-    sent, retries = run_on(VirtualTimeLoop(0.0), _run(refuse_until=10.0, until=20.0))
+@pytest.mark.parametrize("reason", ["busy: ping pending", "not connected"])
+def test_busy_refusals_hold_the_next_ping_back(reason: str) -> None:
+    """``not connected``: the modem driver without its port (a HIL start-up before the pty
+    exists, a serial link reconnecting) refuses at once; before, the Floater pinged again at
+    once (60 refused pings in 0.7 s at the start of a Micro-Modem HIL run)."""
+    sent, retries = run_on(VirtualTimeLoop(0.0), _run(refuse_until=10.0, until=20.0,
+                                                      reason=reason))
     refused = [t for t in sent if t < 10.0]
     # One ping per BUSY_RETRY_S while the modem is busy, not a burst at one instant.
     assert len(refused) <= 10.0 / BUSY_RETRY_S + 1, refused[:20]
