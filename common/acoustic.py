@@ -594,6 +594,8 @@ def _decode_status(data: bytes) -> StatusReply:
 
 def decode(data: bytes | bytearray | memoryview) -> Broadcast | StatusReply:
     """Decode one acoustic packet; raises :class:`AcousticCodecError` for anything malformed."""
+    if type(data) is bytes:  # the common case (every agent, every broadcast): no copy, no union
+        return _decode_bytes(data)
     if not isinstance(data, bytes | bytearray | memoryview):
         raise AcousticCodecError(f"packet: expected bytes, got {type(data).__name__}")
     return _decode_bytes(bytes(data))
