@@ -87,6 +87,8 @@ class EmulatorService:
         """A poll's cycle init reached ``o.node``: its modem sends its host's reply payload
         (an agent's whole status) back to the poller at once, as a unicast of its own airtime;
         a node with no reply payload does not answer."""
+        if not isinstance(o.message, m.UnicastEvent):  # only unicasts carry POLL_MARK
+            return
         reply = self.medium.reply_of(o.node)
         self.polls += 1
         if not reply:

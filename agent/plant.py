@@ -133,7 +133,7 @@ def _state(name: str) -> property:
             a = np.array(getattr(self, lst))
             setattr(self, arr, a)
             setattr(self, lst, None)
-        return a  # type: ignore[no-any-return]
+        return a
 
     def set_(self: Plant, value: FloatArray) -> None:
         setattr(self, arr, value)
@@ -161,7 +161,12 @@ class Plant:
         v: ArrayLike | None = None,
     ) -> None:
         self.params = params
-        self._x_l = self._y_l = self._psi_l = self._u_l = self._v_l = None
+        # The state as Python lists after a float-path step (the arrays made only if read).
+        self._x_l: list[float] | None = None
+        self._y_l: list[float] | None = None
+        self._psi_l: list[float] | None = None
+        self._u_l: list[float] | None = None
+        self._v_l: list[float] | None = None
         self.x = _array("x", x, None)
         n = self.x.shape[0]
         self.y = _array("y", y, n)
@@ -182,8 +187,8 @@ class Plant:
         lst_name, arr_name = _STATE_ATTRS[name]
         lst = getattr(self, lst_name)
         if lst is not None:
-            return lst  # type: ignore[no-any-return]
-        return getattr(self, arr_name).tolist()  # type: ignore[no-any-return]
+            return lst
+        return getattr(self, arr_name).tolist()
 
     def set_command(self, i: int, surge_n: float, heading_cmd_rad: float) -> None:
         """Command vehicle ``i``: surge force (N) and absolute compass heading (rad)."""

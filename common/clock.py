@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import asyncio.base_events
+import collections
 import contextvars
 import heapq
 import selectors
@@ -25,9 +26,11 @@ from collections.abc import Coroutine
 from typing import Any, Protocol, TypeVar
 
 T = TypeVar("T")
-_MIN_SCHEDULED = asyncio.base_events._MIN_SCHEDULED_TIMER_HANDLES
-_MIN_CANCELLED_FRACTION = asyncio.base_events._MIN_CANCELLED_TIMER_HANDLES_FRACTION
-_MAX_TIMEOUT = asyncio.base_events.MAXIMUM_SELECT_TIMEOUT
+# asyncio's own thresholds (private; typeshed does not declare them).
+_base: Any = asyncio.base_events
+_MIN_SCHEDULED: int = _base._MIN_SCHEDULED_TIMER_HANDLES
+_MIN_CANCELLED_FRACTION: float = _base._MIN_CANCELLED_TIMER_HANDLES_FRACTION
+_MAX_TIMEOUT: float = _base.MAXIMUM_SELECT_TIMEOUT
 
 
 class Clock(Protocol):
@@ -129,7 +132,7 @@ class _TimerHandle(asyncio.TimerHandle):
         self._scheduled = False
 
     def __lt__(self, other: Any) -> bool:
-        return self._when < other._when  # type: ignore[no-any-return]
+        return self._when < other._when
 
 
 class FifoTimerHandle(_TimerHandle):
@@ -156,11 +159,19 @@ class FifoTimerHandle(_TimerHandle):
 
     def __lt__(self, other: Any) -> bool:
         w, o = self._when, other._when
-        return w < o or (w == o and self._seq < other._seq)  # type: ignore[no-any-return]
+        return w < o or (w == o and self._seq < other._seq)
 
 
 class VirtualTimeLoop(asyncio.SelectorEventLoop):
     """An event loop on virtual time, starting at ``start``."""
+
+    # asyncio's private state that this loop reads (declared for the type checker only).
+    _debug: bool
+    _stopping: bool
+    _selector: selectors.BaseSelector
+    _ready: collections.deque[asyncio.Handle]
+    _scheduled: list[Any]
+    _timer_cancelled_count: int
 
     def __init__(self, start: float = 0.0) -> None:
         sel = _VirtualSelector()
@@ -181,7 +192,7 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         if self._debug or self._closed:  # type: ignore[attr-defined]
             return super().call_soon(callback, *args, context=context)
         h = _Handle(callback, args, self, context)
-        self._ready.append(h)  # type: ignore[attr-defined]
+        self._ready.append(h)
         return h
 
     def call_at(self, when: float, callback: Any, *args: Any,  # type: ignore[override]
@@ -189,8 +200,8 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         if self._debug or self._closed or when is None:  # type: ignore[attr-defined]
             return super().call_at(when, callback, *args, context=context)
         h = _TimerHandle(when, callback, args, self, context)
-        heapq.heappush(self._scheduled, h)  # type: ignore[attr-defined]
-        h._scheduled = True  # type: ignore[attr-defined]
+        heapq.heappush(self._scheduled, h)
+        h._scheduled = True
         return h
 
     def _run_once(self) -> None:
@@ -199,7 +210,7 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         arithmetic as the selector path; it saves an ``epoll`` call and the event processing per
         iteration, a large share of a virtual-time run's overhead."""
         if self._debug or self.allow_real_wait or len(self._selector.get_map()) > 1:
-            super()._run_once()
+            super()._run_once()  # type: ignore[misc]
             return
         sched, ready = self._scheduled, self._ready
         n = len(sched)

@@ -198,8 +198,8 @@ class LockstepLoop(VirtualTimeLoop):
             self._check_callback(callback, "call_at")  # type: ignore[attr-defined]
         self._timer_seq = seq = self._timer_seq + 1
         h = FifoTimerHandle(when, callback, args, self, context, seq)
-        heapq.heappush(self._scheduled, h)  # type: ignore[attr-defined]
-        h._scheduled = True  # type: ignore[attr-defined]
+        heapq.heappush(self._scheduled, h)
+        h._scheduled = True
         return h
 
     def _run_once(self) -> None:
@@ -1043,7 +1043,7 @@ class LockstepOrderLoop(LockstepLoop):
         if self._debug or len(self._selector._fd_to_key) > 1:  # type: ignore[attr-defined]
             asyncio.base_events.BaseEventLoop._run_once(self)  # type: ignore[attr-defined]
             return
-        sched, ready = self._scheduled, self._ready  # type: ignore[attr-defined]
+        sched, ready = self._scheduled, self._ready
         n = len(sched)
         if n > _MIN_SCHEDULED and self._timer_cancelled_count / n > _MIN_CANCELLED_FRACTION:
             kept = []
@@ -1061,7 +1061,7 @@ class LockstepOrderLoop(LockstepLoop):
                 heapq.heappop(sched)._scheduled = False
         # asyncio's timeout: the selector is asked to wait (and so the idle work is done)
         # unless something is ready or a timer is due now (timeout 0).
-        if not ready and not self._stopping and (  # type: ignore[attr-defined]
+        if not ready and not self._stopping and (
                 not sched or min(max(0, sched[0]._when - self._vt), _MAX_TIMEOUT) != 0):
             self.on_idle()
         vt = self._vt

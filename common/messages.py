@@ -228,7 +228,7 @@ def take(cls: type[M], sample: Any, where: str = "?") -> M:
     :func:`decode` of its payload."""
     msg = sample.message
     if msg is not None and type(msg) is cls:
-        return msg  # type: ignore[no-any-return]
+        return msg
     return decode(cls, sample.payload, where)
 
 
@@ -572,7 +572,7 @@ def _fast_init(cls: type) -> None:
     exec(src, env)  # code generated from the class's own fields, as dataclasses do
     init = env["__init__"]
     init.__qualname__ = f"{cls.__qualname__}.__init__"
-    init.__doc__ = cls.__init__.__doc__
+    init.__doc__ = cls.__init__.__doc__  # type: ignore[misc]
     cls.__init__ = init  # type: ignore[misc]
 
 
