@@ -1,7 +1,8 @@
 """Robustness: every behaviour over shapes, sizes, swarm sizes, packet loss and seeds.
 
-Each run is one ``hsurf run`` scenario (``paper`` profile, virtual time, the defaults of this
-code: turn-back RVB Fencing, tracked HEB Milling, failsafes that follow the cycle) with
+Each run is one ``hsurf run`` scenario (``paper`` profile, virtual time, the lockstep order of
+events, passed explicitly; the defaults of this code: turn-back RVB Fencing, tracked HEB
+Milling, failsafes that follow the cycle) with
 ``channel.loss_base`` the loss of every packet. Per run, from the true tracks (common/metrics.py):
 
 * fencing: the worst excursion past the boundary of any agent (``r - R_d``, unfinished
