@@ -204,15 +204,10 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
         h._scheduled = True
         return h
 
-    def _run_once(self) -> None:
-        """asyncio's iteration without the selector when only timers can wake us (the common
-        case: no file descriptor but the loop's own). Same order of callbacks, same clock
-        arithmetic as the selector path; it saves an ``epoll`` call and the event processing per
-        iteration, a large share of a virtual-time run's overhead."""
-        if self._debug or self.allow_real_wait or len(self._selector.get_map()) > 1:
-            super()._run_once()  # type: ignore[misc]
-            return
-        sched, ready = self._scheduled, self._ready
+    def _drop_cancelled(self) -> list[Any]:
+        """asyncio's clean-up of cancelled timers at the start of an iteration (the same
+        thresholds, so the heap, and the order of ties in it, stays asyncio's); the heap."""
+        sched = self._scheduled
         n = len(sched)
         if n > _MIN_SCHEDULED and self._timer_cancelled_count / n > _MIN_CANCELLED_FRACTION:
             kept = []
@@ -228,6 +223,17 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
             while sched and sched[0]._cancelled:
                 self._timer_cancelled_count -= 1
                 heapq.heappop(sched)._scheduled = False
+        return sched
+
+    def _run_once(self) -> None:
+        """asyncio's iteration without the selector when only timers can wake us (the common
+        case: no file descriptor but the loop's own). Same order of callbacks, same clock
+        arithmetic as the selector path; it saves an ``epoll`` call and the event processing per
+        iteration, a large share of a virtual-time run's overhead."""
+        if self._debug or self.allow_real_wait or len(self._selector.get_map()) > 1:
+            super()._run_once()  # type: ignore[misc]
+            return
+        sched, ready = self._drop_cancelled(), self._ready
         if not ready and not self._stopping:
             if not sched:
                 raise RuntimeError(

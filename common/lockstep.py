@@ -62,8 +62,6 @@ from common import messages as m
 from common.bus import InProcessBus, QueueSubscription, Sample, _match, validate_keyexpr
 from common.clock import (
     _MAX_TIMEOUT,
-    _MIN_CANCELLED_FRACTION,
-    _MIN_SCHEDULED,
     FifoTimerHandle,
     VirtualTimeLoop,
 )
@@ -1043,22 +1041,7 @@ class LockstepOrderLoop(LockstepLoop):
         if self._debug or len(self._selector._fd_to_key) > 1:  # type: ignore[attr-defined]
             asyncio.base_events.BaseEventLoop._run_once(self)  # type: ignore[attr-defined]
             return
-        sched, ready = self._scheduled, self._ready
-        n = len(sched)
-        if n > _MIN_SCHEDULED and self._timer_cancelled_count / n > _MIN_CANCELLED_FRACTION:
-            kept = []
-            for h in sched:
-                if h._cancelled:
-                    h._scheduled = False
-                else:
-                    kept.append(h)
-            heapq.heapify(kept)
-            self._scheduled = sched = kept
-            self._timer_cancelled_count = 0
-        else:
-            while sched and sched[0]._cancelled:
-                self._timer_cancelled_count -= 1
-                heapq.heappop(sched)._scheduled = False
+        sched, ready = self._drop_cancelled(), self._ready
         # asyncio's timeout: the selector is asked to wait (and so the idle work is done)
         # unless something is ready or a timer is due now (timeout 0).
         if not ready and not self._stopping and (

@@ -317,6 +317,19 @@ def test_the_emulated_modem_reads_host_lines_at_its_baud_rate() -> None:
     run_bench(main)
 
 
+def _transmissions(med: Any) -> list[tuple[float, str]]:
+    """(start time, kind) of every packet ``med`` puts in the water from now on."""
+    starts: list[tuple[float, str]] = []
+    orig = med._transmit
+
+    def spy(t: float, src: str, kind: str, *a: Any) -> None:
+        starts.append((t, kind))
+        orig(t, src, kind, *a)
+
+    med._transmit = spy
+    return starts
+
+
 def _model_timing(nbytes: int) -> dict[str, float]:
     """The channel model of ``hsurf run`` of a Micro-Modem swarm (``hsurf.hil.modem_scenario``,
     pool profile): when a broadcast and a ping start after their requests, and, after a ping
@@ -332,14 +345,7 @@ def _model_timing(nbytes: int) -> dict[str, float]:
     where = {"floater": (0.0, 0.0), "agent1": (30.0, 40.0)}
     med = Medium(prof, list(where), np.random.default_rng(1), where.__getitem__,
                  lambda n: (0.0, 0.0))
-    starts: list[tuple[float, str]] = []
-    orig = med._transmit
-
-    def spy(t: float, src: str, kind: str, *a: Any) -> None:
-        starts.append((t, kind))
-        orig(t, src, kind, *a)
-
-    med._transmit = spy  # type: ignore[method-assign]
+    starts = _transmissions(med)
     got: list[tuple[float, Any]] = []
 
     def run(t: float, *req: Any, **kw: Any) -> None:
@@ -371,14 +377,7 @@ def test_packets_leave_as_late_as_the_channel_model_says(nbytes: int) -> None:
         b.modem("floater")
         b.modem("agent1")
         med = b.hub.medium
-        starts: list[tuple[float, str]] = []
-        orig = med._transmit
-
-        def spy(t: float, src: str, kind: str, *a: Any) -> None:
-            starts.append((t, kind))
-            orig(t, src, kind, *a)
-
-        med._transmit = spy  # type: ignore[method-assign]
+        starts = _transmissions(med)
         bc = b.bus.subscribe(b.keys.modem_rx("agent1", "broadcast"))
         rng = b.bus.subscribe(b.keys.modem_rx("floater", "range"))
         await asyncio.sleep(1.0)
