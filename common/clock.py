@@ -225,6 +225,20 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
                 heapq.heappop(sched)._scheduled = False
         return sched
 
+    @staticmethod
+    def _run_due(sched: list[Any], ready: collections.deque[asyncio.Handle],
+                 end_time: float) -> None:
+        """asyncio's tail of an iteration: the timers due before ``end_time`` join the ready
+        callbacks, which then run in order (what is scheduled meanwhile waits for the next)."""
+        while sched and sched[0]._when < end_time:
+            h = heapq.heappop(sched)
+            h._scheduled = False
+            ready.append(h)
+        for _ in range(len(ready)):
+            h = ready.popleft()
+            if not h._cancelled:
+                h._run()
+
     def _run_once(self) -> None:
         """asyncio's iteration without the selector when only timers can wake us (the common
         case: no file descriptor but the loop's own). Same order of callbacks, same clock
@@ -242,15 +256,7 @@ class VirtualTimeLoop(asyncio.SelectorEventLoop):
             timeout = min(max(0, sched[0]._when - self._vt), _MAX_TIMEOUT)
             if timeout > 0:
                 self._vt += timeout
-        end_time = self._vt + self._clock_resolution
-        while sched and sched[0]._when < end_time:
-            h = heapq.heappop(sched)
-            h._scheduled = False
-            ready.append(h)
-        for _ in range(len(ready)):
-            h = ready.popleft()
-            if not h._cancelled:
-                h._run()
+        self._run_due(sched, ready, self._vt + self._clock_resolution)
 
     def advance(self, dt: float) -> None:
         self._vt += dt

@@ -1048,15 +1048,7 @@ class LockstepOrderLoop(LockstepLoop):
                 not sched or min(max(0, sched[0]._when - self._vt), _MAX_TIMEOUT) != 0):
             self.on_idle()
         vt = self._vt
-        end_time = vt + math.ulp(vt)  # = self._clock_resolution
-        while sched and sched[0]._when < end_time:
-            h = heapq.heappop(sched)
-            h._scheduled = False
-            ready.append(h)
-        for _ in range(len(ready)):
-            h = ready.popleft()
-            if not h._cancelled:
-                h._run()
+        self._run_due(sched, ready, vt + math.ulp(vt))  # = self._clock_resolution
 
     async def until_idle(self) -> None:
         """Return once everything due at the present instant has run and been delivered (the
