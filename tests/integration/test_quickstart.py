@@ -1,5 +1,5 @@
 """docs/operators.md's quick start, pasted as one block into bash: the simulation in the
-background, the monitor started at once (before the router or its credentials exist), and the
+background, the monitor started at once (often before the router or its credentials exist), and the
 page goes live in a real Chromium. Only the ports are swapped for free ones."""
 
 from __future__ import annotations
@@ -75,8 +75,12 @@ async def test_the_quick_start_works_pasted_as_one_block(tmp_path: Path) -> None
             finally:
                 await browser.close()
         out = (tmp_path / "terminal.txt").read_text()
-        # It said what it waited for, and the backgrounded sim kept its progress bar quiet.
-        assert "hsurf monitor: waiting for" in out, out
+        # It said where its page is (after what it waited for, if the sim was not up yet: which
+        # of the two starts first depends on the machine's load, test_monitor_start.py has the
+        # wait itself), and the backgrounded sim kept its progress bar quiet.
+        assert "hsurf monitor: dashboard on" in out, out
+        if "hsurf monitor: waiting for" in out:
+            assert out.index("hsurf monitor: waiting for") < out.index("dashboard on"), out
         assert "sim s/s" not in out and "it/s" not in out, out
     finally:
         os.killpg(p.pid, signal.SIGTERM)
