@@ -111,11 +111,20 @@ def _overrides(a: argparse.Namespace) -> dict[str, Any]:
 
 
 def cmd_run(a: argparse.Namespace) -> int:
-    from hsurf.simulation import run_scenario
+    from hsurf.figure_process import FigureProcess
 
     cfg = load(a.scenario, _overrides(a))
     check_out_dir(a.out)
-    res = run_scenario(cfg, a.out, order=a.order)
+    # The figure's process imports matplotlib and lays out the axes on the other core while
+    # this one imports the simulation and runs it (hsurf/figure_process.py).
+    drawer = FigureProcess.start(cfg) if cfg.output.figure else None
+    try:
+        from hsurf.simulation import run_scenario
+
+        res = run_scenario(cfg, a.out, order=a.order, drawer=drawer)
+    finally:
+        if drawer is not None:
+            drawer.close()
     print(json.dumps(res.metrics["run"], indent=2, sort_keys=True))
     print(f"wrote {a.out}/metrics.json, trajectory.csv, figure.png")
     return 0

@@ -454,20 +454,21 @@ def in_process(order: str = "lockstep") -> tuple[VirtualTimeLoop, InProcessBus]:
 
 def run_scenario(cfg: ScenarioConfig, out_dir: str | Path | None = None,
                  progress: Any = None, figure: bool | None = None,
-                 order: str = "lockstep") -> RunResult:
+                 order: str = "lockstep", drawer: Any = None) -> RunResult:
     """Run ``cfg`` under virtual time; write metrics.json, trajectory.csv and figure.png.
 
     ``order``: see :func:`in_process` (by default that of ``hsurf sim``, which then writes the
-    same files)."""
+    same files). ``drawer``: a :class:`hsurf.figure_process.FigureProcess` started for ``cfg``
+    to draw the figure (else it is drawn here)."""
     loop, bus = in_process(order)
     clock = VirtualClock(loop)
     swarm = Swarm.build(cfg, bus, clock)
     run_on(loop, swarm.run(cfg.duration_s, progress))
-    return results(cfg, swarm, out_dir, figure)
+    return results(cfg, swarm, out_dir, figure, drawer)
 
 
 def results(cfg: ScenarioConfig, swarm: Swarm, out_dir: str | Path | None = None,
-            figure: bool | None = None) -> RunResult:
+            figure: bool | None = None, drawer: Any = None) -> RunResult:
     """The metrics of a finished one-process run, and its files if ``out_dir``."""
     metrics = compute_metrics(cfg, swarm.recorder)
     metrics["counters"] = {
@@ -490,25 +491,33 @@ def results(cfg: ScenarioConfig, swarm: Swarm, out_dir: str | Path | None = None
     out = None
     if out_dir is not None:
         out = write_results(cfg, Path(out_dir), metrics, swarm.recorder,
-                            cfg.output.figure if figure is None else figure)
+                            cfg.output.figure if figure is None else figure, drawer)
     return RunResult(metrics, out, swarm)
 
 
 def write_results(cfg: ScenarioConfig, out: Path, metrics: dict[str, Any], rec: TruthRecorder,
-                  figure: bool) -> Path:
+                  figure: bool, drawer: Any = None) -> Path:
     """metrics.json, trajectory.csv, scenario.json (fleet key redacted) and figure.png.
 
     Each file is written whole (temporary file + rename) and metrics.json last, after the
     previous run's is removed: a folder with a metrics.json holds one whole run (``hsurf sim``
-    marks one that ended early ``distributed.complete: false``, with its reason)."""
+    marks one that ended early ``distributed.complete: false``, with its reason). With a
+    ``drawer`` (:class:`hsurf.figure_process.FigureProcess`) the figure is drawn by its process
+    while the other files are written."""
     from common.files import write_atomic
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").unlink(missing_ok=True)
+    if figure and drawer is not None:
+        from hsurf.figure_process import tracks_of
+
+        drawer.draw(tracks_of(rec), metrics["run"], out / "figure.png")
     write_atomic(out / "trajectory.csv", trajectory_csv(rec))
     write_atomic(out / "scenario.json",
                  json.dumps(cfg.redacted_dict(), indent=2, sort_keys=True) + "\n")
-    if figure:
+    if figure and drawer is not None:
+        drawer.wait()
+    elif figure:
         from hsurf.figures import run_figure
 
         run_figure(cfg, rec, metrics, out / "figure.png")
