@@ -21,7 +21,7 @@ from typing import Any
 
 from hsurf.sweep.execute import DaskBackend, Job, LocalBackend, execute_run
 from hsurf.sweep.results import plot_all, summary_rows, tidy_rows, write_csv
-from hsurf.sweep.spec import Run, SweepSpec, build_spec, code_version, expand, scenario_dict
+from hsurf.sweep.spec import Run, SweepSpec, build_spec, code_version, cost, expand, scenario_dict
 
 __all__ = ["DaskBackend", "LocalBackend", "Run", "SweepResult", "SweepSpec", "build_spec",
            "expand", "run_sweep"]
@@ -106,6 +106,10 @@ def run_sweep(spec: SweepSpec, out: str | Path, *, backend: Any = None,
         else:
             todo.append(r)
     by_id = {r.run_id: r for r in runs}
+    # Longest first (a stable sort: equal runs in table order): the last runs to finish are
+    # short ones, and no core idles long at the end. The tables are in table order whatever
+    # order the runs ran in.
+    todo.sort(key=lambda r: -cost(r.cfg))
     jobs: list[Job] = [(r.run_id, scenario_dict(r.cfg), figure(r), trajectories, spec.order)
                        for r in todo]
     from tqdm import tqdm

@@ -392,6 +392,14 @@ def run_id(cfg: ScenarioConfig, code: str, order: str = "lockstep") -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+def cost(cfg: ScenarioConfig) -> float:
+    """A run's expected cost, relative: to start the longest runs first, so that a sweep does not
+    end with one core busy on a long run and the others idle. CPU time per 1000 simulated
+    seconds is about 0.9 s + 0.19 s per agent (docs/benchmarks.md), so simulated seconds times
+    (agents + 5)."""
+    return cfg.duration_s * (cfg.agents + 5)
+
+
 def expand(spec: SweepSpec) -> list[Run]:
     """Every run of the sweep, validated, in table order (points, then seeds)."""
     code = code_version()

@@ -94,9 +94,10 @@ def test_dask_cluster_and_local_workers_write_the_same_tables(tmp_path: Path,
 
 def test_a_sweep_killed_half_way_resumes_without_rerunning(tmp_path: Path) -> None:
     out = tmp_path / "sweep"
-    # Two short runs first, then long ones: the kill lands while a long one runs.
+    # The longest run first (hsurf.sweep.spec.cost), then one almost as long: the kill lands
+    # while that one runs.
     cmd = [sys.executable, "-m", "hsurf.cli", "sweep", "--agents", "1", "--out", str(out),
-           "--vary", "duration_s=20,1500", "--seeds", "2", "--jobs", "1", "-q"]
+           "--vary", "duration_s=1500,1600", "--seeds", "1", "--jobs", "1", "-q"]
     p = subprocess.Popen(cmd, env=ENV, start_new_session=True, stdout=subprocess.DEVNULL,
                          stderr=subprocess.DEVNULL)
     runs = out / "runs"
@@ -107,30 +108,43 @@ def test_a_sweep_killed_half_way_resumes_without_rerunning(tmp_path: Path) -> No
                       ) if runs.is_dir() else []
 
     deadline = time.monotonic() + 300
-    while len(finished()) < 2 and p.poll() is None and time.monotonic() < deadline:
+    while len(finished()) < 1 and p.poll() is None and time.monotonic() < deadline:
         time.sleep(0.01)
     os.killpg(p.pid, signal.SIGKILL)  # the coordinator and its workers, mid-sweep
     p.wait()
     done_before = {f.parent.name: f.stat().st_mtime_ns for f in finished()}
-    assert 2 <= len(done_before) < 4, "the sweep was to be killed half-way"
+    assert len(done_before) == 1, "the sweep was to be killed half-way"
     assert not (out / "results.csv").exists()
 
     ran: list[str] = []
-    spec = build_spec(base={"agents": 1}, vary=["duration_s=20,1500"], seeds=2)
+    spec = build_spec(base={"agents": 1}, vary=["duration_s=1500,1600"], seeds=1)
     res = run_sweep(spec, out, backend=LocalBackend(1), progress=False, plots=False,
                     on_result=lambda run, r: ran.append(run.run_id))
     assert set(res.reused) == set(done_before)
-    assert set(ran).isdisjoint(done_before) and len(ran) == 4 - len(done_before)
+    assert set(ran).isdisjoint(done_before) and len(ran) == 1
     for rid, mtime in done_before.items():
         assert (runs / rid / "metrics.json").stat().st_mtime_ns == mtime
     rows = (out / "results.csv").read_text().splitlines()
-    assert len(rows) == 1 + 4 * 2
+    assert len(rows) == 1 + 2 * 2
     assert not list(runs.glob(".tmp-*"))
 
     # A third start runs nothing; the table is the same bytes.
     again = run_sweep(spec, out, backend=LocalBackend(1), progress=False, plots=False)
-    assert again.ran == [] and len(again.reused) == 4
+    assert again.ran == [] and len(again.reused) == 2
     assert (out / "results.csv").read_text().splitlines() == rows
+
+
+def test_the_longest_runs_run_first_and_the_table_stays_in_its_order(tmp_path: Path) -> None:
+    spec = build_spec(base={"duration_s": 20.0}, vary=["agents=1,5,3", "duration_s=20,40"],
+                      seeds=1)
+    ran: list[tuple[int, float]] = []
+    run_sweep(spec, tmp_path, backend=LocalBackend(1), progress=False, plots=False,
+              on_result=lambda run, r: ran.append((run.cfg.agents, run.cfg.duration_s)))
+    # One worker runs them in the order handed out: simulated seconds x (agents + 5).
+    assert ran == [(5, 40.0), (3, 40.0), (1, 40.0), (5, 20.0), (3, 20.0), (1, 20.0)]
+    rows = [r.split(",") for r in (tmp_path / "results.csv").read_text().splitlines()[1:]]
+    points = [(int(r[1]), float(r[2])) for r in rows if r[4] == "run"]
+    assert points == [(1, 20.0), (1, 40.0), (5, 20.0), (5, 40.0), (3, 20.0), (3, 40.0)]
 
 
 def test_failed_runs_are_kept_and_retried_on_request(tmp_path: Path) -> None:
