@@ -24,6 +24,7 @@ from hsurf.figure_process import tracks_of
 
 # Fixed metadata keeps the PNG byte-identical from run to run.
 _META = {"Software": "hsurf"}
+_DPI = 110
 
 # node -> "t", "x", "y": what the figure reads of a run's trajectory (tracks_of)
 Tracks = dict[str, dict[str, np.ndarray]]
@@ -34,7 +35,7 @@ def figure_axes(cfg: Any) -> tuple[Figure, Axes, Axes]:
     """The figure and its two axes with everything that does not depend on the run's data."""
     # A Figure on the Agg canvas, not pyplot: no GUI machinery to import (about 0.4 s of a
     # 3-agent run), and fixed margins instead of tight_layout (a second draw of everything).
-    fig = Figure(figsize=(12, 5.2))
+    fig = Figure(figsize=(12, 5.2), dpi=_DPI)
     FigureCanvasAgg(fig)
     fig.subplots_adjust(left=0.055, right=0.985, bottom=0.1, top=0.87, wspace=0.16)
     ax_map, ax_r = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1, 1.4]})
@@ -86,8 +87,20 @@ def draw_figure(axes: tuple[Figure, Axes, Axes], cfg: Any, tracks: Tracks,
                         if isinstance(v, float | int) and not isinstance(v, bool))
     fig.suptitle(f"{cfg.behaviour}, {cfg.agents} agent(s), {cfg.shape}, profile {cfg.profile}, "
                  f"seed {cfg.seed}\n{summary}", fontsize=10)
-    # whole or not at all (common/files.py)
-    save_with(path, lambda tmp: fig.savefig(tmp, dpi=110, metadata=_META, format="png"))
+    save_with(path, lambda tmp: _save_png(fig, tmp))  # whole or not at all (common/files.py)
+
+
+def _save_png(fig: Figure, path: Path) -> None:
+    """The Agg canvas as an RGB PNG at zlib level 1: the pixels of ``savefig``'s RGBA PNG
+    (the figure is opaque), half its encoding time (about 25 of 50 ms), about the same size."""
+    from PIL import Image, PngImagePlugin
+
+    fig.canvas.draw()
+    info = PngImagePlugin.PngInfo()
+    for k, v in _META.items():
+        info.add_text(k, v)
+    rgb = np.asarray(fig.canvas.buffer_rgba())[..., :3]
+    Image.fromarray(rgb).save(path, format="png", compress_level=1, pnginfo=info)
 
 
 def run_figure(cfg: Any, rec: Any, metrics: dict[str, Any], path: Path) -> None:
