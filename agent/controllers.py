@@ -34,7 +34,7 @@ from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
-from agent.estimator import BearingEstimator, DeadReckoning, Estimate, PolarTracker
+from agent.estimator import BearingEstimator, DeadReckoning, Estimate, PolarTracker, SurgeModel
 from common.angles import wrap_2pi, wrap_pi
 
 __all__ = [
@@ -809,6 +809,9 @@ class HebMilling(_HebBase, _Base):
         range_var_m2: float = 0.0,
         speed_mps: float | None = None,
         start: str = "fit",
+        surge_n: float | None = None,
+        hull: tuple[float, float, float] | None = None,
+        start_surge_n: float = 0.05,
     ) -> None:
         _Base.__init__(self)
         if speed_mps is not None:
@@ -817,7 +820,20 @@ class HebMilling(_HebBase, _Base):
             raise ValueError(f"start = {start!r} invalid: must be one of {', '.join(self.STARTS)}")
         self.speed_mps = speed_mps
         self.start = start
-        self.start_fix = DeadReckoning()
+        # "slow" (beyond the paper): the start loiters at the surge force start_surge_n, its
+        # speed from the hull's own surge model (Eqs. 13-14, agent/estimator.SurgeModel).
+        self.surge_n = None if surge_n is None else _check_positive("surge_n", surge_n)
+        self.start_surge_n = _check_positive("start_surge_n", start_surge_n)
+        if start == "slow" and (hull is None or surge_n is None or speed_mps is None):
+            raise ValueError("start = 'slow' needs surge_n, hull (mass, X_u, X_uu), speed_mps")
+        self.hull = hull
+        self.surge_model = SurgeModel(*hull) if hull is not None and surge_n is not None else None
+        self._force = self.start_surge_n if start == "slow" else surge_n
+        self._slow_start = start == "slow"  # decided again at the first own range
+        # With a slow loiter the legs between ranges are short and the surge model exact to
+        # centimetres: a tight likelihood tells the mirror apart in one more range.
+        self.start_fix = DeadReckoning(sigma_m=0.1 + 3.0 * math.sqrt(range_var_m2)) if (
+            start == "slow") else DeadReckoning()
         self._ready_since: float | None = None  # when the tracker last got its bearing
         self._start_ranges = 0  # ranges seen by the start's dead reckoning
         self._carried_range: tuple[float, float] | None = None  # (t, r) the last carried one
@@ -847,13 +863,41 @@ class HebMilling(_HebBase, _Base):
         self._ready_since = None
         self._start_ranges = 0
         self._carried_range = None
+        if self.surge_model is not None:
+            self.surge_model.clear()
+        self._force = self.start_surge_n if self.start == "slow" else self.surge_n
+        self._slow_start = self.start == "slow"
+
+    @property
+    def surge_request(self) -> float | None:
+        """The surge force the agent wants now (None: its configured one)."""
+        return self._force if self.start == "slow" else None
+
+    def _speed(self, t: float) -> float | None:
+        """The mean own speed since the last event (the surge model), else the speed model."""
+        if self.surge_model is None or self._force is None:
+            return self.speed_mps
+        return self.surge_model.advance(t, self._force)
+
+    def _set_force(self, t: float) -> None:
+        if self.start != "slow":
+            return
+        self._force = self.start_surge_n if self._slow_start and self._loitering() else (
+            self.surge_n)
 
     # How the tracker starts (``track``): "fit", the first well-conditioned FIFO fit (Eq. 9),
     # Alg. 4 on the FIFO estimate until then; "loiter", beyond the paper: until the tracker has a
     # bearing the agent circles where it is (no drift across a small path before it knows where
     # the path is) and the bearing also comes from the dead reckoning of its ranges
     # (:class:`agent.estimator.DeadReckoning`: the mirror of two ranges, resolved by the turn).
-    STARTS: ClassVar[tuple[str, ...]] = ("fit", "loiter")
+    # "slow": the loiter start at a reduced surge force (start_surge_n, about 0.1 m/s at
+    # 0.05 N) on a tight circle while the agent may be near its path (before its first range,
+    # or with it within SLOW_WITHIN_M of the path): the agent stays within about 0.6 m of where
+    # it was until the tracker has a bearing, then cruises.
+    STARTS: ClassVar[tuple[str, ...]] = ("fit", "loiter", "slow")
+    SLOW_WITHIN_M: ClassVar[float] = 3.0
+    SLOW_RATE: ClassVar[float] = math.radians(15.0)  # turn rate of the slow loiter
+    ACCEL_S: ClassVar[float] = 10.0  # from the slow loiter to 97 % of cruise speed (0.5 N)
     LOITER_MIN_M: ClassVar[float] = 1.2  # the tightest loiter circle (u / 1.2 m: 16 deg/s)
     LOITER_MAX_M: ClassVar[float] = 6.0
     DR_THETA_VAR: ClassVar[float] = math.radians(5.0) ** 2
@@ -862,13 +906,16 @@ class HebMilling(_HebBase, _Base):
     CARRIED_MARGIN_M: ClassVar[float] = 0.3  # error allowed a Doppler-carried range (a cycle)
 
     def _loitering(self) -> bool:
-        return self.track and self.start == "loiter" and self.speed_mps is not None and (
+        return self.track and self.start != "fit" and self.speed_mps is not None and (
             not self.tracker.ready)
 
     def _loiter_cmd(self, t: float, current_heading: float, dt: float) -> float:
         """Circle on a radius that cannot reach the path: a third of the way left to it by the
         last range and the worst-case distance run since, within [1.2, 6] m."""
         assert self.speed_mps is not None
+        if self._slow_start:
+            base = self._cmd if self._cmd is not None else current_heading
+            return base + self.direction * self.SLOW_RATE * dt
         worst = self.start_fix.worst_range(t)
         if worst is not None and self._carried_range is not None:
             # Doppler: the carried range is a tighter bound than the last own range plus all
@@ -906,7 +953,7 @@ class HebMilling(_HebBase, _Base):
     def _on_range_tracked(self, ev: RangeUpdate, est: Estimate) -> ControlOutput:
         """``track``: the range and the fit correct the tracker; Eq. 11 acts on its present."""
         now = ev.t_now if ev.t_now is not None else ev.t
-        speed = self.speed_mps or self.estimator.speed_ref or est.speed
+        speed = self._speed(now) or self.estimator.speed_ref or est.speed
         self.tracker.propagate(now, ev.current_heading_rad, speed)
         own = ev.measured()
         if own is not None:  # not a Doppler-carried range (its error grows between own ones,
@@ -918,7 +965,7 @@ class HebMilling(_HebBase, _Base):
         # ranges say it lost track; once it runs, each pair is its own measurement of the
         # bearing at its own time (the fit assumes theta constant over its window, false on a
         # small path or with a long cycle).
-        loiter = self.start == "loiter" and not self.tracker.ready
+        loiter = self.start != "fit" and not self.tracker.ready
         hyps = self.start_fix.predict(ev.t) if loiter else []
         if hyps and hyps[0][2] >= self.DR_RESOLVED:
             # The dead-reckoned bearing: the fit's pairs are taken over the loiter, whose
@@ -933,8 +980,10 @@ class HebMilling(_HebBase, _Base):
                 return self._emit(None, None, None)  # on_tick loiters
             return self._on_range_untracked(ev, est)
         if self._ready_since is None:
-            self._ready_since = ev.t
-        if self.start == "loiter" and ev.rate_interval_s is not None and (
+            # The rates that began before now span the loiter (with the slow start, also the
+            # acceleration to cruise, ACCEL_S: Eq. 5 holds for neither).
+            self._ready_since = now + (self.ACCEL_S if self._slow_start else 0.0)
+        if self.start != "fit" and ev.rate_interval_s is not None and (
                 ev.t - ev.rate_interval_s < self._ready_since):
             # A differenced rate over the loiter: the heading turned through most of a circle,
             # so its mean is no heading of Eq. 5. The range alone corrects the track.
@@ -953,16 +1002,25 @@ class HebMilling(_HebBase, _Base):
         return self._emit(cmd, outside, self.tracker.theta)
 
     def on_range(self, ev: RangeUpdate) -> ControlOutput:
+        out = self._on_range(ev)
+        self._set_force(ev.t_now if ev.t_now is not None else ev.t)
+        return out
+
+    def _on_range(self, ev: RangeUpdate) -> ControlOutput:
         if not self._accept(ev):
             return self._ignored()
         est = self._update_estimate(ev)
-        if self.track and self.start == "loiter" and self.speed_mps is not None:
+        if self.track and self.start != "fit" and self.speed_mps is not None:
             now = ev.t_now if ev.t_now is not None else ev.t
-            self.start_fix.propagate(now, ev.current_heading_rad, self.speed_mps)
+            self.start_fix.propagate(now, ev.current_heading_rad, self._speed(now) or 0.0)
             own = ev.measured()
             if own is not None:
                 self.start_fix.on_range(*own)  # no fit prior: its pairs are loiter
                 self._start_ranges += 1
+                if self.start == "slow" and self._start_ranges == 1:
+                    # Far inside its path the agent may loiter at cruise (the "loiter" start)
+                    r_min = min(self.shape.r_d(k * _TAU / 72) for k in range(72))
+                    self._slow_start = own[1] > r_min - self.SLOW_WITHIN_M
             if ev.carried:
                 # A Doppler-carried range bounds the loiter (where the agent may be now) but is
                 # no fix for the mirror geometry (its error grows between own ranges).
@@ -992,15 +1050,20 @@ class HebMilling(_HebBase, _Base):
     def on_tick(self, t: float, current_heading: float) -> float | None:
         """``track``: carry the tracker to ``t`` and act on it (Eq. 11 every tick); before it
         has a bearing, ``start = "loiter"`` circles."""
+        cmd = self._on_tick(t, current_heading)
+        self._set_force(t)
+        return cmd
+
+    def _on_tick(self, t: float, current_heading: float) -> float | None:
         if self._loitering():
             assert self.speed_mps is not None
-            self.start_fix.propagate(t, current_heading, self.speed_mps)
+            self.start_fix.propagate(t, current_heading, self._speed(t) or 0.0)
             dt = self._loiter_dt(t)
             self._cmd = wrap_2pi(self._loiter_cmd(t, current_heading, dt))
             return self._cmd
         if not self.track or not self.tracker.ready:
             return None
-        self.tracker.propagate(t, current_heading)
+        self.tracker.propagate(t, current_heading, self._speed(t))
         assert self.tracker.r is not None and self.tracker.theta is not None
         cmd, self._outside = self._command(self.tracker.theta, self.tracker.r)
         self._theta = self.tracker.theta

@@ -66,7 +66,7 @@ import numpy as np
 
 from common.angles import wrap_2pi
 
-__all__ = ["BearingEstimator", "DeadReckoning", "Estimate", "PolarTracker"]
+__all__ = ["BearingEstimator", "DeadReckoning", "Estimate", "PolarTracker", "SurgeModel"]
 
 
 @dataclass(frozen=True)
@@ -593,3 +593,58 @@ class DeadReckoning:
             x, y, _ = hs[0]
             return math.atan2(-y, -x)
         return math.atan2(vy, vx)
+
+
+class SurgeModel:
+    """The agent's own surge speed from the surge force it commands (beyond the paper: the
+    tracker and the dead reckoning otherwise take the steady cruise speed from the start).
+
+    The surge row of the paper's vehicle model, Eqs. 13-14 with ``v = 0``:
+    ``m du/dt = f_x - X_uu u|u| - X_u u``, the hull's own coefficients (Table 2; ``m`` dry plus
+    added mass), integrated in explicit Euler steps of ``dt_s`` as the plant does. The vehicle
+    starts at rest (``u0``). ``advance(t, f_x)`` carries the speed to ``t`` with ``f_x`` held
+    since the last call and returns the mean speed over that interval (distance / time), the
+    speed a leg of dead reckoning needs; at 0.5 N from rest the vehicle takes about 10 s to
+    reach 0.33 m/s and runs 1.3 m less than at cruise speed throughout.
+    """
+
+    def __init__(self, mass_kg: float, x_u: float, x_uu: float, *, u0: float = 0.0,
+                 dt_s: float = 0.1) -> None:
+        if not (mass_kg > 0 and x_u >= 0 and x_uu >= 0 and dt_s > 0):
+            raise ValueError(f"surge model: mass {mass_kg!r} > 0, drag {x_u!r}, {x_uu!r} >= 0")
+        self.mass_kg, self.x_u, self.x_uu, self.dt_s = mass_kg, x_u, x_uu, dt_s
+        self.u0 = u0
+        self.u = u0
+        self.t: float | None = None
+        self.mean = u0  # mean speed over the last interval advanced
+
+    def clear(self) -> None:
+        self.u, self.t, self.mean = self.u0, None, self.u0
+
+    def steady(self, f_x: float) -> float:
+        """The steady speed at ``f_x``: ``X_uu u|u| + X_u u = f_x`` (Eq. 13 = 0)."""
+        f = abs(f_x)
+        if self.x_uu == 0.0:
+            u = f / self.x_u if self.x_u > 0 else math.inf
+        else:
+            u = (-self.x_u + math.sqrt(self.x_u ** 2 + 4.0 * self.x_uu * f)) / (2.0 * self.x_uu)
+        return math.copysign(u, f_x)
+
+    def advance(self, t: float, f_x: float) -> float:
+        if not math.isfinite(t):
+            return self.mean
+        if self.t is None:
+            self.t = t
+            return self.u
+        if t <= self.t:  # the same instant again (a range and a tick): the same interval's
+            return self.mean
+        total = t - self.t
+        steps = max(1, math.ceil(total / self.dt_s - 1e-9))
+        h = total / steps
+        u, dist = self.u, 0.0
+        for _ in range(steps):
+            u += (f_x - self.x_uu * u * abs(u) - self.x_u * u) / self.mass_kg * h
+            dist += u * h  # Eq. 15 integrates the updated velocity, as the plant does
+        self.u, self.t = u, t
+        self.mean = dist / total
+        return self.mean

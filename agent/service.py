@@ -68,6 +68,9 @@ class BehaviourParams:
     track: bool = False  # HEB Milling: propagate (r, theta) between updates, act every tick
     milling_start: str = "fit"  # HEB Milling tracker start: fit | loiter (agent/controllers.py)
     speed_mps: float | None = None  # the agent's speed model (HEB Milling, fence guard)
+    surge_n: float = 0.5  # the surge force it cruises at (Table 3: f_x)
+    hull: tuple[float, float, float] | None = None  # (mass kg, X_u, X_uu): its surge model
+    start_surge_n: float = 0.05  # HEB Milling, milling_start = "slow": the loiter's force
     range_rate: str = "differenced"  # differenced | doppler | fused (agent/range_rate.py)
     carry_range: bool = True  # doppler/fused: carry the own range forward by the Doppler
     doppler_bias: bool = True  # fused: estimate a Doppler bias online from the ranges
@@ -116,7 +119,8 @@ def build_controller(p: BehaviourParams, rng: np.random.Generator) -> Controller
                           max_theta_std_deg=p.max_theta_std_deg, track=p.track,
                           range_var_m2=p.rate_noise.range_var(),
                           speed_mps=p.speed_mps if p.track else None,
-                          start=p.milling_start)
+                          start=p.milling_start, surge_n=p.surge_n, hull=p.hull,
+                          start_surge_n=p.start_surge_n)
     if not isinstance(shape, Circle):
         raise ShapeError(f"{p.behaviour} needs a circle (RVB is range-only), got {p.shape!r}")
     if p.behaviour == "rvb-fencing" and p.rvb_fencing == "paper":
@@ -197,7 +201,11 @@ class AgentService:
 
     # -- outputs ------------------------------------------------------------------------------
     def _thrust(self) -> float:
-        return self.surge_n if self.state == "running" else 0.0
+        if self.state != "running":
+            return 0.0
+        # A controller may ask for less (HEB Milling's slow start, agent/controllers.py)
+        want = getattr(self.controller, "surge_request", None)
+        return self.surge_n if want is None else float(want)
 
     def _send_vehicle(self) -> None:
         heading = self.heading_cmd if self.heading_cmd is not None else (self.heading or 0.0)

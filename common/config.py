@@ -74,7 +74,8 @@ class ControllerConfig:
     estimator_fallback: str = "speed-prior"  # poorly conditioned HEB window; see agent/estimator
     predict: bool = True  # HEB Milling: carry theta and r forward to now (beyond the paper)
     track: bool = True  # HEB Milling: track (r, theta) between updates, Eq. 11 every tick
-    milling_start: str = "loiter"  # HEB Milling tracker start: loiter | fit (agent/controllers)
+    milling_start: str = "slow"  # HEB Milling tracker start: slow | loiter | fit (controllers)
+    start_surge_n: float = 0.05  # milling_start = "slow": surge force of the start's loiter
     carry_range: bool = True  # doppler/fused range rate: carry the own range by the Doppler
     doppler_bias: bool = True  # fused: estimate and remove a Doppler bias online (range_rate.py)
     doppler_gate_mps: float = 1.0  # doppler/fused: a Doppler speed beyond this is an outlier
@@ -342,7 +343,8 @@ def validate(cfg: ScenarioConfig) -> ScenarioConfig:
         raise ConfigError("controller.predict", c.predict, "true or false")
     if not isinstance(c.track, bool):
         raise ConfigError("controller.track", c.track, "true or false")
-    _choice("controller.milling_start", c.milling_start, ("loiter", "fit"))
+    _choice("controller.milling_start", c.milling_start, ("slow", "loiter", "fit"))
+    _num("controller.start_surge_n", c.start_surge_n, lo=0.0, lo_open=True, hi=20.0)
     if not isinstance(c.fence_guard, bool):
         raise ConfigError("controller.fence_guard", c.fence_guard, "true or false")
     if not isinstance(c.carry_range, bool):

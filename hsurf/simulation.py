@@ -148,6 +148,13 @@ def speed_model(cfg: ScenarioConfig) -> float:
     return terminal_surge_speed(plant_params(cfg), cfg.controller.surge_n)
 
 
+def hull_model(cfg: ScenarioConfig) -> tuple[float, float, float]:
+    """The agent's surge model of its own hull, ``(mass, X_u, X_uu)`` (Eqs. 13-14, Table 2),
+    like ``speed_model`` a vehicle property the agent is built with."""
+    p = plant_params(cfg)
+    return (p.mass_kg, p.x_u, p.x_uu)
+
+
 def floater_motion(cfg: ScenarioConfig) -> dict[str, Any]:
     """``World`` keyword arguments for the Floater's motion (``[floater]``)."""
     f = cfg.floater
@@ -170,6 +177,7 @@ def behaviour_params(cfg: ScenarioConfig) -> BehaviourParams:
         range_rate=cfg.range_rate,
         doppler_bias=c.doppler_bias, doppler_gate_mps=c.doppler_gate_mps,
         speed_mps=speed_model(cfg) if c.track or c.fence_guard else None,
+        surge_n=c.surge_n, hull=hull_model(cfg), start_surge_n=c.start_surge_n,
         carry_range=c.carry_range,
         rate_noise=rate_noise(cfg),
         max_theta_std_deg=None if cfg.range_rate == "differenced" else c.max_theta_std_deg,

@@ -232,6 +232,11 @@ def test_no_failsafe_while_the_floater_is_heard() -> None:
     # main: MRE 1.05 m (600 s: 3.22 m): the agents crossed the path before the tracker had a
     # bearing, and the tracker took its first rate from a loiter-free straight run
     ("circle:20", 10, {}, (0.5, 0.2, 0.2)),
+    # main (the loiter start at cruise): seed 1 MRE 0.63 m, sigma 0.24 m; seed 4 1.41 / 0.31 m:
+    # agents launched within 1.5 m of the path crossed it on their loiter before a bearing;
+    # the slow start (controller.milling_start = "slow") stays within ~0.6 m of the launch
+    ("circle:10", 10, {}, (0.5, 0.2, 0.2)),
+    ("circle:10", 10, {"seed": 4}, (0.5, 0.2, 0.2)),
     # main: MRE 8.1 m (Doppler, 30 agents, one own range every 32 s); the target 0.5 is not met.
     # Since the tracker takes only own ranges (not the Doppler-carried ones; 30 m: 0.83 ->
     # 0.37 m) this small circle is worse: lockstep seeds 1-8 MRE 1.4-4.6 m, sigma 0.43-0.59 m

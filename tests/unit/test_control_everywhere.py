@@ -446,3 +446,61 @@ def test_carried_ranges_are_not_measurements() -> None:
                                    pairs=((0.1, 0.0, 400.0),), carried=True))
     assert fen.tracker.fix is not None and fen.tracker.fix[:2] == (1.0, 11.9)
     assert mil.tracker.r == pytest.approx(11.9)
+
+
+def test_surge_model_is_the_plants_surge() -> None:
+    """The agent's own surge model (agent/estimator.SurgeModel, Eqs. 13-14) gives the distance
+    the plant runs from rest, at a slow force and after the switch to cruise, to the mm."""
+    from agent.estimator import SurgeModel
+    from agent.plant import Plant, PlantParams
+
+    pp = PlantParams()
+    plant = Plant(pp, [0.0], [0.0], [0.0])
+    model = SurgeModel(pp.mass_kg, pp.x_u, pp.x_uu)
+    model.advance(0.0, 0.05)
+    plant.set_command(0, 0.05, 0.0)
+    run = 0.0
+    for k in range(1, 41):
+        force = 0.05 if k <= 20 else 0.5
+        if k == 21:
+            plant.set_command(0, 0.5, 0.0)
+        plant.advance(1.0)
+        run += model.advance(float(k), force)
+        assert run == pytest.approx(plant.values("x")[0], abs=1e-3)
+    assert model.u == pytest.approx(model.steady(0.5), rel=0.01)
+    assert model.steady(0.05) == pytest.approx(0.0995, abs=1e-3)
+    assert model.advance(40.0, 0.5) == model.mean  # the same instant again: the same interval
+
+
+def test_slow_start_asks_for_little_thrust_until_it_has_a_bearing() -> None:
+    """Issue 12, circle 10 m with 10 agents: agents launched near the path crossed it on their
+    start loiter at cruise (1.2 m circles, and straight back to the launch point after one
+    range), before the tracker had a bearing. The slow start loiters at ``start_surge_n`` (about
+    0.1 m/s) while the agent may be within SLOW_WITHIN_M of the path, then cruises."""
+    from agent.controllers import HebMilling, RangeUpdate
+
+    hull = (8.0, 0.1, 4.04)
+    with pytest.raises(ValueError, match="slow"):
+        HebMilling(parse_shape("circle:10"), track=True, speed_mps=0.34, start="slow")
+    c = HebMilling(parse_shape("circle:10"), track=True, speed_mps=0.34, start="slow",
+                   surge_n=0.5, hull=hull, start_surge_n=0.05)
+    assert c.surge_request == 0.05  # before anything: the agent may be anywhere
+    c.on_tick(0.0, 0.0)
+    c.on_tick(1.0, 0.0)
+    assert c.surge_request == 0.05
+    c.on_range(RangeUpdate(t=1.5, range_m=9.0, range_rate_mps=None, heading_rad=None,
+                           current_heading_rad=0.0, t_now=2.0))
+    assert c.surge_request == 0.05  # 1 m from its path
+    far = HebMilling(parse_shape("circle:30"), track=True, speed_mps=0.34, start="slow",
+                     surge_n=0.5, hull=hull)
+    far.on_tick(0.0, 0.0)
+    far.on_range(RangeUpdate(t=1.5, range_m=9.0, range_rate_mps=None, heading_rad=None,
+                             current_heading_rad=0.0, t_now=2.0))
+    assert far.surge_request == 0.5  # 21 m inside: the cruise loiter
+    assert HebMilling(parse_shape("circle:10"), track=True, speed_mps=0.34,
+                      start="loiter").surge_request is None  # the configured force
+    from common.config import load as load_cfg
+    from hsurf.simulation import behaviour_params
+
+    p = behaviour_params(load_cfg(None, {"behaviour": "heb-milling"}))
+    assert p.milling_start == "slow" and p.hull == hull and p.surge_n == 0.5
