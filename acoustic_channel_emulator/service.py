@@ -202,9 +202,10 @@ class VehicleSimService:
         # None: every sample at ``state_rate_hz`` (what the ESP32 link does).
         self.state_heartbeat_s = state_heartbeat_s
         # The ground truth goes to ``sim/truth/<node>``, or, when the recorder runs in this
-        # process, to ``truth_sink(t, [(node, x, y, psi, u, v), ...])`` (no encoding, no bus).
-        self.truth_sink: Callable[[float, list[tuple[str, float, float, float, float, float]]],
-                                  None] | None = None
+        # process, to ``truth_sink(t, nodes, floater, xs, ys, psis, us, vs)``: the whole swarm
+        # at once (World.truth_columns; no message, no bus, no row per node).
+        self.truth_sink: Callable[..., None] | None = None
+        self._truth_nodes = list(world.nodes)
         self._sent: dict[str, tuple[float, float, float]] = {}  # node -> (t, heading, thrust)
         self._held: dict[str, tuple[float, float, float]] = {}  # the last sample not sent
         self.states_skipped = 0
@@ -257,7 +258,7 @@ class VehicleSimService:
 
     def _publish_truth(self, t: float) -> None:
         if self.truth_sink is not None:  # in-process run: straight to its recorder
-            self.truth_sink(t, self.world.truths(self._truth_keys))
+            self.truth_sink(t, self._truth_nodes, *self.world.truth_columns())
             return
         for n, key in self._truth_keys.items():
             x, y, psi, u, v = self.world.truth(n)

@@ -170,6 +170,15 @@ class World:
                 out.append((n, xs[i], ys[i], psis[i], us[i], vs[i]))
         return out
 
+    def truth_columns(self) -> tuple[tuple[float, float, float, float, float], list[float],
+                                     list[float], list[float], list[float], list[float]]:
+        """The truth of every node now, the swarm at once: the Floater's ``truth`` and the
+        agents' ``x, y, psi, u, v`` as lists in :attr:`agents` order (the same floats as
+        :meth:`truth`; new lists, never changed afterwards)."""
+        p = self.plant
+        return (self.truth(FLOATER), list(p.values("x")), list(p.values("y")),
+                list(p.values("psi")), list(p.values("u")), list(p.values("v")))
+
     def truth(self, node: str) -> tuple[float, float, float, float, float]:
         """(x, y, psi, u, v) of a node now."""
         if node == FLOATER:

@@ -21,7 +21,8 @@ import bisect
 import itertools
 import math
 
-from common.angles import wrap_2pi, wrap_pi
+from common.angles import TWO_PI as _TWO_PI
+from common.angles import wrap_2pi
 
 __all__ = ["HeadingHistory"]
 
@@ -62,14 +63,30 @@ class HeadingHistory:
         if not (math.isfinite(t) and math.isfinite(heading_rad)):
             self.rejected += 1
             return
-        if self._t and t < self._t[-1]:
+        ts, hs = self._t, self._h
+        if ts and t < ts[-1]:
             self.rejected += 1
             return
         # store unwrapped so linear interpolation goes the shorter way (across 0/2pi too)
-        h = self._h[-1] + wrap_pi(heading_rad - self._h[-1]) if self._h else wrap_2pi(heading_rad)
-        self._t.append(float(t))
-        self._h.append(h)
-        self._trim()
+        if hs:
+            last = hs[-1]
+            # wrap_pi(heading_rad - last), inlined (the same operations): per vehicle state
+            w = math.fmod(float(heading_rad - last), _TWO_PI)
+            if w < 0.0:
+                w += _TWO_PI
+            if w >= _TWO_PI:
+                w -= _TWO_PI
+            w += 0.0
+            h = last + (w - _TWO_PI if w > math.pi else w)
+        else:
+            h = wrap_2pi(heading_rad)
+        ts.append(float(t))
+        hs.append(h)
+        # _trim() exactly when it has a batch to drop (ts[B] <= cut: bisect's k >= B), without
+        # the bisect at every other sample.
+        b = self._TRIM_BATCH
+        if len(ts) > b and ts[b] <= ts[-1] - self.horizon_s:
+            self._trim()
 
     def _trim(self) -> None:
         cut = self._t[-1] - self.horizon_s

@@ -1070,8 +1070,9 @@ class LockstepOrderBus(InProcessBus):
 
     def __init__(self) -> None:
         super().__init__()
-        self._to_node: dict[str, list[Sample]] = {}
-        self._to_master: dict[str, list[Sample]] = {}
+        # node -> [(sample, its subscribers)], in the order put
+        self._to_node: dict[str, list[tuple[Sample, list[Any]]]] = {}
+        self._to_master: dict[str, list[tuple[Sample, list[Any]]]] = {}
         self._routes: dict[str, tuple[str, bool] | None] = {}
         self._ranks: dict[str, tuple[int, int]] = {}
 
@@ -1089,9 +1090,12 @@ class LockstepOrderBus(InProcessBus):
             return r
 
     def _hold(self, route: tuple[str, bool], sample: Sample) -> None:
-        self._subscribers(sample.key)  # a bad key raises at the put, as InProcessBus.put
+        # A bad key raises at the put, as InProcessBus.put. The subscriber list is the bus's
+        # cached one for the key (kept up to date in place by subscribe and close), so release
+        # delivers to whoever subscribes then, without looking the key up again.
+        subs = self._subscribers(sample.key)
         held = self._to_master if route[1] else self._to_node
-        held.setdefault(route[0], []).append(sample)
+        held.setdefault(route[0], []).append((sample, subs))
 
     def put(self, key: str, payload: bytes) -> None:
         route = self._route(key)
@@ -1119,11 +1123,11 @@ class LockstepOrderBus(InProcessBus):
             if not held:
                 return False
             self._to_master = {}
-        subscribers = self._subscribers
         for node in sorted(held, key=self._rank) if len(held) > 1 else held:
-            for sample in held[node]:
-                self.published += 1  # counted when delivered, as before
-                for sub in subscribers(sample.key):
+            samples = held[node]
+            self.published += len(samples)  # counted when delivered, as before
+            for sample, subs in samples:
+                for sub in subs:
                     sub.push(sample)
         return True
 

@@ -13,10 +13,11 @@ import csv
 import dataclasses
 import functools
 import io
+import itertools
 import json
 import math
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -41,19 +42,39 @@ from floater.commands import mission_of
 from floater.scheduler import SchedulerConfig, TdmaScheduler
 from floater.service import FloaterService
 
+Row = tuple[float, float, float, float, float, float]  # (t, x, y, psi, u, v)
+_COLUMNS = ("t", "x", "y", "psi", "u", "v")
 
-@dataclass
+
 class TruthRecorder:
-    """Collects ``sim/truth/*`` samples: the trajectory and the source of every metric."""
+    """Collects ``sim/truth/*`` samples: the trajectory and the source of every metric.
 
-    bus: Bus
-    keys: Keys
-    rows: dict[str, list[tuple[float, float, float, float, float, float]]] = field(
-        default_factory=dict)
-    errors: int = 0
+    ``rows``: node -> ``[(t, x, y, psi, u, v), ...]``. In a one-process run the truth comes
+    straight from the world (``VehicleSimService.truth_sink`` = :meth:`take_columns`), one
+    instant of the whole swarm at a time, and is kept so: the rows per node are made only if
+    someone asks for ``rows``; the metrics and the trajectory read the instants as they are."""
 
-    def __post_init__(self) -> None:
+    def __init__(self, bus: Bus, keys: Keys) -> None:
+        self.bus, self.keys = bus, keys
+        self._rows: dict[str, list[Row]] = {}
+        self.errors = 0
+        # One-process truth: the node names (Floater first, then the agents in the world's
+        # order) and per instant (t, floater (x, y, psi, u, v), xs, ys, psis, us, vs).
+        self._nodes: list[str] = []
+        self._instants: list[tuple[float, tuple[float, ...], list[float], list[float],
+                                   list[float], list[float], list[float]]] = []
+        self._table: np.ndarray | None = None  # the instants as (instants, nodes, 6) floats
         self.sub = self.bus.subscribe(self.keys.sim_truth_all())
+
+    @property
+    def rows(self) -> dict[str, list[Row]]:
+        self._fold()
+        return self._rows
+
+    @rows.setter
+    def rows(self, value: dict[str, list[Row]]) -> None:
+        self._instants, self._table = [], None
+        self._rows = value
 
     async def run(self) -> None:
         try:
@@ -73,20 +94,76 @@ class TruthRecorder:
         if node is None:
             self.errors += 1
             return
-        self.rows.setdefault(node, []).append((tr.t, tr.x, tr.y, tr.psi, tr.u, tr.v))
+        self._fold()
+        self._rows.setdefault(node, []).append((tr.t, tr.x, tr.y, tr.psi, tr.u, tr.v))
 
     def take(self, t: float, rows: list[tuple[str, float, float, float, float, float]]) -> None:
-        """Truth handed over in-process (``VehicleSimService.truth_sink``), the same values."""
+        """Truth handed over in-process as ``(node, x, y, psi, u, v)`` rows, the same values."""
+        self._fold()
         for node, x, y, psi, u, v in rows:
-            self.rows.setdefault(node, []).append((t, x, y, psi, u, v))
+            self._rows.setdefault(node, []).append((t, x, y, psi, u, v))
+
+    def take_columns(self, t: float, nodes: list[str], floater: tuple[float, ...],
+                     xs: list[float], ys: list[float], psis: list[float], us: list[float],
+                     vs: list[float]) -> None:
+        """The truth of one instant in-process (``World.truth_columns``): ``nodes`` is the
+        Floater and then the agents of the columns, the same list at every instant."""
+        if self._nodes != nodes:
+            self._fold()
+            self._nodes = list(nodes)
+        self._instants.append((t, floater, xs, ys, psis, us, vs))
+        self._table = None
+
+    def _fold(self) -> None:
+        """The instants kept so far into ``rows`` (whoever reads rows gets them all)."""
+        if not self._instants:
+            return
+        rows = self._rows
+        fl, agents = self._nodes[0], self._nodes[1:]
+        out = [rows.setdefault(n, []) for n in agents]
+        fl_rows = rows.setdefault(fl, [])
+        for t, f, xs, ys, psis, us, vs in self._instants:
+            fl_rows.append((t, *f))
+            for lst, x, y, psi, u, v in zip(out, xs, ys, psis, us, vs, strict=True):
+                lst.append((t, x, y, psi, u, v))
+        self._instants, self._table = [], None
+
+    def instants_only(self) -> bool:
+        """The truth is the one-process instants alone (nothing came over the bus)."""
+        return bool(self._instants) and not self._rows
+
+    def table(self) -> np.ndarray:
+        """The instants as an array ``[instant, node, (t, x, y, psi, u, v)]`` (instants_only)."""
+        if self._table is None:
+            inst = self._instants
+            t = np.array([i[0] for i in inst], dtype=float)
+            n = len(self._nodes)
+            tab = np.empty((len(inst), n, 6))
+            tab[:, :, 0] = t[:, None]
+            tab[:, 0, 1:] = np.array([i[1] for i in inst], dtype=float).reshape(-1, 5)
+            for k in range(5):
+                tab[:, 1:, k + 1] = np.array([i[2 + k] for i in inst],
+                                             dtype=float).reshape(len(inst), n - 1)
+            self._table = tab
+        return self._table
 
     def drain(self) -> None:
         while (s := self.sub.get_nowait()) is not None:
             self._take(s)
 
     def arrays(self, node: str) -> dict[str, np.ndarray]:
-        a = np.array(self.rows.get(node, []), dtype=float).reshape(-1, 6)
-        return {k: a[:, i] for i, k in enumerate(("t", "x", "y", "psi", "u", "v"))}
+        if self.instants_only():
+            try:
+                j = self._nodes.index(node)
+            except ValueError:
+                a = np.zeros((0, 6))
+            else:
+                # The same (n, 6) C-ordered array as from the rows: its columns are views with
+                # the same strides, so every reduction over them adds in the same order.
+                a = np.ascontiguousarray(self.table()[:, j, :])
+        else:
+            a = np.array(self.rows.get(node, []), dtype=float).reshape(-1, 6)
+        return {k: a[:, i] for i, k in enumerate(_COLUMNS)}
 
 
 def initial_states(cfg: ScenarioConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -282,7 +359,7 @@ class Swarm:
         emulator, vehicles = emulator_services(cfg, bus, clock, keys, world, profile)
         recorder = TruthRecorder(bus, keys)
         if not truth_on_bus:
-            vehicles.truth_sink = recorder.take
+            vehicles.truth_sink = recorder.take_columns
         floater = floater_service(cfg, bus, clock, keys, profile)
         agents = [agent_service(cfg, bus, clock, keys, i, profile)
                   for i in range(1, cfg.agents + 1)]
@@ -390,12 +467,33 @@ def compute_metrics(cfg: ScenarioConfig, rec: TruthRecorder) -> dict[str, Any]:
             "run": run, "per_agent": per}
 
 
+def _node_order(nodes: Any) -> list[str]:
+    return sorted(nodes, key=lambda n: (n != FLOATER, len(n), n))
+
+
 def trajectory_csv(rec: TruthRecorder) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["t", "node", "x", "y", "psi", "u", "v"])
+    nodes = rec._nodes
+    if (rec.instants_only() and nodes == _node_order(nodes)
+            and all(_PLAIN_NODE.fullmatch(n) for n in nodes)
+            and all(a[0] < b[0] for a, b in itertools.pairwise(rec._instants))):
+        # One-process truth, instants in time order, nodes in the file's order: the rows below
+        # are already sorted by (t, node), the same lines without merging per node.
+        agents = nodes[1:]
+        fl = nodes[0]
+        lines = []
+        for t, f, xs, ys, psis, us, vs in rec._instants:
+            ts = f"{t:.3f}"
+            lines.append(f"{ts},{fl},{f[0]:.4f},{f[1]:.4f},{f[2]:.5f},{f[3]:.4f},{f[4]:.4f}\n")
+            lines.extend([f"{ts},{n},{x:.4f},{y:.4f},{psi:.5f},{u:.4f},{v:.4f}\n"
+                          for n, x, y, psi, u, v in zip(agents, xs, ys, psis, us, vs,
+                                                        strict=True)])
+        buf.writelines(lines)
+        return buf.getvalue()
     merged: list[tuple[float, int, str, tuple[float, float, float, float, float, float]]] = []
-    order = sorted(rec.rows, key=lambda n: (n != FLOATER, len(n), n))
+    order = _node_order(rec.rows)
     for rank, node in enumerate(order):
         for row in rec.rows[node]:
             merged.append((row[0], rank, node, row))
