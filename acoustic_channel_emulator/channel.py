@@ -417,10 +417,6 @@ class _Modem:
     rxs: list[_Rx] = field(default_factory=list)
 
 
-def _overlap(a0: float, a1: float, b0: float, b1: float) -> bool:
-    return a0 < b1 and b0 < a1
-
-
 BEACON = "floater"  # the node whose transducer moves with the waves (floater_wave_mps)
 
 
@@ -707,10 +703,14 @@ class Medium:
         """Why ``rx`` is lost (a counter name), or None when it is received."""
         m = self._modems[rx.node]
         draw = float(self._rng.random())  # one draw per addressed reception, always
-        if any(_overlap(rx.start, rx.end, a, b) for a, b in m.txs):
-            return "half_duplex"
+        # Two intervals overlap when each starts before the other ends (inlined: this scan
+        # runs at every reception).
+        start, end, tx = rx.start, rx.end, rx.tx
+        for a, b in m.txs:
+            if start < b and a < end:
+                return "half_duplex"
         for other in m.rxs:
-            if other.tx is not rx.tx and _overlap(rx.start, rx.end, other.start, other.end):
+            if other.tx is not tx and start < other.end and other.start < end:
                 return "collisions"
         p_loss = self.profile.loss_probability(rx.distance_m)
         if self.faults is not None:

@@ -192,6 +192,7 @@ class VehicleSimService:
         self.errors = ErrorLog("vehicle-sim")
         self.stopper = Stopper()
         self._state_keys = {n: keys.vehicle_state(n) for n in world.agents}
+        self._state_order = [(n, k, world.index[n]) for n, k in self._state_keys.items()]
         self._truth_keys = {n: keys.sim_truth(n) for n in world.nodes}
         # State on change: a sample equal to the previous one (a steady heading) is sent only
         # as a heartbeat every ``state_heartbeat_s``; the last sample of a steady run is sent
@@ -234,21 +235,26 @@ class VehicleSimService:
         self.world.set_command(node, cmd.surge_n, cmd.heading_rad)
 
     def _publish_state(self, t: float) -> None:
-        plant, index, hb = self.world.plant, self.world.index, self.state_heartbeat_s
+        plant, hb = self.world.plant, self.state_heartbeat_s
         psis, thrusts = plant.values("psi"), plant.surge_n.tolist()  # Python floats, as float()
-        for n, key in self._state_keys.items():
-            i = index[n]
-            sample = (t, psis[i], thrusts[i])
-            if hb is not None:
-                sent = self._sent.get(n)
-                if sent is not None and sample[1:] == sent[1:] and t - sent[0] < hb - _EPS:
-                    self._held[n] = sample
-                    self.states_skipped += 1
-                    continue
-                held = self._held.pop(n, None)
-                if held is not None and sample[1:] != held[1:]:
-                    self._put_state(key, held)  # the end of the steady run, late
-                self._sent[n] = sample
+        if hb is None:
+            for _n, key, i in self._state_order:
+                self._put_state(key, (t, psis[i], thrusts[i]))
+            return
+        sent_of, held_of, due = self._sent, self._held, hb - _EPS
+        for n, key, i in self._state_order:
+            psi, thrust = psis[i], thrusts[i]
+            sent = sent_of.get(n)
+            # (the plant's headings and thrusts are finite: == is the tuples' comparison)
+            if sent is not None and psi == sent[1] and thrust == sent[2] and t - sent[0] < due:
+                held_of[n] = (t, psi, thrust)
+                self.states_skipped += 1
+                continue
+            sample = (t, psi, thrust)
+            held = held_of.pop(n, None)
+            if held is not None and (psi != held[1] or thrust != held[2]):
+                self._put_state(key, held)  # the end of the steady run, late
+            sent_of[n] = sample
             self._put_state(key, sample)
 
     def _put_state(self, key: str, sample: tuple[float, float, float]) -> None:
