@@ -530,6 +530,9 @@ def cmd_record(a: argparse.Namespace) -> int:
             await bus.close()
         print(f"hsurf record: {sum(rec.counts.values())} messages on {len(rec.counts)} keys "
               f"in {a.out}", flush=True)
+        if rec.dropped:
+            print(f"hsurf record: {rec.dropped} samples lost: the recorder fell behind the bus "
+                  "(its queue was full)", file=sys.stderr, flush=True)
         return 0
 
     try:

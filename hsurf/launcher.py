@@ -667,6 +667,9 @@ async def _record(launcher: Launcher, epoch: float, progress: Any,
                 0.1, st.t_stop + 0.8 * budget - time.monotonic()))
             mcap.close()
             await asyncio.gather(mcap_task, return_exceptions=True)
+            if mcap.dropped:
+                say(f"hsurf sim: --record lost {mcap.dropped} samples: the recorder fell behind "
+                    "the run (its queue was full)")
         await bus.close()
 
 

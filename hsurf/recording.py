@@ -43,6 +43,7 @@ import asyncio
 import base64
 import contextlib
 import dataclasses
+import functools
 import json
 import logging
 import math
@@ -91,10 +92,14 @@ GPS_UERE_M = 2.5  # GPS 1-sigma range error: horizontal sigma ~ HDOP x this
 # foxglove.PositionCovarianceType
 COV_UNKNOWN, COV_APPROXIMATED, COV_DIAGONAL_KNOWN, COV_KNOWN = 0, 1, 2, 3
 LINE_LOOP = 1  # foxglove.LineType
+DRAIN_BATCH = 256  # samples recorded between two yields to the event loop
 ENTITY_LIFETIME_S = 5.0  # a ring or a vehicle not refreshed for this long leaves the 3D panel
 
 
+@functools.lru_cache(maxsize=4096)
 def message_class(key: str) -> type[m.Message] | None:
+    # Cached: a run has a few hundred keys, and matching each sample against the whole table
+    # was a third of the recorder's time (it fell behind a lockstep run and held its stop).
     for pattern, cls in KEY_MESSAGES:
         if matches(pattern, key):
             return cls
@@ -106,6 +111,7 @@ def is_alive_key(key: str) -> bool:
     return len(parts) == 4 and parts[0] == "hsurf" and parts[2] == "alive"
 
 
+@functools.cache
 def _bytes_fields(cls: type[m.Message]) -> tuple[str, ...]:
     hints = typing.get_type_hints(cls)
     return tuple(f.name for f in dataclasses.fields(cls)
@@ -114,6 +120,17 @@ def _bytes_fields(cls: type[m.Message]) -> tuple[str, ...]:
 
 def to_json(key: str, payload: bytes) -> tuple[str, dict[str, Any]]:
     """(schema title, JSON-able dict) of a bus sample."""
+    name, d, _ = _encode(key, payload)
+    return name, d
+
+
+def _json(d: dict[str, Any]) -> bytes:
+    return json.dumps(d, separators=(",", ":"), allow_nan=False).encode()
+
+
+def _encode(key: str, payload: bytes) -> tuple[str, dict[str, Any], bytes]:
+    """:func:`to_json` and the JSON bytes the file holds (encoded once: the check that it is
+    JSON at all is the encoding)."""
     cls = message_class(key)
     if cls is not None:
         try:
@@ -124,11 +141,11 @@ def to_json(key: str, payload: bytes) -> tuple[str, dict[str, Any]]:
                 for name in _bytes_fields(cls):
                     if isinstance(out.get(name), bytes | bytearray):
                         out[name] = base64.b64encode(out[name]).decode()
-                json.dumps(out, allow_nan=False)
-                return f"hsurf.{cls.__name__}", out
+                return f"hsurf.{cls.__name__}", out, _json(out)
         except (ValueError, TypeError, m.MessageError, msgpack.UnpackException):
             pass
-    return "hsurf.Raw", {"msgpack": base64.b64encode(payload).decode()}
+    raw = {"msgpack": base64.b64encode(payload).decode()}
+    return "hsurf.Raw", raw, _json(raw)
 
 
 def from_json(key: str, schema: str, d: dict[str, Any]) -> bytes:
@@ -162,6 +179,8 @@ class McapRecorder:
     wall time of the first timed sample minus its ``t`` (a recorder joining a simulation).
     ``clock``: the fleet's clock, for the log time of samples that carry no ``t``; without it,
     the newest ``t`` seen."""
+
+    queue_size = 100_000  # samples waiting to be recorded; beyond, the oldest are dropped
 
     def __init__(self, bus: Any, keys: Keys, path: str | Path | None, *,
                  foxglove: str | None = None, lichtblick: str | None = None,
@@ -245,7 +264,8 @@ class McapRecorder:
         return (self.epoch or 0.0) + t
 
     # -- writing -------------------------------------------------------------------------------
-    def _log(self, topic: str, schema: dict[str, Any], d: dict[str, Any], ns: int) -> None:
+    def _log(self, topic: str, schema: dict[str, Any], d: dict[str, Any], ns: int,
+             data: bytes | None = None) -> None:
         ch = self._channels.get(topic)
         if ch is None:
             fg = self._fg
@@ -256,7 +276,8 @@ class McapRecorder:
             self._schemas[topic] = schema
             if self.lichtblick is not None:
                 self.lichtblick.advertise(topic, schema)
-        data = json.dumps(d, separators=(",", ":")).encode()
+        if data is None:
+            data = json.dumps(d, separators=(",", ":")).encode()
         ch.log(data, log_time=ns)
         if self.lichtblick is not None:
             self.lichtblick.publish(topic, data, ns)
@@ -275,12 +296,12 @@ class McapRecorder:
     def record(self, key: str, payload: bytes, log_time_ns: int | None = None) -> None:
         if self._closed or self._refuse(key):
             return
-        name, d = to_json(key, payload)
+        name, d, data = _encode(key, payload)
         cls = message_class(key)
         schema = json_schema(cls) if name != "hsurf.Raw" and cls is not None else RAW_SCHEMA
         t = self._fleet_t(d) if name != "hsurf.Raw" else None
         ns = log_time_ns or (self._unix_ns(t) if t is not None else self._now_ns())
-        self._log(key, schema, d, ns)
+        self._log(key, schema, d, ns, data)
         self._map(key, name, d, t)
 
     def record_alive(self, key: str, up: bool, log_time_ns: int | None = None) -> None:
@@ -431,7 +452,7 @@ class McapRecorder:
 
     async def run(self) -> None:
         await self.start_live()
-        sub = self.bus.subscribe(self.keys.fleet_all(), maxsize=100_000)
+        sub = self.bus.subscribe(self.keys.fleet_all(), maxsize=self.queue_size)
         self._subs.append(sub)
         tasks = [asyncio.create_task(self._drain(sub))]
         if hasattr(self.bus, "subscribe_alive"):
@@ -448,14 +469,25 @@ class McapRecorder:
         try:
             while True:
                 s = await sub.get_timeout(None)
+                n = 0
                 while s is not None:
                     if alive:
                         self.record_alive(s.key, s.payload == b"+")
                     else:
                         self.record(s.key, s.payload)
+                    n += 1
+                    if n % DRAIN_BATCH == 0:
+                        # A queue that a fast run keeps full must not hold the loop: the stop
+                        # signal, the live servers and the supervision run between batches.
+                        await asyncio.sleep(0)
                     s = sub.get_nowait()
         except (BusClosed, StopAsyncIteration):
             return
+
+    @property
+    def dropped(self) -> int:
+        """Samples the bus dropped because the recorder's queue was full (it fell behind)."""
+        return sum(getattr(sub, "dropped", 0) for sub in self._subs)
 
     def close(self) -> None:
         """Stop listening, record what already arrived, finish the file (idempotent)."""
@@ -476,7 +508,8 @@ class McapRecorder:
                 "epoch_source": self.epoch_source,
                 "time": "log times and Foxglove message timestamps are epoch_unix_s + the "
                         "fleet time t of each message (t: simulated s, or Unix s on hardware)",
-                "datum": f"{self.plane.lat0:.7f},{self.plane.lon0:.7f}"})
+                "datum": f"{self.plane.lat0:.7f},{self.plane.lon0:.7f}",
+                "dropped_samples": str(self.dropped)})
             self.writer.close()
         if self.server is not None:
             self.server.stop()

@@ -311,3 +311,46 @@ def test_on_hardware_the_floater_s_gps_fix_is_its_location_with_a_covariance(
     assert (first["latitude"], first["longitude"]) == (43.71, 10.31)
     assert fixes[0].log_time_ns == first["timestamp"]["sec"] * 10**9 + first["timestamp"]["nsec"]
     assert abs(fixes[0].log_time_ns / 1e9 - t) < 1e-6
+
+
+def test_a_recorder_behind_a_full_queue_lets_the_loop_run_and_counts_what_it_lost(
+        tmp_path: Path) -> None:
+    """A run faster than the recorder (lockstep, as fast as the nodes go) keeps its queue
+    full: the recorder must still yield between batches (a stop signal waited minutes behind
+    it), and what the bus dropped for it is counted and in the file's metadata."""
+    from mcap.reader import make_reader
+
+    keys = Keys("sim")
+
+    def burst(bus: InProcessBus, node: str, n: int) -> None:
+        for i in range(n):
+            bus.put(keys.sim_truth(node), m.Truth(t=i * 0.2, x=0, y=0, psi=0).encode())
+
+    async def main(rec: McapRecorder, bus: InProcessBus, n: int) -> list[int]:
+        task = asyncio.create_task(rec.run())
+        await asyncio.sleep(0)  # subscribed
+        burst(bus, "agent1", n)
+        ran_between: list[int] = []
+
+        async def other() -> None:  # e.g. the launcher's signal handler and supervision
+            ran_between.append(rec.counts.get(keys.sim_truth("agent1"), 0))
+
+        await asyncio.gather(other(), asyncio.sleep(0.2))
+        rec.close()
+        await task
+        return ran_between
+
+    bus = InProcessBus()
+    rec = McapRecorder(bus, keys, tmp_path / "busy.mcap", epoch=EPOCH)
+    ran = asyncio.run(main(rec, bus, 3000))
+    assert 0 < ran[0] < 3000, ran  # it ran while the burst was being recorded
+    assert rec.dropped == 0 and rec.counts[keys.sim_truth("agent1")] == 3000
+
+    bus = InProcessBus()
+    rec = McapRecorder(bus, keys, tmp_path / "full.mcap", epoch=EPOCH)
+    rec.queue_size = 10
+    asyncio.run(main(rec, bus, 100))
+    assert rec.dropped == 90
+    with open(tmp_path / "full.mcap", "rb") as f:
+        meta = {r.name: r.metadata for r in make_reader(f).iter_metadata()}
+    assert meta["hsurf"]["dropped_samples"] == "90"
