@@ -111,11 +111,17 @@ def is_alive_key(key: str) -> bool:
     return len(parts) == 4 and parts[0] == "hsurf" and parts[2] == "alive"
 
 
-@functools.cache
+_BYTES_FIELDS: dict[type[m.Message], tuple[str, ...]] = {}
+
+
 def _bytes_fields(cls: type[m.Message]) -> tuple[str, ...]:
-    hints = typing.get_type_hints(cls)
-    return tuple(f.name for f in dataclasses.fields(cls)
-                 if bytes in (hints[f.name], *typing.get_args(hints[f.name])))
+    got = _BYTES_FIELDS.get(cls)  # cached: get_type_hints per sample was a fifth of a recording
+    if got is None:
+        hints = typing.get_type_hints(cls)
+        got = _BYTES_FIELDS[cls] = tuple(
+            f.name for f in dataclasses.fields(cls)
+            if bytes in (hints[f.name], *typing.get_args(hints[f.name])))
+    return got
 
 
 def to_json(key: str, payload: bytes) -> tuple[str, dict[str, Any]]:
