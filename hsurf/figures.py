@@ -99,7 +99,7 @@ def _save_png(fig: Figure, path: Path) -> None:
     info = PngImagePlugin.PngInfo()
     for k, v in _META.items():
         info.add_text(k, v)
-    rgb = np.asarray(fig.canvas.buffer_rgba())[..., :3]
+    rgb = np.asarray(fig.canvas.buffer_rgba())[..., :3]  # type: ignore[attr-defined]  # Agg
     Image.fromarray(rgb).save(path, format="png", compress_level=1, pnginfo=info)
 
 

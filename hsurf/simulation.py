@@ -123,7 +123,7 @@ class TruthRecorder:
         out = [rows.setdefault(n, []) for n in agents]
         fl_rows = rows.setdefault(fl, [])
         for t, f, xs, ys, psis, us, vs in self._instants:
-            fl_rows.append((t, *f))
+            fl_rows.append((t, *f))  # type: ignore[arg-type]  # f: the floater's five fields
             for lst, x, y, psi, u, v in zip(out, xs, ys, psis, us, vs, strict=True):
                 lst.append((t, x, y, psi, u, v))
         self._instants, self._table = [], None
