@@ -118,6 +118,7 @@ def run_sweep(spec: SweepSpec, out: str | Path, *, backend: Any = None,
                disable=not progress, dynamic_ncols=True)
     bar.set_postfix(failed=len(res.failed), refresh=False)
     backend = backend if backend is not None else LocalBackend()
+    plotted = False
     try:
         if jobs:
             with backend:
@@ -144,14 +145,25 @@ def run_sweep(spec: SweepSpec, out: str | Path, *, backend: Any = None,
                         on_result(run, got)
                     bar.update(1)
                     bar.set_postfix(failed=len(res.failed), refresh=False)
+                if plots and isinstance(backend, LocalBackend):
+                    # The workers, idle now, draw the plots side by side (a sweep's last
+                    # seconds were one process drawing them while the others waited).
+                    _read_metrics(res, runs, runs_dir)
+                    plot_all(out, runs, spec.fields, res.metrics, backend=backend)
+                    plotted = True
     finally:
         bar.close()
-        for r in runs:
-            p = runs_dir / r.run_id / "metrics.json"
-            if p.is_file():
-                res.metrics[r.run_id] = json.loads(p.read_text())
-        write_tables(out, runs, spec.fields, res.metrics, res.failed, plots=plots)
+        _read_metrics(res, runs, runs_dir)
+        write_tables(out, runs, spec.fields, res.metrics, res.failed,
+                     plots=plots and not plotted)
     return res
+
+
+def _read_metrics(res: SweepResult, runs: list[Run], runs_dir: Path) -> None:
+    for r in runs:
+        p = runs_dir / r.run_id / "metrics.json"
+        if r.run_id not in res.metrics and p.is_file():
+            res.metrics[r.run_id] = json.loads(p.read_text())
 
 
 def write_tables(out: Path, runs: list[Run], fields: tuple[str, ...],

@@ -119,34 +119,33 @@ def summary_rows(runs: list[Run], fields: tuple[str, ...],
     return header, out
 
 
-def plot_all(out: Path, runs: list[Run], fields: tuple[str, ...],
-             metrics: dict[str, dict[str, Any]]) -> list[Path]:
-    """One PNG per run-level metric and axis: every seed, and the median per point; one line per
-    combination of the other axes."""
+# One plot, as data (picklable, for a worker): file name, axis, metric, whether the axis is
+# numeric, every x label, the number of groups, and per group its label and its points
+# (x, every seed's value).
+PlotLine = tuple[str, list[tuple[float, list[float]]]]
+PlotJob = tuple[str, str, str, bool, list[str], int, list[PlotLine]]
+
+
+def plot_jobs(runs: list[Run], fields: tuple[str, ...],
+              metrics: dict[str, dict[str, Any]]) -> list[PlotJob]:
+    """Every plot of :func:`plot_all` as data: one per run-level metric and axis."""
     if not fields or not metrics:
         return []
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     names = sorted({k for r in runs if r.run_id in metrics
                     for k, v in metrics[r.run_id].get("run", {}).items()
                     if _num(v) is not None and k not in (*fields, "agents")})
-    d = out / "plots"
-    d.mkdir(parents=True, exist_ok=True)
-    written = []
+    jobs: list[PlotJob] = []
     for axis in fields:
         others = [f for f in fields if f != axis]
         xs_all = list(dict.fromkeys(cell(r.point.get(axis)) for r in runs))
         numeric = all(_num(r.point.get(axis)) is not None for r in runs)
+        groups: dict[str, list[Run]] = {}
+        for r in runs:
+            if r.run_id in metrics:
+                label = ", ".join(f"{f}={cell(r.point.get(f))}" for f in others)
+                groups.setdefault(label, []).append(r)
         for name in names:
-            fig, ax = plt.subplots(figsize=(6.4, 4.2))
-            groups: dict[str, list[Run]] = {}
-            for r in runs:
-                if r.run_id in metrics:
-                    label = ", ".join(f"{f}={cell(r.point.get(f))}" for f in others)
-                    groups.setdefault(label, []).append(r)
+            lines: list[PlotLine] = []
             for label, rs in groups.items():
                 per_x: dict[str, list[float]] = {}
                 xval: dict[str, float] = {}
@@ -159,25 +158,57 @@ def plot_all(out: Path, runs: list[Run], fields: tuple[str, ...],
                     xn = _num(r.point.get(axis))
                     xval[xk] = xn if numeric and xn is not None else float(xs_all.index(xk))
                 keys = sorted(per_x, key=lambda k: xval[k])
-                if not keys:
-                    continue
-                line = ax.plot([xval[k] for k in keys],
-                               [statistics.median(per_x[k]) for k in keys], marker="o",
-                               label=label or None)[0]
-                for k in keys:
-                    ax.scatter([xval[k]] * len(per_x[k]), per_x[k], s=10, alpha=0.35,
-                               color=line.get_color())
-            if not numeric:
-                ax.set_xticks(range(len(xs_all)), xs_all)
-            ax.set_xlabel(axis)
-            ax.set_ylabel(name)
-            ax.set_title(f"{name} vs {axis} (median; dots: seeds)")
-            ax.grid(alpha=0.3)
-            if len(groups) > 1:
-                ax.legend(fontsize=8)
-            fig.tight_layout()
-            p = d / f"{name}__{axis}.png"
-            fig.savefig(p, dpi=90, metadata={"Software": "hsurf"})
-            plt.close(fig)
-            written.append(p)
+                if keys:
+                    lines.append((label, [(xval[k], per_x[k]) for k in keys]))
+            jobs.append((f"{name}__{axis}.png", axis, name, numeric, xs_all, len(groups), lines))
+    return jobs
+
+
+def draw_plot(job: PlotJob) -> tuple[str, bytes]:
+    """One plot of :func:`plot_jobs` as PNG bytes: every seed as a dot, the median per point as
+    a line, one line per combination of the other axes. Pure (no files): a sweep's workers draw
+    them side by side."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fname, axis, name, numeric, xs_all, n_groups, lines = job
+    fig = Figure(figsize=(6.4, 4.2))  # not pyplot: no figure manager, no GUI machinery
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    for label, pts in lines:
+        line = ax.plot([x for x, _ in pts], [statistics.median(vs) for _, vs in pts],
+                       marker="o", label=label or None)[0]
+        for x, vs in pts:
+            ax.scatter([x] * len(vs), vs, s=10, alpha=0.35, color=line.get_color())
+    if not numeric:
+        ax.set_xticks(range(len(xs_all)), xs_all)
+    ax.set_xlabel(axis)
+    ax.set_ylabel(name)
+    ax.set_title(f"{name} vs {axis} (median; dots: seeds)")
+    ax.grid(alpha=0.3)
+    if n_groups > 1:
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90, metadata={"Software": "hsurf"})
+    return fname, buf.getvalue()
+
+
+def plot_all(out: Path, runs: list[Run], fields: tuple[str, ...],
+             metrics: dict[str, dict[str, Any]], backend: Any = None) -> list[Path]:
+    """One PNG per run-level metric and axis in ``out/plots/`` (:func:`draw_plot`); drawn by
+    the workers of ``backend`` (a :class:`hsurf.sweep.execute.LocalBackend` that is up), side
+    by side, else here."""
+    jobs = plot_jobs(runs, fields, metrics)
+    if not jobs:
+        return []
+    d = out / "plots"
+    d.mkdir(parents=True, exist_ok=True)
+    drawn = dict(backend.map_unordered(draw_plot, jobs) if backend is not None
+                 else map(draw_plot, jobs))
+    written = []
+    for job in jobs:
+        p = d / job[0]
+        p.write_bytes(drawn[job[0]])
+        written.append(p)
     return written

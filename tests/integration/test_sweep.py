@@ -147,6 +147,18 @@ def test_the_longest_runs_run_first_and_the_table_stays_in_its_order(tmp_path: P
     assert points == [(1, 20.0), (1, 40.0), (5, 20.0), (5, 40.0), (3, 20.0), (3, 40.0)]
 
 
+def test_the_workers_draw_the_plots_this_process_would(tmp_path: Path) -> None:
+    from hsurf.sweep.results import plot_all
+
+    spec = build_spec(base={"duration_s": 20.0}, vary=["agents=1,2", "controller.surge_n=0.4,0.8"],
+                      seeds=2)
+    res = run_sweep(spec, tmp_path / "s", backend=LocalBackend(2), progress=False)
+    by_workers = {p.name: p.read_bytes() for p in sorted((tmp_path / "s" / "plots").iterdir())}
+    here = plot_all(tmp_path / "here", res.runs, spec.fields, res.metrics)
+    assert len(here) >= 2 * 5 and {p.name: p.read_bytes() for p in here} == by_workers
+    assert all(b.startswith(b"\x89PNG") for b in by_workers.values())
+
+
 def test_failed_runs_are_kept_and_retried_on_request(tmp_path: Path) -> None:
     spec = build_spec(base={"agents": 1, "duration_s": 10.0}, vary=["controller.window=3,4"])
     res = run_sweep(spec, tmp_path, backend=LocalBackend(1), progress=False, plots=False)
