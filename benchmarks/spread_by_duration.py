@@ -14,11 +14,19 @@ triples whose means differ by more than 15 % (two three-seed means of one model:
         --duration 6000 --windows 1000,3000,6000 --jobs 2
     python benchmarks/spread_by_duration.py --windows 1000,3000,6000 --trajectories \
         OUT/hil-1/try0 OUT/hil-2/try0 ...   (window metrics of existing runs, HIL ones too)
+    python benchmarks/spread_by_duration.py --windows 6000,4000-6000 --compare \
+        OUT/run-1,OUT/hil-1/try0 ... --reference /tmp/spread-by-duration/doppler-6000/windows.json
+    python benchmarks/spread_by_duration.py --gaps OUT/hil-1/try0/bus.mcap ...
+
+A window ``A-B`` is the stretch from ``A`` to ``B`` s. ``--gaps`` counts, per 1000 s, the
+stretches over 4.5 s in which an agent's controller published no telemetry (no broadcast
+heard: a starved HIL run) in a recorded HIL bus, and the agent-seconds they last.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import random
@@ -48,6 +56,10 @@ def _seeds(s: str) -> list[int]:
     return out
 
 
+def _wk(w: Any) -> str:
+    return w if isinstance(w, str) else f"{w:g}"
+
+
 def run_one(range_rate: str, shape: str, duration: float, seed: int, out: Path,
             extra: tuple[str, ...] = ()) -> Path:
     """``hsurf run`` with the Micro-Modem channel and polls of ``modem_scenario`` (as the HIL
@@ -68,9 +80,10 @@ def run_one(range_rate: str, shape: str, duration: float, seed: int, out: Path,
     return out
 
 
-def window_metrics(run_dir: Path, windows: list[float]) -> dict[float, dict[str, Any]]:
+def window_metrics(run_dir: Path, windows: list[Any]) -> dict[Any, dict[str, Any]]:
     """Run-level Fencing metrics of the first ``W`` s of the run in ``run_dir`` (its
-    ``trajectory.csv`` and ``scenario.json``), as ``hsurf.simulation.compute_metrics``."""
+    ``trajectory.csv`` and ``scenario.json``), as ``hsurf.simulation.compute_metrics``; a
+    window ``"A-B"`` is the stretch from ``A`` to ``B`` s (the dips within it)."""
     scen = json.loads((run_dir / "scenario.json").read_text())
     shape = parse_shape(scen["shape"])
     rows: dict[str, list[list[float]]] = {}
@@ -83,10 +96,12 @@ def window_metrics(run_dir: Path, windows: list[float]) -> dict[float, dict[str,
     fl = arr["floater"]
     out: dict[float, dict[str, Any]] = {}
     for w in windows:
+        lo, hi = (float(x) for x in w.split("-")) if isinstance(w, str) else (-1.0, w)
         per, all_dips = [], []
         for node in sorted(n for n in arr if n != "floater"):
             a = arr[node]
-            ka, kf = a[:, 0] <= w + 1e-9, fl[:, 0] <= w + 1e-9
+            ka = (a[:, 0] >= lo - 1e-9) & (a[:, 0] <= hi + 1e-9)
+            kf = (fl[:, 0] >= lo - 1e-9) & (fl[:, 0] <= hi + 1e-9)
             t, x, y, fx, fy = paired_by_time({"t": a[ka, 0], "x": a[ka, 1], "y": a[ka, 2]},
                                              {"t": fl[kf, 0], "x": fl[kf, 1], "y": fl[kf, 2]})
             per.append(fencing_metrics(t, x, y, shape, fx, fy))
@@ -130,11 +145,37 @@ def compare(pairs: list[str], windows: list[float], reference: str | None) -> No
             h = statistics.mean(float(g[1][w][k]) for g in got)
             c = f"{r:.3g} / {h:.3g} ({100 * (h - r) / r:+.0f} %)" if r else f"{r:.3g} / {h:.3g}"
             if ref:
-                vals = [float(v[f"{w:g}"][k]) for v in ref.values()]
+                vals = [float(v[_wk(w)][k]) for v in ref.values()]
                 m, sd = statistics.mean(vals), statistics.stdev(vals) / math.sqrt(len(got))
                 c += f"; {100 * (h - m) / m:+.0f} % of {m:.3g} ({(h - m) / sd:+.1f} sd)"
             cells.append(c)
-        print(f"| {w:g} | " + " | ".join(cells) + " |")
+        print(f"| {_wk(w)} | " + " | ".join(cells) + " |")
+
+
+def gaps(mcap: Path, limit_s: float = 4.5) -> tuple[list[int], list[float]]:
+    """Per 1000 s of simulated time: the agents' telemetry gaps over ``limit_s`` and their
+    summed length (agent-seconds), from a recorded bus."""
+    from hsurf.recording import read_mcap
+
+    ts: dict[str, list[float]] = {}
+    for r in read_mcap(mcap):
+        parts = r.topic.split("/")
+        if len(parts) > 3 and parts[2] == "telemetry" and parts[-1] == "controller" \
+                and "t" in r.data:
+            ts.setdefault(parts[3], []).append(float(r.data["t"]))
+    n: list[int] = []
+    lost: list[float] = []
+    for t in ts.values():
+        t.sort()
+        for x, y in itertools.pairwise(t):
+            if y - x > limit_s:
+                b = int(x // 1000)
+                while len(n) <= b:
+                    n.append(0)
+                    lost.append(0.0)
+                n[b] += 1
+                lost[b] += y - x
+    return n, lost
 
 
 def main() -> None:
@@ -152,18 +193,25 @@ def main() -> None:
                     help="per window, the mean over these pairs of hsurf run / HIL, and the HIL "
                     "mean against the seeds' mean of --reference (a windows.json of this script)")
     ap.add_argument("--reference", default=None)
+    ap.add_argument("--gaps", nargs="*", default=None, metavar="BUS_MCAP")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                     help="an override after modem_scenario's, e.g. channel.tx_latency_s=0.124438")
     ap.add_argument("--tag", default="", help="a name for the runs' directory (with --set)")
     a = ap.parse_args()
-    windows = [float(w) for w in a.windows.split(",")]
+    windows: list[Any] = [w if "-" in w else float(w) for w in a.windows.split(",")]
+    if a.gaps is not None:
+        for m in a.gaps:
+            n, lost = gaps(Path(m))
+            print(m, "telemetry gaps > 4.5 s per 1000 s:", n, "agent-seconds:",
+                  [round(x) for x in lost])
+        return
     if a.compare is not None:
         compare(a.compare, windows, a.reference)
         return
     if a.trajectories is not None:
         for d in a.trajectories:
             for w, m in window_metrics(Path(d), windows).items():
-                print(d, f"{w:g}", " ".join(f"{k}={m[k]:.4g}" for k in KEYS))
+                print(d, _wk(w), " ".join(f"{k}={m[k]:.4g}" for k in KEYS))
         return
     root = Path(a.out) / f"{a.range_rate}-{a.duration:g}{'-' + a.tag if a.tag else ''}"
     seeds = _seeds(a.seeds)
@@ -171,7 +219,7 @@ def main() -> None:
         dirs = list(ex.map(lambda s: run_one(a.range_rate, a.shape, a.duration, s,
                                              root / f"seed-{s}", tuple(a.set)), seeds))
     per_seed = [window_metrics(d, windows) for d in dirs]
-    by_seed = {str(s): {f"{w:g}": m for w, m in pw.items()}
+    by_seed = {str(s): {_wk(w): m for w, m in pw.items()}
                for s, pw in zip(seeds, per_seed, strict=True)}
     (root / "windows.json").write_text(json.dumps(by_seed))
     rng = random.Random(0)
@@ -185,9 +233,9 @@ def main() -> None:
         for k in KEYS:
             mu, sd3, p = spread([float(ps[w][k]) for ps in per_seed], rng)
             cells.append(f"{mu:.3g} / {100 * sd3:.0f} % / {100 * p:.0f} %")
-        print(f"| {w:g} | " + " | ".join(cells) + " |")
+        print(f"| {_wk(w)} | " + " | ".join(cells) + " |")
     for w in windows:  # the first three seeds, the HIL benchmark's
-        print(f"seeds {seeds[:3]}, window {w:g}: " + ", ".join(
+        print(f"seeds {seeds[:3]}, window {_wk(w)}: " + ", ".join(
             f"{k} {statistics.mean(float(ps[w][k]) for ps in per_seed[:3]):.4g}" for k in KEYS))
 
 
