@@ -34,7 +34,14 @@ from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
-from agent.estimator import BearingEstimator, DeadReckoning, Estimate, PolarTracker, SurgeModel
+from agent.estimator import (
+    BearingEstimator,
+    DeadReckoning,
+    Estimate,
+    PolarTracker,
+    SurgeModel,
+    slew_mean_heading,
+)
 from common.angles import wrap_2pi, wrap_pi
 
 __all__ = [
@@ -810,7 +817,7 @@ class HebMilling(_HebBase, _Base):
         speed_mps: float | None = None,
         start: str = "fit",
         surge_n: float | None = None,
-        hull: tuple[float, float, float] | None = None,
+        hull: tuple[float, float, float, float] | None = None,
         start_surge_n: float = 0.05,
     ) -> None:
         _Base.__init__(self)
@@ -825,9 +832,15 @@ class HebMilling(_HebBase, _Base):
         self.surge_n = None if surge_n is None else _check_positive("surge_n", surge_n)
         self.start_surge_n = _check_positive("start_surge_n", start_surge_n)
         if start == "slow" and (hull is None or surge_n is None or speed_mps is None):
-            raise ValueError("start = 'slow' needs surge_n, hull (mass, X_u, X_uu), speed_mps")
+            raise ValueError("start = 'slow' needs surge_n, hull (mass, X_u, X_uu, slew rate), "
+                             "speed_mps")
         self.hull = hull
-        self.surge_model = SurgeModel(*hull) if hull is not None and surge_n is not None else None
+        self.surge_model = SurgeModel(*hull[:3]) if hull is not None and surge_n is not None else (
+            None)
+        self._leg: tuple[float, float, float | None] | None = None  # (t, heading, mean) last
+        self._tracked_ranges = 0  # own ranges the tracker took since it has its bearing
+        self._arrived: int | None = None  # own ranges since the track first reached the path
+        self._leg_cmd: float | None = None  # the command in force since
         self._force = self.start_surge_n if start == "slow" else surge_n
         self._slow_start = start == "slow"  # decided again at the first own range
         # With a slow loiter the legs between ranges are short and the surge model exact to
@@ -867,6 +880,9 @@ class HebMilling(_HebBase, _Base):
             self.surge_model.clear()
         self._force = self.start_surge_n if self.start == "slow" else self.surge_n
         self._slow_start = self.start == "slow"
+        self._leg, self._leg_cmd = None, None
+        self._tracked_ranges = 0
+        self._arrived = None
 
     @property
     def surge_request(self) -> float | None:
@@ -879,11 +895,35 @@ class HebMilling(_HebBase, _Base):
             return self.speed_mps
         return self.surge_model.advance(t, self._force)
 
+    def _heading_of_leg(self, t: float, psi: float) -> float | None:
+        """The slow start: the mean heading since the last event by Eq. 12 (the vehicle slews
+        at its constant rate to the command and holds it), None if unknown or if the heading
+        now disagrees with that model (a command it did not get)."""
+        if self.start != "slow" or self.hull is None:
+            return None
+        last = self._leg
+        if last is not None and t <= last[0]:
+            return last[2]
+        mean = None
+        if last is not None and self._leg_cmd is not None:
+            m, end = slew_mean_heading(last[1], self._leg_cmd, self.hull[3], t - last[0])
+            if abs(math.remainder(end - psi, _TAU)) < math.radians(3.0):
+                mean = m
+        self._leg = (t, psi, mean)
+        return mean
+
     def _set_force(self, t: float) -> None:
         if self.start != "slow":
             return
-        self._force = self.start_surge_n if self._slow_start and self._loitering() else (
-            self.surge_n)
+        self._leg_cmd = self._cmd
+        if not self.tracker.ready:
+            self._tracked_ranges = 0
+        slow = self._slow_start and (
+            self._loitering() or self._tracked_ranges < self.CONFIRM_RANGES)
+        if not slow and self._force != self.surge_n and self.tracker.ready:
+            # To cruise now: the rates of the acceleration are no Eq. 5 either.
+            self._ready_since = t + self.ACCEL_S
+        self._force = self.start_surge_n if slow else self.surge_n
 
     # How the tracker starts (``track``): "fit", the first well-conditioned FIFO fit (Eq. 9),
     # Alg. 4 on the FIFO estimate until then; "loiter", beyond the paper: until the tracker has a
@@ -898,6 +938,11 @@ class HebMilling(_HebBase, _Base):
     SLOW_WITHIN_M: ClassVar[float] = 3.0
     SLOW_RATE: ClassVar[float] = math.radians(15.0)  # turn rate of the slow loiter
     ACCEL_S: ClassVar[float] = 10.0  # from the slow loiter to 97 % of cruise speed (0.5 N)
+    # Own ranges the tracker takes at the slow speed (Eq. 11 on its track) before cruising: the
+    # start's bearing is good to a few degrees, which at cruise speed across the radial drifts
+    # the range 0.3-0.6 m before the next own range with 30 agents (32 s); one range at slow
+    # speed corrects it while it is a third of that.
+    CONFIRM_RANGES: ClassVar[int] = 1
     LOITER_MIN_M: ClassVar[float] = 1.2  # the tightest loiter circle (u / 1.2 m: 16 deg/s)
     LOITER_MAX_M: ClassVar[float] = 6.0
     DR_THETA_VAR: ClassVar[float] = math.radians(5.0) ** 2
@@ -950,11 +995,27 @@ class HebMilling(_HebBase, _Base):
         corr = _clip(self.direction * self._k * (r - r_d), self._max_corr)
         return self.shape.psi_d(theta, self.direction) + corr, r > r_d  # Eq. 11
 
+    # The slow start (beyond the paper): Eq. 11 on the range the agent may be at, its track
+    # plus RANGE_MARGIN_SD of its standard deviation, not on the track alone (between sparse
+    # own ranges the track's range drifts with its bearing error; outwards is what MRE counts).
+    RANGE_MARGIN_SD: ClassVar[float] = 1.0
+    MARGIN_RANGES: ClassVar[int] = 3
+
+    def _command_tracked(self) -> tuple[float, bool]:
+        assert self.tracker.r is not None and self.tracker.theta is not None
+        r = self.tracker.r
+        if self.start == "slow" and (self._arrived is None or self._arrived < self.MARGIN_RANGES):
+            r += self.RANGE_MARGIN_SD * math.sqrt(max(0.0, float(self.tracker.p[0, 0])))
+            if self._arrived is None and r >= self.shape.r_d(self.tracker.theta) - 0.1:
+                self._arrived = 0  # at its path, as far as it may know: count its ranges
+        return self._command(self.tracker.theta, r)
+
     def _on_range_tracked(self, ev: RangeUpdate, est: Estimate) -> ControlOutput:
         """``track``: the range and the fit correct the tracker; Eq. 11 acts on its present."""
         now = ev.t_now if ev.t_now is not None else ev.t
         speed = self._speed(now) or self.estimator.speed_ref or est.speed
-        self.tracker.propagate(now, ev.current_heading_rad, speed)
+        self.tracker.propagate(now, ev.current_heading_rad, speed,
+                               self._heading_of_leg(now, ev.current_heading_rad))
         own = ev.measured()
         if own is not None:  # not a Doppler-carried range (its error grows between own ones,
             # and it repeats the Doppler the tracker gets as pairs)
@@ -987,18 +1048,24 @@ class HebMilling(_HebBase, _Base):
                 ev.t - ev.rate_interval_s < self._ready_since):
             # A differenced rate over the loiter: the heading turned through most of a circle,
             # so its mean is no heading of Eq. 5. The range alone corrects the track.
-            cmd, outside = self._command(self.tracker.theta, self.tracker.r)  # type: ignore[arg-type]
+            cmd, outside = self._command_tracked()
             return self._emit(cmd, outside, self.tracker.theta)
         if ev.pairs is not None:
             times = ev.pair_times if ev.pair_times is not None and len(ev.pair_times) == len(
                 ev.pairs) else (ev.t,) * len(ev.pairs)
+            own = ev.measured()
             for (u_r, psi, w), t_pair in zip(ev.pairs, times, strict=True):
+                if self.start != "fit" and own is not None and t_pair < own[0] and (
+                        2.0 * t_pair - own[0] < self._ready_since):
+                    # fused: a differenced pair (dated at the middle of its interval, which
+                    # ends at the own range) over the loiter: as above, no heading of Eq. 5
+                    continue
                 self.tracker.on_rate(t_pair, u_r, psi, 1.0 / w)
         elif ev.range_rate_mps is not None and ev.heading_rad is not None:
             self.tracker.on_rate(ev.t - half, ev.range_rate_mps, ev.heading_rad,
                                  self.rate_var_mps2(ev.rate_interval_s))
         assert self.tracker.r is not None and self.tracker.theta is not None
-        cmd, outside = self._command(self.tracker.theta, self.tracker.r)
+        cmd, outside = self._command_tracked()
         return self._emit(cmd, outside, self.tracker.theta)
 
     def on_range(self, ev: RangeUpdate) -> ControlOutput:
@@ -1010,9 +1077,14 @@ class HebMilling(_HebBase, _Base):
         if not self._accept(ev):
             return self._ignored()
         est = self._update_estimate(ev)
+        if self.tracker.ready and ev.measured() is not None:
+            self._tracked_ranges += 1
+            if self._arrived is not None:
+                self._arrived += 1
         if self.track and self.start != "fit" and self.speed_mps is not None:
             now = ev.t_now if ev.t_now is not None else ev.t
-            self.start_fix.propagate(now, ev.current_heading_rad, self._speed(now) or 0.0)
+            self.start_fix.propagate(now, ev.current_heading_rad, self._speed(now) or 0.0,
+                                     self._heading_of_leg(now, ev.current_heading_rad))
             own = ev.measured()
             if own is not None:
                 self.start_fix.on_range(*own)  # no fit prior: its pairs are loiter
@@ -1057,15 +1129,17 @@ class HebMilling(_HebBase, _Base):
     def _on_tick(self, t: float, current_heading: float) -> float | None:
         if self._loitering():
             assert self.speed_mps is not None
-            self.start_fix.propagate(t, current_heading, self._speed(t) or 0.0)
+            self.start_fix.propagate(t, current_heading, self._speed(t) or 0.0,
+                                     self._heading_of_leg(t, current_heading))
             dt = self._loiter_dt(t)
             self._cmd = wrap_2pi(self._loiter_cmd(t, current_heading, dt))
             return self._cmd
         if not self.track or not self.tracker.ready:
             return None
-        self.tracker.propagate(t, current_heading, self._speed(t))
+        self.tracker.propagate(t, current_heading, self._speed(t),
+                               self._heading_of_leg(t, current_heading))
         assert self.tracker.r is not None and self.tracker.theta is not None
-        cmd, self._outside = self._command(self.tracker.theta, self.tracker.r)
+        cmd, self._outside = self._command_tracked()
         self._theta = self.tracker.theta
         self._cmd = wrap_2pi(cmd)
         return self._cmd

@@ -66,7 +66,8 @@ import numpy as np
 
 from common.angles import wrap_2pi
 
-__all__ = ["BearingEstimator", "DeadReckoning", "Estimate", "PolarTracker", "SurgeModel"]
+__all__ = ["BearingEstimator", "DeadReckoning", "Estimate", "PolarTracker", "SurgeModel",
+           "slew_mean_heading"]
 
 
 @dataclass(frozen=True)
@@ -302,8 +303,10 @@ class PolarTracker:
                       min_range_var=self.min_range_var, horizon_s=self.horizon_s,
                       gate=self.gate, max_refusals=self.max_refusals)
 
-    def propagate(self, t: float, psi: float, speed: float | None = None) -> None:
-        """Carry the state to ``t`` with the compass heading ``psi`` (now)."""
+    def propagate(self, t: float, psi: float, speed: float | None = None,
+                  psi_mean: float | None = None) -> None:
+        """Carry the state to ``t`` with the compass heading ``psi`` (now); ``psi_mean``: the
+        mean heading of the leg if the caller knows it better (:func:`slew_mean_heading`)."""
         if speed is not None and math.isfinite(speed) and speed > 0:
             self.speed = speed
         psi0 = self._psi if self._psi is not None else psi
@@ -318,7 +321,8 @@ class PolarTracker:
         dt_total = t - self.t
         steps = max(1, math.ceil(dt_total / 0.5))
         h = dt_total / steps
-        psi_m = math.atan2(math.sin(psi0) + math.sin(psi), math.cos(psi0) + math.cos(psi))
+        psi_m = psi_mean if psi_mean is not None else math.atan2(
+            math.sin(psi0) + math.sin(psi), math.cos(psi0) + math.cos(psi))
         r, th, u, p = self.r, self.theta, self.speed, self.p
         q = np.diag([self.q_r * h, self.q_theta * h])
         for _ in range(steps):
@@ -461,8 +465,10 @@ class DeadReckoning:
         self.hyps: list[tuple[float, float, float]] = []  # (x, y, w) at the last range's time
 
     # -- displacement -----------------------------------------------------------------------
-    def propagate(self, t: float, psi: float, speed: float) -> None:
-        """Integrate the own displacement to ``t`` (heading: mean of the last and this one)."""
+    def propagate(self, t: float, psi: float, speed: float,
+                  psi_mean: float | None = None) -> None:
+        """Integrate the own displacement to ``t`` (heading: ``psi_mean`` if given, else the
+        mean of the last and this one)."""
         if not (math.isfinite(t) and math.isfinite(psi)):
             return
         if not self._path:
@@ -474,7 +480,8 @@ class DeadReckoning:
             self._psi = psi
             return
         psi0 = self._psi if self._psi is not None else psi
-        psi_m = math.atan2(math.sin(psi0) + math.sin(psi), math.cos(psi0) + math.cos(psi))
+        psi_m = psi_mean if psi_mean is not None else math.atan2(
+            math.sin(psi0) + math.sin(psi), math.cos(psi0) + math.cos(psi))
         dt = t - t0
         u = speed if math.isfinite(speed) and speed > 0 else 0.0
         self._path.append((t, x0 + u * math.cos(psi_m) * dt, y0 + u * math.sin(psi_m) * dt))
@@ -648,3 +655,26 @@ class SurgeModel:
         self.u, self.t = u, t
         self.mean = dist / total
         return self.mean
+
+
+def slew_mean_heading(psi0: float, cmd: float, rate: float, dt: float,
+                      steps: int = 20) -> tuple[float, float]:
+    """The heading over a leg by Eq. 12: from ``psi0`` towards the command ``cmd`` the shorter
+    way round at the constant slew ``rate`` (rad/s), held once there. Returns the direction
+    of the leg's mean velocity (the circular mean of the heading over ``dt``) and the heading at
+    its end. A loiter that turns 15 deg a tick at a slew of 20 deg/s turns for 0.75 s and holds
+    0.25 s: the mean of the two end headings is 1.9 deg behind the leg's real direction, and
+    the dead reckoning of a tight circle turns by as much (a 2-3 deg bearing error after the
+    three ranges of the start)."""
+    d = math.remainder(cmd - psi0, 2.0 * math.pi)
+    if dt <= 0 or rate <= 0:
+        return psi0, psi0
+    turn = min(abs(d) / rate, dt)
+    sx = sy = 0.0
+    h = dt / steps
+    for k in range(steps):
+        tk = (k + 0.5) * h
+        psi = psi0 + math.copysign(rate * min(tk, turn), d)
+        sx, sy = sx + math.cos(psi), sy + math.sin(psi)
+    end = psi0 + math.copysign(rate * turn, d)
+    return math.atan2(sy, sx), end

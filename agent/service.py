@@ -69,7 +69,8 @@ class BehaviourParams:
     milling_start: str = "fit"  # HEB Milling tracker start: fit | loiter (agent/controllers.py)
     speed_mps: float | None = None  # the agent's speed model (HEB Milling, fence guard)
     surge_n: float = 0.5  # the surge force it cruises at (Table 3: f_x)
-    hull: tuple[float, float, float] | None = None  # (mass kg, X_u, X_uu): its surge model
+    # (mass kg, X_u, X_uu, heading slew rad/s): its surge model (Eqs. 13-14) and Eq. 12
+    hull: tuple[float, float, float, float] | None = None
     start_surge_n: float = 0.05  # HEB Milling, milling_start = "slow": the loiter's force
     range_rate: str = "differenced"  # differenced | doppler | fused (agent/range_rate.py)
     carry_range: bool = True  # doppler/fused: carry the own range forward by the Doppler

@@ -225,11 +225,11 @@ def speed_model(cfg: ScenarioConfig) -> float:
     return terminal_surge_speed(plant_params(cfg), cfg.controller.surge_n)
 
 
-def hull_model(cfg: ScenarioConfig) -> tuple[float, float, float]:
-    """The agent's surge model of its own hull, ``(mass, X_u, X_uu)`` (Eqs. 13-14, Table 2),
-    like ``speed_model`` a vehicle property the agent is built with."""
+def hull_model(cfg: ScenarioConfig) -> tuple[float, float, float, float]:
+    """The agent's model of its own hull, ``(mass, X_u, X_uu, slew rate)`` (Eqs. 12-14, Table
+    2), like ``speed_model`` a vehicle property the agent is built with."""
     p = plant_params(cfg)
-    return (p.mass_kg, p.x_u, p.x_uu)
+    return (p.mass_kg, p.x_u, p.x_uu, p.heading_rate_rad_s)
 
 
 def floater_motion(cfg: ScenarioConfig) -> dict[str, Any]:

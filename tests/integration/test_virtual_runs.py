@@ -237,11 +237,13 @@ def test_no_failsafe_while_the_floater_is_heard() -> None:
     # the slow start (controller.milling_start = "slow") stays within ~0.6 m of the launch
     ("circle:10", 10, {}, (0.5, 0.2, 0.2)),
     ("circle:10", 10, {"seed": 4}, (0.5, 0.2, 0.2)),
-    # main: MRE 8.1 m (Doppler, 30 agents, one own range every 32 s); the target 0.5 is not met.
-    # Since the tracker takes only own ranges (not the Doppler-carried ones; 30 m: 0.83 ->
-    # 0.37 m) this small circle is worse: lockstep seeds 1-8 MRE 1.4-4.6 m, sigma 0.43-0.59 m
-    # (carried: 1.0-2.1 m, sigma 0.21-0.26 m; docs/robustness.md)
-    ("circle:10", 30, {"channel.doppler": True, "range_rate": "doppler"}, (5.0, 0.2, 0.65)),
+    # Doppler, 30 agents (one own range every 32 s): 8.1 m before the loiter start, 1.49 m with
+    # it, 0.62 m with the slow start alone (the approach overshot: the track's range lagged
+    # 0.5 m between own ranges); Eq. 11 on the range plus one standard deviation meets it
+    ("circle:10", 30, {"channel.doppler": True, "range_rate": "doppler"}, (0.5, 0.2, 0.2)),
+    # fused, 30 agents: 0.69 m (seeds 1-2: 0.73): the fused differenced pair over the start's
+    # loiter was taken (8-22 deg of bearing error at the start), and the same overshoot
+    ("circle:30", 30, {"channel.doppler": True, "range_rate": "fused"}, (0.5, 0.2, 0.2)),
 ])
 def test_heb_milling_starts_without_crossing_the_path(shape: str, agents: int,
                                                       extra: dict[str, object],

@@ -479,7 +479,7 @@ def test_slow_start_asks_for_little_thrust_until_it_has_a_bearing() -> None:
     0.1 m/s) while the agent may be within SLOW_WITHIN_M of the path, then cruises."""
     from agent.controllers import HebMilling, RangeUpdate
 
-    hull = (8.0, 0.1, 4.04)
+    hull = (8.0, 0.1, 4.04, math.radians(20.0))
     with pytest.raises(ValueError, match="slow"):
         HebMilling(parse_shape("circle:10"), track=True, speed_mps=0.34, start="slow")
     c = HebMilling(parse_shape("circle:10"), track=True, speed_mps=0.34, start="slow",
@@ -504,3 +504,19 @@ def test_slow_start_asks_for_little_thrust_until_it_has_a_bearing() -> None:
 
     p = behaviour_params(load_cfg(None, {"behaviour": "heb-milling"}))
     assert p.milling_start == "slow" and p.hull == hull and p.surge_n == 0.5
+
+
+def test_slew_mean_heading_follows_eq_12() -> None:
+    """The leg's heading by Eq. 12: a 15 deg command at 20 deg/s turns for 0.75 s and holds for
+    0.25 s, so the leg's mean direction is 9.4 deg on, not the 7.5 deg of the two end headings
+    (the slow start's dead reckoning turned by that much per tick)."""
+    from agent.estimator import slew_mean_heading
+
+    rate = math.radians(20.0)
+    mean, end = slew_mean_heading(0.0, math.radians(15.0), rate, 1.0, steps=200)
+    assert math.degrees(end) == pytest.approx(15.0)
+    assert math.degrees(mean) == pytest.approx(9.375, abs=0.05)
+    mean, end = slew_mean_heading(0.0, math.radians(-60.0), rate, 1.0, steps=200)
+    assert math.degrees(end) == pytest.approx(-20.0) and math.degrees(mean) == pytest.approx(
+        -10.0, abs=0.05)  # turning all the way: the middle heading
+    assert slew_mean_heading(1.0, 1.0, rate, 1.0) == (pytest.approx(1.0), pytest.approx(1.0))
