@@ -64,6 +64,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agent.plant import steady_surge
 from common.angles import wrap_2pi
 
 __all__ = ["BearingEstimator", "DeadReckoning", "Estimate", "PolarTracker", "SurgeModel",
@@ -630,12 +631,7 @@ class SurgeModel:
 
     def steady(self, f_x: float) -> float:
         """The steady speed at ``f_x``: ``X_uu u|u| + X_u u = f_x`` (Eq. 13 = 0)."""
-        f = abs(f_x)
-        if self.x_uu == 0.0:
-            u = f / self.x_u if self.x_u > 0 else math.inf
-        else:
-            u = (-self.x_u + math.sqrt(self.x_u ** 2 + 4.0 * self.x_uu * f)) / (2.0 * self.x_uu)
-        return math.copysign(u, f_x)
+        return steady_surge(self.x_u, self.x_uu, f_x)
 
     def advance(self, t: float, f_x: float) -> float:
         if not math.isfinite(t):

@@ -43,7 +43,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from common.angles import wrap_2pi
 
-__all__ = ["Plant", "PlantParams", "terminal_surge_speed"]
+__all__ = ["Plant", "PlantParams", "steady_surge", "terminal_surge_speed"]
 
 FloatArray = NDArray[np.float64]
 
@@ -96,14 +96,19 @@ class PlantParams:
                              "be finite and > 0")
 
 
-def terminal_surge_speed(params: PlantParams, surge_n: float) -> float:
+def steady_surge(x_u: float, x_uu: float, f_x: float) -> float:
     """Steady surge speed for a constant force: solves ``X_uu u|u| + X_u u = f_x`` (Eq. 13 = 0)."""
-    f = abs(surge_n)
-    if params.x_uu == 0.0:
-        u = f / params.x_u if params.x_u > 0.0 else math.inf
+    f = abs(f_x)
+    if x_uu == 0.0:
+        u = f / x_u if x_u > 0.0 else math.inf
     else:
-        u = (-params.x_u + math.sqrt(params.x_u**2 + 4.0 * params.x_uu * f)) / (2.0 * params.x_uu)
-    return math.copysign(u, surge_n)
+        u = (-x_u + math.sqrt(x_u**2 + 4.0 * x_uu * f)) / (2.0 * x_uu)
+    return math.copysign(u, f_x)
+
+
+def terminal_surge_speed(params: PlantParams, surge_n: float) -> float:
+    """:func:`steady_surge` of the plant's hull."""
+    return steady_surge(params.x_u, params.x_uu, surge_n)
 
 
 def _array(name: str, value: ArrayLike, n: int | None) -> FloatArray:
