@@ -6,7 +6,7 @@ fused with 30 agents; each cell over ``--seeds`` seeds, lockstep order. A cell m
 when every seed does and every agent reached its path.
 
 Usage: ``python benchmarks/milling_targets.py [--seeds 3] [--duration 300]
-[--duration-30 600] [--jobs 2]``; prints the markdown table of docs/robustness.md.
+[--duration-30 600] [--jobs 2] [--doppler-small]``; prints the markdown table of docs/robustness.md.
 """
 
 from __future__ import annotations
@@ -43,9 +43,14 @@ def main() -> None:
     ap.add_argument("--duration-30", type=float, default=600.0,
                     help="30-agent cells (the start alone takes about 100 s there)")
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--doppler-small", action="store_true",
+                    help="also Doppler and fused with 1, 3 and 10 agents ('up to 30 agents')")
     a = ap.parse_args()
     jobs = [(r, n, "differenced", s, a.duration) for r in CIRCLES for n in (1, 3, 10)
             for s in range(1, a.seeds + 1)]
+    if a.doppler_small:
+        jobs += [(r, n, src, s, a.duration) for src in ("doppler", "fused") for r in CIRCLES
+                 for n in (1, 3, 10) for s in range(1, a.seeds + 1)]
     jobs += [(r, 30, src, s, a.duration_30) for src in ("doppler", "fused") for r in CIRCLES
              for s in range(1, a.seeds + 1)]
     with ProcessPoolExecutor(a.jobs) as ex:
