@@ -65,6 +65,8 @@ def _plan(cls: type) -> list[tuple[str, Any, bool]]:
     return p
 
 
+field_plan = _plan  # public name: the recorder reads the fields' hints from the same cache
+
 _GETTERS: dict[type, tuple[tuple[str, ...], Any]] = {}
 
 

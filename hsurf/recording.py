@@ -117,10 +117,8 @@ _BYTES_FIELDS: dict[type[m.Message], tuple[str, ...]] = {}
 def _bytes_fields(cls: type[m.Message]) -> tuple[str, ...]:
     got = _BYTES_FIELDS.get(cls)  # cached: get_type_hints per sample was a fifth of a recording
     if got is None:
-        hints = typing.get_type_hints(cls)
         got = _BYTES_FIELDS[cls] = tuple(
-            f.name for f in dataclasses.fields(cls)
-            if bytes in (hints[f.name], *typing.get_args(hints[f.name])))
+            name for name, hint, _ in m.field_plan(cls) if bytes in (hint, *typing.get_args(hint)))
     return got
 
 
